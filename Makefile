@@ -1,0 +1,33 @@
+# farc_jax: every target creates the virtual environment on demand.
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.installed
+
+GAME   ?= Riverraid
+METHOD ?= far
+PRESET ?= small
+STEPS  ?= 1000000
+ARGS   ?=
+
+.PHONY: install test toy toy-bench clean
+
+install: $(STAMP)
+
+$(STAMP): pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
+	touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest tests $(ARGS)
+
+toy: $(STAMP)
+	$(PY) -m farc_jax.cli toy --steps $(STEPS) $(ARGS)
+
+toy-bench: $(STAMP)
+	$(PY) -m farc_jax.cli toy --steps 1000000 --bench $(ARGS)
+
+clean:
+	rm -rf $(VENV) *.egg-info .pytest_cache .hypothesis

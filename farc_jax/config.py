@@ -1,0 +1,316 @@
+"""Every knob of farc_jax, as frozen dataclasses.
+
+Each field has a one-line docstring under it, so `farc ... --help` documents the run. Named presets
+(`PRESETS`) give whole configurations; `validate()` rejects impossible values with one clear sentence
+before anything is compiled.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+
+class ConfigError(ValueError):
+    """A configuration value that cannot work; the message is one sentence for the user."""
+
+
+def _check(cond: bool, message: str) -> None:
+    if not cond:
+        raise ConfigError(message)
+
+
+# --------------------------------------------------------------------------------------------
+# Grid toy (paper Sec. 3.3, Fig. 2)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ToyConfig:
+    steps: int = 1_000_000
+    """Training steps per run (one observation per step, batch 1)."""
+    seeds: int = 3
+    """Independent seeds per schedule (grid vectors, networks and walk all differ)."""
+    grid_size: int = 10
+    """Side of the square grid."""
+    obs_dim: int = 32
+    """Size of each cell's fixed U(0,1) observation vector."""
+    start: tuple[int, int] = (5, 5)
+    """Start cell (row, col); the walk never re-enters it."""
+    hidden: int = 64
+    """Hidden width of the two-layer ReLU MLPs (target and predictor)."""
+    feature_dim: int = 32
+    """Output width of target and predictor."""
+    lr: float = 1e-3
+    """Adam learning rate of the predictor."""
+    fixed_len: int = 200
+    """Episode length of the `fixed` schedule."""
+    growing_unit: int = 10
+    """Episode n of the `growing` schedule lasts growing_unit * n steps."""
+    measure_every: int = 200
+    """Steps between start-error measurements of the `reset_free` schedule."""
+    unroll: int = 10
+    """Steps per inner scan block (also the grain at which episode starts are checked)."""
+    out_dir: str = "results/grid_toy"
+    """Where start_error.csv, fig2.png and config.json are written."""
+    seed: int = 0
+    """Base PRNG seed; run s of every schedule uses seed + s."""
+
+    def validate(self) -> "ToyConfig":
+        _check(self.steps > 0, f"steps must be positive, got {self.steps}.")
+        _check(self.seeds > 0, f"seeds must be positive, got {self.seeds}.")
+        _check(self.grid_size >= 2, f"grid_size must be at least 2, got {self.grid_size}.")
+        r, c = self.start
+        _check(
+            0 <= r < self.grid_size and 0 <= c < self.grid_size,
+            f"start {self.start} lies outside the {self.grid_size}x{self.grid_size} grid.",
+        )
+        for name in ("obs_dim", "hidden", "feature_dim", "fixed_len", "growing_unit", "measure_every", "unroll"):
+            _check(getattr(self, name) > 0, f"{name} must be positive, got {getattr(self, name)}.")
+        _check(self.lr > 0, f"lr must be positive, got {self.lr}.")
+        for name in ("fixed_len", "growing_unit", "measure_every"):
+            _check(
+                getattr(self, name) % self.unroll == 0,
+                f"{name}={getattr(self, name)} must be a multiple of unroll={self.unroll}, "
+                "because episode starts are checked once per unrolled block.",
+            )
+        _check(self.steps % self.unroll == 0, f"steps={self.steps} must be a multiple of unroll={self.unroll}.")
+        return self
+
+
+# --------------------------------------------------------------------------------------------
+# Atari / PPO / RND / FAR
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    game: str = "Riverraid"
+    """Atari game name as in shared/reference/atari_scores.csv (envpool id is `<game>-v5`)."""
+    num_envs: int = 8
+    """Parallel environments per seed."""
+    episodic_life: bool = True
+    """End an episode for the agent at every life loss (the score keeps counting)."""
+    reward_clip: bool = True
+    """Clip extrinsic rewards to their sign for learning (scores are logged unclipped)."""
+    noop_max: int = 30
+    """Maximum number of no-op actions at reset."""
+    sticky_actions: float = 0.0
+    """Probability of repeating the previous action (0.25 in the RND paper)."""
+    max_episode_steps: int = 4500
+    """Agent steps (after frame skip) before an episode is truncated."""
+    frame_skip: int = 4
+    """Emulator frames per agent step."""
+    stack: int = 4
+    """Number of stacked 84x84 gray frames the policy sees."""
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    lr: float = 1e-4
+    """Adam learning rate of policy and value."""
+    max_grad_norm: float = 1.0
+    """Global gradient-norm clip; 0 disables it."""
+    num_epochs: int = 4
+    """PPO epochs per rollout."""
+    num_minibatches: int = 4
+    """Minibatches per epoch (whole envs per minibatch)."""
+    gamma_ext: float = 0.99
+    """Discount of the extrinsic return."""
+    gamma_int: float = 0.99
+    """Discount of the intrinsic return."""
+    gae_lambda: float = 0.95
+    """GAE lambda of both streams."""
+    ext_adv_coef: float = 1.0
+    """Weight of the extrinsic advantage."""
+    int_adv_coef: float = 1.0
+    """Weight of the intrinsic advantage."""
+    int_episodic: bool = True
+    """Cut the intrinsic stream at episode ends (False = RND's non-episodic intrinsic return)."""
+    vf_coef: float = 1.0
+    """Weight of the value loss."""
+    ent_coef: float = 0.001
+    """Weight of the entropy bonus."""
+    clip_eps: float = 0.1
+    """PPO ratio clip."""
+    policy: Literal["cnn", "lstm"] = "lstm"
+    """Policy network: Nature CNN or the paper's conv + LSTM policy."""
+    hidden: int = 512
+    """Width of the policy's dense layer and LSTM."""
+
+
+@dataclass(frozen=True)
+class RNDConfig:
+    sample_share: float = 0.25
+    """Share of samples that train the predictor (RND's mask)."""
+    obs_clip: float = 5.0
+    """Clip of the per-pixel normalized RND input."""
+    init_norm_steps: int = 50
+    """Random-policy steps per env used to initialize the observation statistics."""
+    channels: tuple[int, int, int] = (32, 64, 64)
+    """Conv channels of target and predictor."""
+    width: int = 512
+    """Feature width of target and predictor (and the predictor's hidden layers)."""
+    lr: float = 1e-4
+    """Adam learning rate of the predictor(s)."""
+
+
+@dataclass(frozen=True)
+class FARConfig:
+    capacity: int = 800
+    """LTM slots (curiosity modules kept; least recently used replaced first)."""
+    rho: float = 10.0
+    """Fragmentation threshold (ratio test: s >= rho * mean; z test: (s - mean)/std >= rho)."""
+    test: Literal["ratio", "zscore"] = "ratio"
+    """Fragmentation test."""
+    psi: float = 0.99
+    """Recall threshold on the cosine similarity to a stored key."""
+    cos_skip: float = 0.75
+    """Skip fragmentation when a stored key has at least this cosine similarity."""
+    warmup: int = 25
+    """Surprisal samples a module must have before it may fragment."""
+    min_std: float = 1e-8
+    """Skip fragmentation when the module's surprisal std is below this."""
+    events_per_rollout: int = 1
+    """Fragmentation-or-recall events allowed per env per rollout (0 = unlimited)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    method: Literal["ppo", "rnd", "far"] = "far"
+    """Curiosity: none (plain PPO), one RND module, or FARCuriosity's LTM of modules."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    """Environment settings."""
+    ppo: PPOConfig = field(default_factory=PPOConfig)
+    """PPO settings."""
+    rnd: RNDConfig = field(default_factory=RNDConfig)
+    """RND target/predictor settings."""
+    far: FARConfig = field(default_factory=FARConfig)
+    """FARCuriosity settings."""
+    rollout_len: int = 128
+    """Steps per env per rollout."""
+    total_frames: int = 10_000_000
+    """Emulator frames per seed (agent steps x frame_skip)."""
+    num_seeds: int = 1
+    """Independent agents packed into one process."""
+    seed: int = 0
+    """Base PRNG seed."""
+    iters_per_call: int = 1
+    """Training iterations fused into one jitted call."""
+    log_every: int = 1
+    """Jitted calls between metric lines."""
+    checkpoint_every: int = 50
+    """Jitted calls between checkpoints."""
+    run_dir: str = "runs"
+    """Parent folder of run directories."""
+    name: str = ""
+    """Run name (default: <game>_<method>_s<seed>)."""
+
+    def validate(self) -> "TrainConfig":
+        _check(self.rollout_len > 0, f"rollout_len must be positive, got {self.rollout_len}.")
+        _check(self.env.num_envs > 0, f"num_envs must be positive, got {self.env.num_envs}.")
+        _check(
+            self.env.num_envs % self.ppo.num_minibatches == 0,
+            f"num_envs={self.env.num_envs} is not divisible by num_minibatches={self.ppo.num_minibatches}.",
+        )
+        _check(self.num_seeds > 0, f"num_seeds must be positive, got {self.num_seeds}.")
+        if self.method == "far":
+            _check(
+                self.far.capacity >= self.env.num_envs,
+                f"LTM capacity {self.far.capacity} is smaller than num_envs={self.env.num_envs}.",
+            )
+        _check(0.0 < self.rnd.sample_share <= 1.0, f"sample_share must be in (0, 1], got {self.rnd.sample_share}.")
+        _check(0.0 <= self.env.sticky_actions < 1.0, f"sticky_actions must be in [0, 1), got {self.env.sticky_actions}.")
+        _check(self.far.test in ("ratio", "zscore"), f"far.test must be 'ratio' or 'zscore', got {self.far.test!r}.")
+        _check(self.method in ("ppo", "rnd", "far"), f"method must be ppo, rnd or far, got {self.method!r}.")
+        _check(self.total_frames > 0, f"total_frames must be positive, got {self.total_frames}.")
+        return self
+
+
+def _paper() -> TrainConfig:
+    """The FARCuriosity paper and its released code (ALGORITHM.md section 3)."""
+    return TrainConfig(env=EnvConfig(num_envs=32), total_frames=100_000_000, iters_per_call=1)
+
+
+def _rnd_paper() -> TrainConfig:
+    """The RND paper's settings."""
+    return TrainConfig(
+        method="rnd",
+        env=EnvConfig(num_envs=128, sticky_actions=0.25, max_episode_steps=18000 // 4),
+        ppo=PPOConfig(gamma_ext=0.999, ext_adv_coef=2.0, int_episodic=False, max_grad_norm=0.0, policy="cnn"),
+        total_frames=100_000_000,
+    )
+
+
+def _small() -> TrainConfig:
+    """A CPU-sized default that finishes on a laptop in about ten minutes."""
+    return TrainConfig(
+        env=EnvConfig(num_envs=8),
+        ppo=PPOConfig(policy="cnn", hidden=256, lr=2.5e-4),
+        rnd=RNDConfig(channels=(16, 32, 32), width=256),
+        far=FARConfig(capacity=64),
+        total_frames=400_000,
+        iters_per_call=4,
+    )
+
+
+def _test() -> TrainConfig:
+    """Tiny nets and few envs for unit tests."""
+    return TrainConfig(
+        env=EnvConfig(num_envs=4, max_episode_steps=200),
+        ppo=PPOConfig(policy="cnn", hidden=32, num_minibatches=2, num_epochs=1),
+        rnd=RNDConfig(channels=(4, 8, 8), width=16, init_norm_steps=4),
+        far=FARConfig(capacity=8),
+        rollout_len=8,
+        total_frames=4 * 8 * 4 * 2,
+        iters_per_call=1,
+    )
+
+
+PRESETS = {"paper": _paper, "rnd": _rnd_paper, "small": _small, "test": _test}
+
+
+def preset(name: str) -> TrainConfig:
+    """Return the named preset; unknown names stop with the list of known ones."""
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(sorted(PRESETS))}.")
+    return PRESETS[name]()
+
+
+def to_dict(cfg: Any) -> dict:
+    """Config dataclass -> plain JSON-able dict (tuples become lists)."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def from_dict(cls: type, data: dict) -> Any:
+    """Inverse of `to_dict` for nested config dataclasses."""
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        value = data[f.name]
+        ftype = f.type if not isinstance(f.type, str) else eval(f.type, globals())  # noqa: S307
+        if dataclasses.is_dataclass(ftype):
+            value = from_dict(ftype, value)
+        elif isinstance(value, list):
+            value = tuple(value)
+        kwargs[f.name] = value
+    return cls(**kwargs)
+
+
+__all__ = [
+    "ConfigError",
+    "EnvConfig",
+    "FARConfig",
+    "PPOConfig",
+    "PRESETS",
+    "RNDConfig",
+    "ToyConfig",
+    "TrainConfig",
+    "from_dict",
+    "preset",
+    "replace",
+    "to_dict",
+]

@@ -1,0 +1,78 @@
+"""Networks: RND target/predictor (MLP for vectors, conv for Atari).
+
+Policies live beside them (added by the trainer). One shared fixed target serves every curiosity
+module; its features are also the keys used by FARCuriosity's recall.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import flax.linen as nn
+import jax.numpy as jnp
+import numpy as np
+
+_ORTHO = nn.initializers.orthogonal(np.sqrt(2))
+
+
+def _dense(features: int, gain: float = np.sqrt(2)) -> nn.Dense:
+    return nn.Dense(features, kernel_init=nn.initializers.orthogonal(gain), bias_init=nn.initializers.zeros)
+
+
+class MLPTarget(nn.Module):
+    """Two-layer ReLU MLP: x -> hidden -> features."""
+
+    hidden: int = 64
+    features: int = 32
+
+    @nn.compact
+    def __call__(self, x):
+        x = nn.relu(_dense(self.hidden)(x))
+        return _dense(self.features)(x)
+
+
+class MLPPredictor(MLPTarget):
+    """Same shape as the target, trained to match it."""
+
+
+class AtariTorso(nn.Module):
+    """RND's conv stack: 8x8/4, 4x4/2, 3x3/1 convs with leaky ReLU, on [..., 84, 84, C] inputs."""
+
+    channels: Sequence[int] = (32, 64, 64)
+
+    @nn.compact
+    def __call__(self, x):
+        for c, (k, s) in zip(self.channels, ((8, 4), (4, 2), (3, 1))):
+            x = nn.Conv(c, (k, k), (s, s), padding="VALID", kernel_init=_ORTHO, bias_init=nn.initializers.zeros)(x)
+            x = nn.leaky_relu(x)
+        return x.reshape(x.shape[:-3] + (-1,))
+
+
+class AtariTarget(nn.Module):
+    """Fixed random target: conv stack + one linear layer to `width` features."""
+
+    channels: Sequence[int] = (32, 64, 64)
+    width: int = 512
+
+    @nn.compact
+    def __call__(self, x):
+        return _dense(self.width)(AtariTorso(self.channels)(x))
+
+
+class AtariPredictor(nn.Module):
+    """Trained predictor: the same conv stack + three linear layers (ReLU between)."""
+
+    channels: Sequence[int] = (32, 64, 64)
+    width: int = 512
+
+    @nn.compact
+    def __call__(self, x):
+        x = AtariTorso(self.channels)(x)
+        x = nn.relu(_dense(self.width)(x))
+        x = nn.relu(_dense(self.width)(x))
+        return _dense(self.width)(x)
+
+
+def rnd_input(frames: jnp.ndarray) -> jnp.ndarray:
+    """RND sees the last frame of the stack: [..., stack, 84, 84] uint8 -> [..., 84, 84, 1] float."""
+    return frames[..., -1:, :, :].astype(jnp.float32).swapaxes(-3, -1).swapaxes(-3, -2)

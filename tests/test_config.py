@@ -1,0 +1,56 @@
+import dataclasses
+
+import pytest
+
+from farc_jax.config import ConfigError, PRESETS, ToyConfig, TrainConfig, from_dict, preset, replace, to_dict
+
+
+@pytest.mark.parametrize("name", sorted(PRESETS))
+def test_presets_validate_and_round_trip(name):
+    cfg = preset(name).validate()
+    assert from_dict(TrainConfig, to_dict(cfg)) == cfg
+
+
+def test_every_field_has_a_docstring():
+    import ast
+    import inspect
+
+    from farc_jax import config
+
+    tree = ast.parse(inspect.getsource(config))
+    for node in tree.body:
+        if isinstance(node, ast.ClassDef) and node.name.endswith("Config"):
+            body = node.body
+            for i, stmt in enumerate(body):
+                if isinstance(stmt, ast.AnnAssign):
+                    nxt = body[i + 1] if i + 1 < len(body) else None
+                    assert isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant), (
+                        f"{node.name}.{stmt.target.id} has no docstring"
+                    )
+
+
+def test_unknown_preset():
+    with pytest.raises(ConfigError, match="unknown preset"):
+        preset("nope")
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda c: replace(c, rollout_len=0), "rollout_len must be positive"),
+        (lambda c: replace(c, env=replace(c.env, num_envs=6)), "not divisible by num_minibatches"),
+        (lambda c: replace(c, far=replace(c.far, capacity=2)), "smaller than num_envs"),
+    ],
+)
+def test_bad_train_config(change, message):
+    with pytest.raises(ConfigError, match=message):
+        change(preset("small")).validate()
+
+
+def test_bad_toy_config():
+    ToyConfig().validate()
+    with pytest.raises(ConfigError, match="outside"):
+        ToyConfig(start=(10, 0)).validate()
+    with pytest.raises(ConfigError, match="multiple of unroll"):
+        ToyConfig(fixed_len=205).validate()
+    assert dataclasses.is_dataclass(ToyConfig)
