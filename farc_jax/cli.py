@@ -1,0 +1,43 @@
+"""One command line: `farc <command> [options]`; `farc <command> --help` documents each option.
+
+Each command lives in its own module with a `main(argv)`; they are imported only when used, so
+`farc report` does not pay for compiling a trainer.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS = {
+    "toy": ("farc_jax.toy", "grid-toy forgetting experiment (paper Fig. 2)"),
+    "rooms": ("farc_jax.rooms", "heterogeneous rooms toy: RND vs FARCuriosity forgetting and fragment quality"),
+    "train": ("farc_jax.train", "train PPO, RND or FARCuriosity on an Atari game"),
+    "minigrid": ("farc_jax.minigrid", "count-based exploration with decaying counts on MiniGrid"),
+    "sweep": ("farc_jax.sweep", "expand a sweep spec into runs and launch them locally or on SLURM"),
+    "report": ("farc_jax.report", "tables and figures of the paper from run directories"),
+    "bench": ("farc_jax.bench", "throughput, FAR overhead and LTM cost benchmarks"),
+}
+
+
+def _usage() -> str:
+    lines = ["usage: farc <command> [options]", "", "commands:"]
+    lines += [f"  {name:<9} {doc}" for name, (_, doc) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"farc: unknown command {name!r}.\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(COMMANDS[name][0])
+    return int(module.main(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
