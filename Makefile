@@ -9,8 +9,10 @@ METHOD ?= far
 PRESET ?= small
 STEPS  ?= 1000000
 ARGS   ?=
+SPEC   ?= experiments/sweeps/smoke.toml
+RUNS   ?= runs/smoke
 
-.PHONY: install test toy toy-bench clean
+.PHONY: install test toy toy-bench sweep report clean
 
 install: $(STAMP)
 
@@ -28,6 +30,12 @@ toy: $(STAMP)
 
 toy-bench: $(STAMP)
 	$(PY) -m farc_jax.cli toy --steps 1000000 --bench $(ARGS)
+
+sweep: $(STAMP)
+	$(PY) -m farc_jax.cli sweep $(SPEC) $(ARGS)
+
+report: $(STAMP)
+	$(PY) -m farc_jax.cli report $(RUNS) $(ARGS)
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache .hypothesis

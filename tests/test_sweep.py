@@ -1,0 +1,174 @@
+"""Sweep launcher: spec expansion, stable names, skip/resume, failure isolation, submitit path."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from farc_jax import sweep
+from farc_jax.sweep import SpecError, expand, load_spec, run_local, run_submitit, summarize
+
+SWEEPS = Path(__file__).resolve().parents[1] / "experiments" / "sweeps"
+
+# A stand-in for `farc train`: records its arguments, fails for Breakout, else marks the run done.
+FAKE_TRAIN = """
+import json, pathlib, sys
+a = sys.argv[1:]
+d = pathlib.Path(a[a.index('--run-dir') + 1]) / a[a.index('--name') + 1]
+d.mkdir(parents=True, exist_ok=True)
+with open(d / 'calls.jsonl', 'a') as f:
+    f.write(json.dumps(a) + '\\n')
+print('training', d.name)
+if 'Breakout' in d.name:
+    raise SystemExit(3)
+(d / 'done.json').write_text('{}')
+"""
+FAKE = [sys.executable, "-c", FAKE_TRAIN]
+
+
+def small_spec(tmp_path: Path, **extra) -> sweep.Spec:
+    data = {
+        "name": "t",
+        "preset": "test",
+        "games": ["Pong", "Breakout"],
+        "methods": ["rnd", "far"],
+        "seeds": [0],
+        "overrides": {"total_frames": 256},
+        **extra,
+    }
+    return expand(data, run_dir=str(tmp_path / "runs"))
+
+
+def test_paper_main_has_144_runs_with_unique_stable_names():
+    spec = load_spec(SWEEPS / "paper_main.toml")
+    names = [r.name for r in spec.runs]
+    assert len(names) == 144 == len(set(names))
+    assert names == [r.name for r in load_spec(SWEEPS / "paper_main.toml").runs]
+    assert names[0] == "Riverraid_ppo_s0" and "Tennis_far_s2" in names
+    run = spec.runs[0]
+    args = run.train_args()
+    assert args[args.index("--preset") + 1] == "paper"
+    assert args[args.index("--total-frames") + 1] == "100000000"
+    assert len({r.game for r in spec.runs}) == 16
+
+
+def test_dry_run_lists_every_run(capsys):
+    assert sweep.main([str(SWEEPS / "paper_main.toml"), "--dry-run", "--gpus", "none"]) == 0
+    lines = [l for l in capsys.readouterr().out.splitlines() if "\t[" in l]
+    assert len(lines) == 144
+    assert all("farc_jax.cli train" in l and "--name" in l for l in lines)
+
+
+def test_all_shipped_specs_expand():
+    counts = {p.stem: len(load_spec(p).runs) for p in SWEEPS.glob("*.toml")}
+    assert counts["paper_main"] == 144
+    # ppo+rnd x 3 seeds, rho {5,10,15} x 3, psi {0.95,0.975} x 3 (psi 0.99 = the rho 10 run).
+    assert counts["sensitivity"] == 21
+    assert counts["smoke"] >= 2 and counts["first_obs"] == 6 and counts["checkpoint_probe"] == 2
+
+
+def test_grid_tags_duplicates_and_flags():
+    spec = load_spec(SWEEPS / "sensitivity.toml")
+    names = [r.name for r in spec.runs]
+    assert "Jamesbond_far_rho5_s0" in names and "Jamesbond_far_psi0.975_s2" in names
+    assert "Jamesbond_far_psi0.99_s0" not in names
+    assert ("Jamesbond_far_psi0.99_s0", "Jamesbond_far_rho10_s0") in spec.duplicates
+    run = next(r for r in spec.runs if r.name == "Jamesbond_far_rho5_s1")
+    args = run.train_args()
+    assert args[args.index("--far.rho") + 1] == "5"
+    assert args[args.index("--far.psi") + 1] == "0.99"
+    assert args[args.index("--seed") + 1] == "1"
+    assert sweep._flag("env.episodic_life", False) == ["--env.no-episodic-life"]
+    assert sweep._flag("ppo.int_episodic", True) == ["--ppo.int-episodic"]
+    assert sweep._flag("rnd.channels", [4, 8, 8]) == ["--rnd.channels", "4", "8", "8"]
+
+
+def test_seed_packing(tmp_path):
+    assert sweep._seed_chunks([0, 1, 2, 5], True) == [(0, 1, 2), (5,)]
+    assert sweep._seed_chunks([0, 1, 2, 3], 2) == [(0, 1), (2, 3)]
+    assert sweep._seed_chunks([2, 0, 1], False) == [(0,), (1,), (2,)]
+    spec = small_spec(tmp_path, seeds=[0, 1, 2], pack_seeds=True)
+    assert [r.name for r in spec.runs][:2] == ["Pong_rnd_s0-2", "Pong_far_s0-2"]
+    args = spec.runs[0].train_args()
+    assert args[args.index("--num-seeds") + 1] == "3" and args[args.index("--seed") + 1] == "0"
+
+
+def test_bad_specs_say_why(tmp_path):
+    with pytest.raises(SpecError, match="unknown method"):
+        small_spec(tmp_path, methods=["dqn"])
+    with pytest.raises(SpecError, match="unknown spec key"):
+        small_spec(tmp_path, gamez=["Pong"])
+    with pytest.raises(SpecError, match="set by the sweep"):
+        small_spec(tmp_path, overrides={"seed": 3})
+    with pytest.raises(SpecError, match="give one of the groups a `tag`"):
+        small_spec(tmp_path, groups=[{"overrides": {"far.rho": 5}}, {"overrides": {"far.rho": 6}}])
+
+
+def test_skip_finished_resume_and_failure_isolation(tmp_path):
+    spec = small_spec(tmp_path)
+    by = {r.name: r for r in spec.runs}
+    done = by["Pong_rnd_s0"]
+    done.path.mkdir(parents=True)
+    (done.path / "done.json").write_text("{}")
+    interrupted = by["Pong_far_s0"]
+    (interrupted.path / "checkpoints" / "3").mkdir(parents=True)
+    assert done.status() == "done" and interrupted.status() == "resume"
+
+    results = run_local(spec.runs, FAKE, gpus=[], jobs=2, echo=lambda *_: None)
+    status = {r.name: r.status for r in results}
+    assert status == {"Pong_rnd_s0": "skipped", "Pong_far_s0": "ok", "Breakout_rnd_s0": "failed", "Breakout_far_s0": "failed"}
+    assert not (done.path / "calls.jsonl").exists()  # finished run not launched again
+    calls = [json.loads(l) for l in (interrupted.path / "calls.jsonl").read_text().splitlines()]
+    assert calls[0][-2:] == ["--resume", str(interrupted.path)]
+    failed = [r for r in results if r.status == "failed"]
+    assert all(r.returncode == 3 and "training Breakout" in Path(r.log).read_text() for r in failed)
+
+    lines: list[str] = []
+    summary = json.loads(summarize(results, spec, echo=lines.append).read_text())
+    assert summary["counts"] == {"failed": 2, "ok": 1, "skipped": 1}
+    text = "\n".join(lines)
+    assert "failures:" in text and str(sweep.log_path(by["Breakout_far_s0"])) in text
+
+    # Second pass: everything that finished is skipped, only the failures are retried.
+    again = {r.name: r.status for r in run_local(spec.runs, FAKE, gpus=[], jobs=1, echo=lambda *_: None)}
+    assert again["Pong_far_s0"] == "skipped" and again["Breakout_rnd_s0"] == "failed"
+
+
+def test_gpu_slots():
+    slots = sweep.local_slots(["0", "1"], runs_per_gpu=2, jobs=1)
+    assert [s["CUDA_VISIBLE_DEVICES"] for s in slots] == ["0", "1", "0", "1"]
+    assert all(s["XLA_PYTHON_CLIENT_PREALLOCATE"] == "false" for s in slots)
+    cpu = sweep.local_slots([], runs_per_gpu=1, jobs=3)
+    assert len(cpu) == 3 and all(s["JAX_PLATFORMS"] == "cpu" for s in cpu)
+
+
+def test_local_queue_sets_cuda_visible_devices(tmp_path):
+    spec = small_spec(tmp_path, games=["Pong"], seeds=[0, 1])
+    probe = [sys.executable, "-c", FAKE_TRAIN.replace("print('training', d.name)", "import os; print('CVD=' + os.environ['CUDA_VISIBLE_DEVICES'])")]
+    results = run_local(spec.runs, probe, gpus=["7"], runs_per_gpu=1, echo=lambda *_: None)
+    assert all(r.status == "ok" and r.where == "gpu 7" for r in results)
+    assert all("CVD=7" in Path(r.log).read_text() for r in results)
+
+
+def test_submitit_local_executor(tmp_path):
+    pytest.importorskip("submitit")
+    spec = small_spec(tmp_path, methods=["far"])
+    done = spec.runs[0]
+    results = run_submitit(spec.runs, FAKE, spec=spec, cluster="local", wait=True, echo=lambda *_: None)
+    status = {r.name: r.status for r in results}
+    assert status == {"Pong_far_s0": "ok", "Breakout_far_s0": "failed"}
+    assert (done.path / "done.json").exists()
+    assert (tmp_path / "runs" / "_sweep" / "submitit").is_dir()
+    # Finished runs are not submitted again.
+    again = run_submitit(spec.runs[:1], FAKE, spec=spec, cluster="local", wait=True, echo=lambda *_: None)
+    assert [r.status for r in again] == ["skipped"]
+
+
+def test_train_job_requeues_itself():
+    run = expand({"games": ["Pong"], "methods": ["far"], "seeds": [0]}, run_dir="runs/x").runs[0]
+    job = sweep.TrainJob(run, FAKE)
+    delayed = job.checkpoint()
+    assert isinstance(delayed.function, sweep.TrainJob) and delayed.function.run == run
