@@ -1,0 +1,220 @@
+"""`farc report`: statistics with known answers and a full report from synthetic run directories."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from farc_jax import report
+from farc_jax.report import (
+    final_score,
+    heterogeneity,
+    human_normalized,
+    iqm,
+    load_reference,
+    relative_improvement,
+    stratified_bootstrap_ci,
+)
+
+
+def test_iqm_is_the_hand_computed_trimmed_mean():
+    # n = 8: drop 2 at each end of the sorted values -> mean of 3, 4, 5, 6.
+    assert iqm([8, 1, 7, 2, 6, 3, 5, 4]) == pytest.approx(4.5)
+    # n = 10: drop 2 each end of [-50, 0, 1, 2, 3, 4, 5, 6, 9, 100] -> mean(1..6) = 3.5.
+    assert iqm([100, -50, 3, 4, 5, 6, 9, 0, 1, 2]) == pytest.approx(3.5)
+    # n = 3: int(0.75) = 0 values dropped.
+    assert iqm([1, 2, 9]) == pytest.approx(4.0)
+    # Pooled over a (seed, game) matrix; along an axis per row.
+    m = np.array([[0.0, 1.0, 2.0, 3.0], [10.0, 20.0, 30.0, 40.0]])
+    assert iqm(m) == pytest.approx(np.mean([2.0, 3.0, 10.0, 20.0]))
+    assert np.allclose(iqm(m, axis=1), [1.5, 25.0])
+    scipy_stats = pytest.importorskip("scipy.stats")
+    x = np.random.default_rng(0).normal(size=37)
+    assert iqm(x) == pytest.approx(scipy_stats.trim_mean(x, 0.25))
+
+
+def test_human_normalization_uses_the_reference_scores():
+    refs = load_reference()
+    assert len(refs) == 16
+    pong = refs["Pong"]
+    assert (pong.random, pong.human) == (-20.7, 14.6)
+    assert human_normalized(14.6, pong.random, pong.human) == pytest.approx(1.0)
+    assert human_normalized(-20.7, pong.random, pong.human) == pytest.approx(0.0)
+    bo = refs["Breakout"]
+    assert human_normalized(30.5 + 28.8, bo.random, bo.human) == pytest.approx(2.0)
+    assert refs["Jamesbond"].paper == {"ppo": 3060.7, "rnd": 2946.2, "far": 13073.0}
+
+
+def test_relative_improvement_sign_rule():
+    assert relative_improvement(110.0, 100.0) == pytest.approx(0.1)
+    assert relative_improvement(90.0, 100.0) == pytest.approx(-0.1)
+    # Both negative: the formula's sign is flipped, so "less negative" is an improvement.
+    assert relative_improvement(-1.0, -4.1) == pytest.approx((4.1 - 1.0) / 4.1)  # Pitfall in the paper
+    assert relative_improvement(-8.0, -5.1) == pytest.approx(-(8.0 - 5.1) / 5.1)  # Tennis in the paper
+    assert math.isnan(relative_improvement(5.0, 0.0))
+    # Mixed signs: the formula as written (the report flags these games).
+    assert relative_improvement(5.0, -5.0) == pytest.approx(-2.0)
+    assert report.signs_differ(5.0, -5.0) and not report.signs_differ(-1.0, -4.1)
+
+
+def test_heterogeneity_of_a_synthetic_trajectory():
+    frames = np.zeros((4, 84, 84), np.uint8)
+    frames[1::2, :42, :] = 10  # top half alternates 0, 10, 0, 10: std 5; bottom half constant: std 0
+    assert heterogeneity(frames) == pytest.approx(2.5)
+    assert heterogeneity(np.full((5, 84, 84), 200, np.uint8)) == 0.0
+    # Mean over pixels of the per-pixel std across time (population std).
+    x = np.random.default_rng(1).integers(0, 256, size=(7, 6, 5)).astype(np.uint8)
+    expected = np.mean([[np.std(x[:, h, w].astype(float)) for w in range(5)] for h in range(6)])
+    assert heterogeneity(x) == pytest.approx(expected)
+    with pytest.raises(ValueError):
+        heterogeneity(np.zeros((84, 84)))
+
+
+def test_final_score_uses_the_last_100_episodes():
+    # Per-line counts: 50 episodes at 1, 60 at 2, 60 at 3 -> the last 2 lines hold 120 episodes.
+    rows = [
+        {"episodic_return": 1.0, "episodes": 50},
+        {"episodic_return": None, "episodes": 0},
+        {"episodic_return": 2.0, "episodes": 60},
+        {"episodic_return": 3.0, "episodes": 60},
+    ]
+    assert final_score(rows) == pytest.approx((2 * 60 + 3 * 60) / 120)
+    assert final_score(rows, last_episodes=10) == pytest.approx(3.0)
+    # The same data with a running episode total.
+    cum = [dict(r, episodes=e) for r, e in zip(rows, [50, 50, 110, 170])]
+    assert report.episodes_per_line(cum) == [50, 0, 60, 60]
+    assert final_score(cum) == pytest.approx(2.5)
+    # Fewer than 100 episodes: all of them.
+    assert final_score(rows[:1]) == 1.0
+    assert math.isnan(final_score([{"episodic_return": None, "episodes": 0}]))
+
+
+def test_stratified_bootstrap():
+    # Identical seeds within each game: every replicate equals the point estimate.
+    point, lo, hi = stratified_bootstrap_ci({"a": [1.0, 1.0], "b": [2.0, 2.0], "c": [5.0, 5.0]}, reps=200)
+    assert point == lo == hi == pytest.approx(iqm([1, 1, 2, 2, 5, 5]))
+    rng = np.random.default_rng(0)
+    data = {g: rng.normal(loc=i, size=3) for i, g in enumerate("abcdefgh")}
+    point, lo, hi = stratified_bootstrap_ci(data, reps=500)
+    assert lo < point < hi
+    assert point == pytest.approx(iqm(np.concatenate(list(data.values()))))
+
+
+# ---------------------------------------------------------------------------------------------
+# Synthetic run directories
+# ---------------------------------------------------------------------------------------------
+
+SCORES = {  # (game, method) -> final score per seed (seeds 0, 1)
+    ("Pong", "ppo"): [-20.7, -3.05],
+    ("Pong", "rnd"): [14.6, -3.05],
+    ("Pong", "far"): [14.6, 14.6],
+    ("Breakout", "ppo"): [1.7, 1.7],
+    ("Breakout", "rnd"): [30.5, 59.3],
+    ("Breakout", "far"): [59.3, 88.1],
+}
+
+
+def write_run(root: Path, name: str, game: str, method: str, finals: list[float], total_frames=4096, rho=10.0, psi=0.99, done=True):
+    d = root / name
+    d.mkdir(parents=True)
+    cfg = {"method": method, "env": {"game": game}, "far": {"rho": rho, "psi": psi}, "total_frames": total_frames, "seed": 0, "num_seeds": len(finals), "preset": "test"}
+    (d / "config.json").write_text(json.dumps(cfg))
+    lines = []
+    for it in range(1, 6):
+        for seed, final in enumerate(finals):
+            # Early lines: 100 episodes at a score of -1000 that the final score must not see.
+            ret = -1000.0 if it <= 2 else (final if it >= 4 else None)
+            eps = 100 if it <= 2 else (50 if it >= 4 else 0)
+            lines.append({
+                "seed": seed, "step": it * 256, "frames": it * 1024, "episodic_return": ret, "episodes": eps,
+                "intrinsic_reward": 0.1, "first_obs_intrinsic": 0.1 * it if method != "ppo" else None,
+                "n_modules": (it + seed) if method == "far" else None,
+                "fragmentations": 1 if method == "far" else 0, "recalls": 0,
+            })
+    (d / "metrics.jsonl").write_text("".join(json.dumps(l) + "\n" for l in lines))
+    if done:
+        (d / "done.json").write_text("{}")
+    return d
+
+
+@pytest.fixture
+def runs_dir(tmp_path):
+    root = tmp_path / "runs"
+    for (game, method), finals in SCORES.items():
+        write_run(root, f"{game}_{method}_s0-1", game, method, finals)
+    # A trajectory for Pong (heterogeneity 2.5) and a probe file for Pong FAR.
+    frames = np.zeros((4, 84, 84), np.uint8)
+    frames[1::2, :42, :] = 10
+    np.savez(root / "Pong_far_s0-1" / "trajectory.npz", frames=frames)
+    probe = {"game": "Pong", "method": "far", "seed": 0, "trajectory_frames": 20_000_000,
+             "checkpoints": [{"frames": f, "intrinsic_reward": [1.0 / (i + 1)] * 10} for i, f in enumerate([20_000_000, 60_000_000, 100_000_000])]}
+    (root / "Pong_far_s0-1" / "probe.json").write_text(json.dumps(probe))
+    # Sensitivity runs on Jamesbond in a sub-folder, with a sweep's _sweep folder beside them.
+    sens = root / "sensitivity"
+    write_run(sens, "Jamesbond_rnd_s0-1", "Jamesbond", "rnd", [100.0, 200.0], total_frames=8192)
+    for rho, psi, f in [(5.0, 0.99, 300.0), (10.0, 0.99, 400.0), (10.0, 0.95, 500.0)]:
+        write_run(sens, f"Jamesbond_far_rho{rho:g}_psi{psi:g}_s0-1", "Jamesbond", "far", [f, f + 10], total_frames=8192, rho=rho, psi=psi)
+    (sens / "_sweep" / "x").mkdir(parents=True)
+    (sens / "_sweep" / "x" / "config.json").write_text("{}")
+    (sens / "_sweep" / "x" / "metrics.jsonl").write_text("")
+    return root
+
+
+def test_report_from_synthetic_runs(runs_dir):
+    assert report.main([str(runs_dir), "--bootstrap", "300"]) == 0
+    out = runs_dir / "report"
+    md = (out / "report.md").read_text()
+    for png in ("learning_curves.png", "first_obs_intrinsic.png", "iqm.png", "fragments_vs_heterogeneity.png", "checkpoint_probe.png"):
+        assert (out / png).stat().st_size > 1000, png
+        assert f"]({png})" in md
+
+    refs = load_reference()
+    runs = report.load_runs(runs_dir)
+    assert len(runs) == 12 + 8  # 6 main dirs x 2 seeds + 4 sensitivity dirs x 2 seeds; _sweep skipped
+    rep = report.compute(runs, refs, reps=300)
+    # Final scores are the last lines' returns (the -1000 episodes are more than 100 episodes ago).
+    for key, finals in SCORES.items():
+        assert rep.scores[key] == pytest.approx(finals), key
+    # Human-normalized: Pong FAR 14.6 -> 1.0; Breakout RND 30.5, 59.3 -> 1.0, 2.0.
+    assert rep.normalized[("Pong", "far")] == pytest.approx([1.0, 1.0])
+    assert rep.normalized[("Breakout", "rnd")] == pytest.approx([1.0, 2.0])
+    # IQM pools (seed, game). The Jamesbond RND run and the rho 10 / psi 0.99 FAR run are default
+    # settings, so they join the main table. RND: Pong 1.0, 0.5; Breakout 1.0, 2.0; Jamesbond
+    # (100 - 29) / 273.8, (200 - 29) / 273.8 -> sorted 0.259 0.5 0.624 1 1 2 -> drop one at each end.
+    jb = [(100 - 29) / 273.8, (200 - 29) / 273.8]
+    assert rep.iqm["rnd"][0] == pytest.approx((0.5 + jb[1] + 1.0 + 1.0) / 4)
+    assert rep.iqm["rnd"][3] == 6
+    jf = [(400 - 29) / 273.8, (410 - 29) / 273.8]
+    # FAR: Pong 1, 1; Breakout 2, 3; Jamesbond 1.355, 1.391 -> mean of 1, 1.355, 1.391, 2.
+    assert rep.iqm["far"][0] == pytest.approx((1.0 + jf[0] + jf[1] + 2.0) / 4)
+    # PPO: Pong 0, 0.5; Breakout 0, 0 -> mean of 0, 0.
+    assert rep.iqm["ppo"][0] == pytest.approx(0.0)
+    # Relative improvement from the means: Pong FAR 14.6 vs RND 5.775; Breakout 73.7 vs 44.9.
+    assert rep.relative["Pong"] == pytest.approx((14.6 - 5.775) / 5.775)
+    assert rep.relative["Breakout"] == pytest.approx((73.7 - 44.9) / 44.9)
+    assert rep.heterogeneity["Pong"] == (pytest.approx(2.5), 1)
+    # n_modules at the last line: it = 5 plus the seed -> 5 and 6.
+    assert rep.fragments["Pong"][0] == pytest.approx(5.5)
+    assert rep.fragments["Pong"][2] == pytest.approx(5.0)  # 5 fragmentations per seed
+    # Sensitivity: only the Jamesbond runs (the main table has one FAR setting per game).
+    assert set(rep.sensitivity) == {"Jamesbond"}
+    table = rep.sensitivity["Jamesbond"]["table"]
+    assert table[(5.0, 0.99)] == pytest.approx([300.0, 310.0]) and table["rnd"] == pytest.approx([100.0, 200.0])
+    assert len(rep.probes) == 1
+
+    # The paper's numbers stand beside ours.
+    pong_row = next(l for l in md.splitlines() if l.startswith("| Pong |") and "±" in l and "14.600 ± 0.000" not in l)
+    assert "14.6 ± 0.0 | 20.6" in pong_row  # FAR ours, FAR paper
+    assert "| RND | 0.781 | [" in md and "| 6 | 0.68 |" in md
+    assert "2.5 (n=1) | 2.2" in md  # Pong heterogeneity, paper 2.2
+    assert "5339.8 (rho table)" in md and "12719.5 (psi table)" in md
+    assert "**Final score**" in md and "last 100 finished episodes" in md
+
+
+def test_report_rejects_an_empty_folder(tmp_path, capsys):
+    assert report.main([str(tmp_path)]) == 2
+    assert "no run directories" in capsys.readouterr().err
