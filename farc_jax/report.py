@@ -196,23 +196,18 @@ def _get(cfg: dict, dotted: str, default: Any = None) -> Any:
 
 
 def episodes_per_line(rows: Sequence[dict]) -> list[float]:
-    """Episodes finished in each metric line.
+    """Episodes finished in each metric line (`episodes`: the count since the previous line).
 
-    `episodes` is read as a running total when it never decreases and either grows over at least 3
-    lines or stays positive on a line without episodes; otherwise as a per-line count. Lines
-    without the field count 1 when they have a return.
+    Lines without the field count one episode when they have a return.
     """
-    ret = [r.get("episodic_return") for r in rows]
-    eps = [r.get("episodes") for r in rows]
-    if any(e is None for e in eps):
-        return [1.0 if x is not None else 0.0 for x in ret]
-    e = np.asarray(eps, dtype=np.float64)
-    monotone = bool(np.all(np.diff(e) >= 0)) if e.size > 1 else False
-    null_positive = any(x is None and v > 0 for x, v in zip(ret, e))
-    growing = int(np.sum(np.diff(e) > 0)) >= 3 if e.size > 1 else False
-    if monotone and (null_positive or growing):
-        return list(np.diff(np.concatenate([[0.0], e])))
-    return [float(v) for v in e]
+    out = []
+    for r in rows:
+        e = r.get("episodes")
+        if e is None:
+            out.append(1.0 if r.get("episodic_return") is not None else 0.0)
+        else:
+            out.append(float(e))
+    return out
 
 
 def final_score(rows: Sequence[dict], last_episodes: int = 100) -> float:

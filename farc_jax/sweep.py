@@ -89,13 +89,29 @@ class Run:
         return args
 
     def status(self) -> str:
-        """`done` (done.json present), `resume` (checkpoints present) or `new`."""
+        """The run directory's state.
+
+        `done`: done.json present. `resume`: a complete checkpoint (a numbered folder in
+        checkpoints/). `restart`: the directory holds a run that stopped before its first
+        checkpoint (it cannot be resumed; it is moved aside and the run starts again). `new`.
+        """
         if (self.path / "done.json").exists():
             return "done"
         ckpt = self.path / "checkpoints"
-        if ckpt.is_dir() and any(ckpt.iterdir()):
+        if ckpt.is_dir() and any(c.is_dir() and c.name.isdigit() for c in ckpt.iterdir()):
             return "resume"
+        if (self.path / "metrics.jsonl").exists() or ckpt.exists():
+            return "restart"
         return "new"
+
+    def prepare(self) -> Path | None:
+        """Before a launch: move a run directory in the `restart` state to `<run_dir>/_sweep/stale/`."""
+        if self.status() != "restart":
+            return None
+        dest = Path(self.run_dir) / SWEEP_DIR / "stale" / f"{self.name}.{time.strftime('%Y%m%d-%H%M%S')}"
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        shutil.move(str(self.path), str(dest))
+        return dest
 
     def command(self, prefix: Sequence[str]) -> list[str]:
         """Full command line for this run now: resumes from its checkpoints when it has some."""
@@ -410,6 +426,9 @@ def run_local(
                     return
                 i = queue.pop(0)
             run = runs[i]
+            stale = run.prepare()
+            if stale is not None:
+                echo(f"[restart] {run.name}: it stopped before its first checkpoint; old directory moved to {stale}")
             cmd = run.command(prefix)
             echo(f"[start] {run.name} on {where}")
             rc, secs = _run_process(cmd, log_path(run), slot_env, where)
@@ -453,6 +472,7 @@ class TrainJob:
         if run.status() == "done":
             return {"name": run.name, "status": "skipped", "returncode": None, "log": str(log_path(run))}
         where = f"slurm job {os.environ.get('SLURM_JOB_ID', os.environ.get('SUBMITIT_LOCAL_JOB_ID', 'local'))}"
+        run.prepare()
         rc, secs = _run_process(run.command(self.prefix), log_path(run), self.env, where)
         if rc != 0:
             raise RuntimeError(f"run {run.name} exited with status {rc}; log: {log_path(run)}")

@@ -84,10 +84,10 @@ def test_final_score_uses_the_last_100_episodes():
     ]
     assert final_score(rows) == pytest.approx((2 * 60 + 3 * 60) / 120)
     assert final_score(rows, last_episodes=10) == pytest.approx(3.0)
-    # The same data with a running episode total.
-    cum = [dict(r, episodes=e) for r, e in zip(rows, [50, 50, 110, 170])]
-    assert report.episodes_per_line(cum) == [50, 0, 60, 60]
-    assert final_score(cum) == pytest.approx(2.5)
+    # Without an `episodes` field each line with a return is one episode.
+    bare = [{"episodic_return": r["episodic_return"]} for r in rows]
+    assert report.episodes_per_line(bare) == [1, 0, 1, 1]
+    assert final_score(bare) == pytest.approx(2.0)
     # Fewer than 100 episodes: all of them.
     assert final_score(rows[:1]) == 1.0
     assert math.isnan(final_score([{"episodic_return": None, "episodes": 0}]))

@@ -115,7 +115,12 @@ def test_skip_finished_resume_and_failure_isolation(tmp_path):
     (done.path / "done.json").write_text("{}")
     interrupted = by["Pong_far_s0"]
     (interrupted.path / "checkpoints" / "3").mkdir(parents=True)
-    assert done.status() == "done" and interrupted.status() == "resume"
+    # Stopped before its first checkpoint (metrics but no numbered checkpoint): started again.
+    stale = by["Breakout_rnd_s0"]
+    (stale.path / "checkpoints" / "1.orbax-checkpoint-tmp-0").mkdir(parents=True)
+    (stale.path / "metrics.jsonl").write_text("{}\n")
+    assert done.status() == "done" and interrupted.status() == "resume" and stale.status() == "restart"
+    assert "--resume" not in stale.command(FAKE)
 
     results = run_local(spec.runs, FAKE, gpus=[], jobs=2, echo=lambda *_: None)
     status = {r.name: r.status for r in results}
@@ -123,6 +128,9 @@ def test_skip_finished_resume_and_failure_isolation(tmp_path):
     assert not (done.path / "calls.jsonl").exists()  # finished run not launched again
     calls = [json.loads(l) for l in (interrupted.path / "calls.jsonl").read_text().splitlines()]
     assert calls[0][-2:] == ["--resume", str(interrupted.path)]
+    moved = list((tmp_path / "runs" / "_sweep" / "stale").iterdir())
+    assert [m.name.split(".")[0] for m in moved] == ["Breakout_rnd_s0"] and (moved[0] / "metrics.jsonl").exists()
+    assert len((stale.path / "calls.jsonl").read_text().splitlines()) == 1
     failed = [r for r in results if r.status == "failed"]
     assert all(r.returncode == 3 and "training Breakout" in Path(r.log).read_text() for r in failed)
 
