@@ -622,8 +622,8 @@ class SweepArgs:
     """Parent folder of the run directories (default: the spec's run_dir)."""
     only: str = ""
     """Regular expression: launch only runs whose name matches."""
-    wait: bool = True
-    """With slurm/submitit-local: wait for the jobs and print the summary."""
+    wait: bool = False
+    """With slurm: stay until every job ended and print the summary (submitit-local always waits)."""
 
 
 def parse_args(argv: Sequence[str]) -> SweepArgs:
@@ -663,7 +663,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         results = run_local(runs, prefix, gpus=gpus, jobs=jobs, runs_per_gpu=runs_per_gpu)
     else:
         cluster = "slurm" if args.backend == "slurm" else "local"
-        results = run_submitit(runs, prefix, spec=spec, cluster=cluster, wait=args.wait)
+        results = run_submitit(runs, prefix, spec=spec, cluster=cluster, wait=args.wait or cluster == "local")
     summarize(results, spec)
     return 1 if any(r.status == "failed" for r in results) else 0
 

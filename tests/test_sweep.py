@@ -180,3 +180,20 @@ def test_train_job_requeues_itself():
     job = sweep.TrainJob(run, FAKE)
     delayed = job.checkpoint()
     assert isinstance(delayed.function, sweep.TrainJob) and delayed.function.run == run
+
+
+def test_command_line_runs_a_spec_file(tmp_path, capsys):
+    spec = tmp_path / "mini.toml"
+    spec.write_text(
+        'preset = "test"\ngames = ["Pong", "Breakout"]\nmethods = ["far"]\nseeds = [0, 1]\npack_seeds = true\n'
+        f'run_dir = "{tmp_path / "runs"}"\n[overrides]\ntotal_frames = 256\n"env.episodic_life" = false\n'
+    )
+    cmd = ["--command", " ".join(__import__("shlex").quote(c) for c in FAKE), "--gpus", "none"]
+    assert sweep.main([str(spec), *cmd]) == 1  # Breakout fails
+    out = capsys.readouterr().out
+    assert "1 failed, 1 ok" in out and "Breakout_far_s0-1: exit 3" in out
+    args = json.loads((tmp_path / "runs" / "Pong_far_s0-1" / "calls.jsonl").read_text())
+    assert "--env.no-episodic-life" in args and args[args.index("--num-seeds") + 1] == "2"
+    assert sweep.main([str(spec), *cmd, "--only", "Pong"]) == 0
+    assert "1 skipped" in capsys.readouterr().out
+    assert sweep.main([str(tmp_path / "missing.toml")]) == 2
