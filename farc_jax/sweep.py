@@ -663,7 +663,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         results = run_local(runs, prefix, gpus=gpus, jobs=jobs, runs_per_gpu=runs_per_gpu)
     else:
         cluster = "slurm" if args.backend == "slurm" else "local"
-        results = run_submitit(runs, prefix, spec=spec, cluster=cluster, wait=args.wait or cluster == "local")
+        try:
+            results = run_submitit(runs, prefix, spec=spec, cluster=cluster, wait=args.wait or cluster == "local")
+        except (RuntimeError, ValueError, OSError) as e:
+            print(f"farc sweep: cannot submit with submitit ({args.backend}): {e}", file=sys.stderr)
+            return 2
     summarize(results, spec)
     return 1 if any(r.status == "failed" for r in results) else 0
 

@@ -197,3 +197,22 @@ def test_command_line_runs_a_spec_file(tmp_path, capsys):
     assert sweep.main([str(spec), *cmd, "--only", "Pong"]) == 0
     assert "1 skipped" in capsys.readouterr().out
     assert sweep.main([str(tmp_path / "missing.toml")]) == 2
+
+
+def test_slurm_job_array_submission(tmp_path, monkeypatch):
+    """The slurm path up to sbatch: one array with the spec's time limit, GPUs and requeue signal."""
+    pytest.importorskip("submitit")
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "srun").write_text("#!/bin/sh\nexit 0\n")
+    (bin_dir / "sbatch").write_text(f'#!/bin/sh\ncp "$1" {tmp_path}/submitted.sh\necho "Submitted batch job 4242"\n')
+    for f in bin_dir.iterdir():
+        f.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}:{__import__('os').environ['PATH']}")
+    spec = small_spec(tmp_path, slurm={"time_min": 90, "gpus_per_job": 1, "partition": "gpu", "array_parallelism": 2})
+    results = run_submitit(spec.runs, FAKE, spec=spec, cluster="slurm", wait=False, echo=lambda *_: None)
+    assert [r.status for r in results] == ["submitted"] * 4
+    assert results[0].where == "job 4242_0"
+    script = (tmp_path / "submitted.sh").read_text()
+    for line in ("--array=0-3%2", "--time=90", "--gpus-per-node=1", "--partition=gpu", "--signal=USR2@120", "--job-name=farc-t"):
+        assert line in script, line
