@@ -1,0 +1,340 @@
+"""FARCuriosity: the fragmentation/recall decision scan and the training of a set of modules.
+
+`decide` runs one `lax.scan` over the T steps of a rollout for all N envs at once: per-module
+surprisal statistics pooled over the envs sharing a module, the fragmentation test, the cosine skip,
+recall to any stored module, LRU allocation of new modules and the per-rollout cooldown, all as
+branchless selects/gathers/scatters. `train_modules` gives every module used by some env exactly one
+optimizer step on its envs' pooled samples. The exact order of operations is in docs/far.md and in
+`decide`'s docstring; tests/far_reference.py is a plain-Python statement of the same rules.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from . import ltm as ltm_lib
+from .config import FARConfig
+from .ltm import LTM, ModuleSpec
+from .rnd import prediction_error, sample_mask
+from .stats import RunningMeanStd
+
+NONE, FRAGMENT, RECALL = 0, 1, 2
+_HIGHEST = jax.lax.Precision.HIGHEST
+
+
+@struct.dataclass
+class FARState:
+    slot: jax.Array
+    """[N] int32 each env's active module."""
+    events: jax.Array
+    """[N] int32 fragmentation-or-recall events of each env in the current rollout."""
+
+
+def init_state(num_envs: int) -> FARState:
+    """Every env on slot 0 (the module `ltm.init` makes), no events."""
+    z = jnp.zeros((num_envs,), jnp.int32)
+    return FARState(slot=z, events=z)
+
+
+@struct.dataclass
+class Decision:
+    event: jax.Array
+    """[T, N] int8: NONE, FRAGMENT or RECALL at step t."""
+    src: jax.Array
+    """[T, N] int32 slot of env n before step t."""
+    dst: jax.Array
+    """[T, N] int32 slot of env n after step t."""
+    scored: jax.Array
+    """[T, N] bool: sample (t, n) was scored by the start slot and precedes env n's first event."""
+    start_slot: jax.Array
+    """[N] int32 each env's slot at the start of the call."""
+
+
+def _same_slot(slots: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """N x N same-slot matrix and, per env, the first env on its slot (its representative)."""
+    same = slots[:, None] == slots[None, :]
+    rep = jnp.argmax(same, axis=1)
+    return same, rep
+
+
+def _onehot_mask(capacity: int, idx: jax.Array) -> jax.Array:
+    """[C] bool true at the in-range entries of idx."""
+    return jnp.zeros((capacity,), bool).at[idx].set(True, mode="drop")
+
+
+def decide(
+    cfg: FARConfig,
+    spec: ModuleSpec,
+    ltm: LTM,
+    state: FARState,
+    surprisal: jax.Array,
+    phi: jax.Array,
+    rng: jax.Array,
+    reset_events: bool = True,
+) -> tuple[LTM, FARState, Decision]:
+    """Fragmentation and recall decisions for a rollout: surprisal [T, N], phi [T, N, F].
+
+    `surprisal[t, n]` is the intrinsic reward env n's module at the start of the call gave sample
+    (t, n); `phi[t, n]` the shared target's features of that observation. Order within step t, for
+    all envs at once:
+
+    1. best cosine similarity of phi(o_t) to the valid keys as they stood at the start of step t;
+    2. an env may have an event only if `events_per_rollout == 0` or its events < the cap;
+    3. recall if best >= psi and the best key's slot is not the env's slot;
+    4. otherwise fragment if the env's surprisals are still fresh (no event earlier in this call),
+       its module has >= warmup samples and std >= min_std, best < cos_skip, and the test fires
+       against the module's statistics as they stood before step t;
+    5. fragmenting envs get `ltm.allocate_lru` slots in env order; protected are the envs' slots
+       before the step, the call's start slots, this step's recall targets and every slot allocated
+       earlier in this call; an env left without a slot does not fragment;
+    6. samples of fresh envs without an event are merged into their pre-step module's statistics,
+       pooled over the envs on that slot (an event's own sample is counted nowhere);
+    7. new modules get fresh statistics, key = unit phi(o_t), parent, created = clock, live; envs
+       switch; last_used of each env's slot before and after := clock; events += 1; clock += 1.
+
+    After the scan the modules fragmented into get fresh params, optimizer state and reward
+    statistics (`ltm.fresh_modules`). Returns (ltm, state, Decision).
+    """
+    limits = _Limits(
+        rho=jnp.asarray(cfg.rho, jnp.float32),
+        psi=jnp.asarray(cfg.psi, jnp.float32),
+        cos_skip=jnp.asarray(cfg.cos_skip, jnp.float32),
+        warmup=jnp.asarray(cfg.warmup, jnp.float32),
+        min_std=jnp.asarray(cfg.min_std, jnp.float32),
+        cap=jnp.asarray(cfg.events_per_rollout, jnp.int32),
+        zscore=jnp.asarray(cfg.test == "zscore"),
+        reset_events=jnp.asarray(reset_events),
+    )
+    return _decide(spec, limits, ltm, state, surprisal, phi, rng)
+
+
+@struct.dataclass
+class _Limits:
+    """FARConfig's numbers as arrays: changing rho, psi, ... does not recompile the scan."""
+
+    rho: jax.Array
+    psi: jax.Array
+    cos_skip: jax.Array
+    warmup: jax.Array
+    min_std: jax.Array
+    cap: jax.Array
+    zscore: jax.Array
+    reset_events: jax.Array
+
+
+@functools.partial(jax.jit, static_argnums=(0,))
+def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal, phi, rng):
+    T, N = surprisal.shape
+    C = ltm.capacity
+    start = state.slot.astype(jnp.int32)
+    events0 = jnp.where(cfg.reset_events, 0, state.events).astype(jnp.int32)
+    start_prot = _onehot_mask(C, start)
+
+    def step(carry, xs):
+        meta, slot, events, fresh, alloc_prot, frag_slot = carry
+        s, f = xs
+        s = s.astype(jnp.float32)
+        view = ltm.replace(key=meta["key"], key_valid=meta["key_valid"], last_used=meta["last_used"])
+        best, best_slot = ltm_lib.best_key(view, f)
+        can = (cfg.cap == 0) | (events < cfg.cap)
+        recall = can & (best >= cfg.psi) & (best_slot != slot)
+
+        n_k = meta["count"][slot]
+        mu_k = meta["mean"][slot]
+        std_k = jnp.sqrt(meta["m2"][slot] / jnp.maximum(n_k, 1.0))
+        fires = jnp.where(cfg.zscore, (s - mu_k) / jnp.maximum(std_k, 1e-30) >= cfg.rho, s >= cfg.rho * mu_k)
+        want = can & ~recall & fresh & (n_k >= cfg.warmup) & (std_k >= cfg.min_std) & (best < cfg.cos_skip) & fires
+
+        protected = start_prot | alloc_prot | _onehot_mask(C, slot) | _onehot_mask(C, jnp.where(recall, best_slot, C))
+        view = view.replace(last_used=meta["last_used"])
+        new_slot, frag = ltm_lib.allocate_lru(view, want, protected)
+        has_event = recall | frag
+        contributes = fresh & ~has_event
+
+        # Surprisal statistics of each env's pre-step module, pooled over the envs on that slot.
+        same, rep = _same_slot(slot)
+        w = jnp.where(same & contributes[None, :], 1.0, 0.0)
+        nb = jnp.sum(w, axis=1)
+        mb = jnp.sum(w * s[None, :], axis=1) / jnp.maximum(nb, 1.0)
+        m2b = jnp.sum(w * jnp.square(s[None, :] - mb[:, None]), axis=1)
+        tot = n_k + nb
+        delta = mb - mu_k
+        new_mean = mu_k + delta * nb / jnp.maximum(tot, 1.0)
+        new_m2 = meta["m2"][slot] + m2b + jnp.square(delta) * n_k * nb / jnp.maximum(tot, 1.0)
+        upd = nb > 0
+        new_count = jnp.where(upd, tot, n_k)[rep]
+        new_mean = jnp.where(upd, new_mean, mu_k)[rep]
+        new_m2 = jnp.where(upd, new_m2, meta["m2"][slot])[rep]
+        meta = dict(meta)
+        meta["count"] = meta["count"].at[slot].set(new_count)
+        meta["mean"] = meta["mean"].at[slot].set(new_mean)
+        meta["m2"] = meta["m2"].at[slot].set(new_m2)
+
+        # New modules: fresh statistics and metadata.
+        idx = jnp.where(frag, new_slot, C)
+        clock = meta["clock"]
+        z = jnp.zeros((N,), jnp.float32)
+        put = lambda name, v: meta[name].at[idx].set(v, mode="drop")  # noqa: E731
+        meta["count"], meta["mean"], meta["m2"] = put("count", z), put("mean", z), put("m2", z)
+        meta["key"] = put("key", ltm_lib.unit(f.astype(jnp.float32)))
+        meta["key_valid"] = put("key_valid", jnp.ones((N,), bool))
+        meta["parent"] = put("parent", slot)
+        meta["created"] = put("created", jnp.full((N,), clock, jnp.int32))
+        meta["live"] = put("live", jnp.ones((N,), bool))
+
+        after = jnp.where(recall, best_slot, jnp.where(frag, new_slot, slot)).astype(jnp.int32)
+        stamp = jnp.full((N,), clock, jnp.int32)
+        meta["last_used"] = meta["last_used"].at[slot].set(stamp).at[after].set(stamp)
+        meta["clock"] = clock + 1
+        alloc_prot = alloc_prot | _onehot_mask(C, idx)
+        frag_slot = jnp.where(frag, new_slot, frag_slot)
+        event = jnp.where(recall, RECALL, jnp.where(frag, FRAGMENT, NONE)).astype(jnp.int8)
+        out = (event, slot, after, contributes)
+        carry = (meta, after, events + has_event.astype(events.dtype), contributes, alloc_prot, frag_slot)
+        return carry, out
+
+    meta0 = {
+        "count": ltm.count,
+        "mean": ltm.mean,
+        "m2": ltm.m2,
+        "key": ltm.key,
+        "key_valid": ltm.key_valid,
+        "last_used": ltm.last_used,
+        "parent": ltm.parent,
+        "created": ltm.created,
+        "live": ltm.live,
+        "clock": ltm.clock,
+    }
+    carry0 = (meta0, start, events0, jnp.ones((N,), bool), jnp.zeros((C,), bool), jnp.full((N,), C, jnp.int32))
+    (meta, slot, events, _, _, frag_slot), (event, src, dst, scored) = jax.lax.scan(step, carry0, (surprisal, phi))
+    ltm = ltm.replace(**meta)
+    fragmented = frag_slot < C
+    ltm = jax.lax.cond(
+        jnp.any(fragmented),
+        lambda l: ltm_lib.fresh_modules(spec, l, frag_slot, fragmented, rng),
+        lambda l: l,
+        ltm,
+    )
+    decision = Decision(event=event, src=src, dst=dst, scored=scored, start_slot=start)
+    return ltm, FARState(slot=slot, events=events), decision
+
+
+def prediction_errors(spec: ModuleSpec, ltm: LTM, slots: jax.Array, inputs: jax.Array, targets: jax.Array) -> jax.Array:
+    """RND's raw error [B, N] of every sample under its env's module: inputs [B, N, ...], targets [B, N, D]."""
+    params, _ = ltm_lib.gather(spec, ltm, slots)
+    pred = jax.vmap(spec.apply, in_axes=(0, 1), out_axes=1)(params, inputs)
+    return prediction_error(targets, pred)
+
+
+def train_modules(
+    spec: ModuleSpec,
+    ltm: LTM,
+    slots: jax.Array,
+    inputs: jax.Array,
+    targets: jax.Array,
+    scored: jax.Array,
+    rng: jax.Array,
+    sample_share: float = 0.25,
+) -> tuple[LTM, dict[str, jax.Array]]:
+    """One optimizer step for every module some env uses, on the pooled samples of its envs.
+
+    slots [N]; inputs [B, N, ...]; targets [B, N, D] (the shared target's features); scored [B, N]
+    (e.g. `Decision.scored`). The per-sample loss (RND's mean squared error over features) is masked
+    by RND's random sample mask (`sample_share`, from `rng`) and by `scored`. A slot's loss is the mean
+    over the masked samples of all envs on it; the per-env gradients of the masked sums are pooled with
+    the N x N same-slot matrix, so each slot takes exactly one step (none if it has no masked sample).
+    Returns (ltm, {"loss": [N] pooled loss of env n's slot before the step, "samples": [N]}).
+    """
+    k_mask, k_round = jax.random.split(rng)
+    mask = sample_mask(k_mask, scored.shape, sample_share) * scored.astype(jnp.float32)
+    params, opt_state = ltm_lib.gather(spec, ltm, slots)
+
+    def masked_sum(p, x, y, m):
+        pred = spec.apply(p, x)
+        per_sample = jnp.mean(jnp.square(pred - jax.lax.stop_gradient(y)), axis=-1)
+        return jnp.sum(per_sample * m)
+
+    sums, grads = jax.vmap(jax.value_and_grad(masked_sum), in_axes=(0, 1, 1, 1))(params, inputs, targets, mask)
+    same, rep = _same_slot(slots)
+    samef = same.astype(jnp.float32)
+    n_samples = jnp.dot(samef, jnp.sum(mask, axis=0), precision=_HIGHEST)[rep]
+    denom = jnp.maximum(n_samples, 1.0)
+
+    def pool(g):
+        flat = g.reshape(g.shape[0], -1).astype(jnp.float32)
+        pooled = jnp.dot(samef, flat, precision=_HIGHEST) / denom[:, None]
+        return pooled[rep].reshape(g.shape)
+
+    grads = jax.tree.map(pool, grads)
+    updates, new_opt = jax.vmap(spec.optimizer.update)(grads, opt_state, params)
+    new_params = jax.vmap(lambda p, u: jax.tree.map(lambda a, b: a + b.astype(a.dtype), p, u))(params, updates)
+    stepped = n_samples > 0
+
+    def keep_unstepped(new, old):
+        cond = stepped.reshape((-1,) + (1,) * (new.ndim - 1))
+        return jnp.where(cond, new, old)[rep]
+
+    new_params = jax.tree.map(keep_unstepped, new_params, params)
+    new_opt = jax.tree.map(keep_unstepped, new_opt, opt_state)
+    ltm = ltm_lib.scatter(spec, ltm, slots, new_params, new_opt, k_round)
+    loss = (jnp.dot(samef, sums, precision=_HIGHEST) / denom)[rep]
+    return ltm, {"loss": loss, "samples": n_samples}
+
+
+def reward_std(ltm: LTM, slots: jax.Array) -> jax.Array:
+    """[N] std of each env's module's reward-normalization statistics."""
+    return jnp.sqrt(ltm.rew.var[slots])
+
+
+def update_reward_stats(ltm: LTM, slots: jax.Array, values: jax.Array, mask: jax.Array) -> LTM:
+    """Merge values [B, N] (forward-filtered intrinsic returns) where mask [B, N] into the reward
+    statistics of each env's module, pooled over the envs sharing a slot."""
+    m = mask.astype(jnp.float32)
+    v = values.astype(jnp.float32)
+    same, rep = _same_slot(slots)
+    samef = same.astype(jnp.float32)
+    nb = jnp.dot(samef, jnp.sum(m, axis=0), precision=_HIGHEST)
+    mb = jnp.dot(samef, jnp.sum(m * v, axis=0), precision=_HIGHEST) / jnp.maximum(nb, 1.0)
+    # Squared deviations of env m's samples from the pooled mean of env n's slot: [N(n), N(m)].
+    dev = jnp.sum(m[:, None, :] * jnp.square(v[:, None, :] - mb[None, :, None]), axis=0)
+    m2b = jnp.sum(samef * dev, axis=1)
+    old = RunningMeanStd(mean=ltm.rew.mean[slots], var=ltm.rew.var[slots], count=ltm.rew.count[slots])
+    merged = old.merge(mb, m2b / jnp.maximum(nb, 1.0), nb)
+    upd = nb > 0
+    pick = lambda new, o: jnp.where(upd, new, o)[rep]  # noqa: E731
+    rew = RunningMeanStd(
+        mean=ltm.rew.mean.at[slots].set(pick(merged.mean, old.mean)),
+        var=ltm.rew.var.at[slots].set(pick(merged.var, old.var)),
+        count=ltm.rew.count.at[slots].set(pick(merged.count, old.count)),
+    )
+    return ltm.replace(rew=rew)
+
+
+def summary(ltm: LTM, decision: Decision) -> dict[str, Any]:
+    """Per-rollout counters for logging: fragmentations, recalls, live modules."""
+    return {
+        "fragmentations": jnp.sum(decision.event == FRAGMENT),
+        "recalls": jnp.sum(decision.event == RECALL),
+        "n_modules": ltm_lib.n_live(ltm),
+    }
+
+
+__all__ = [
+    "Decision",
+    "FARState",
+    "FRAGMENT",
+    "NONE",
+    "RECALL",
+    "decide",
+    "init_state",
+    "prediction_errors",
+    "reward_std",
+    "summary",
+    "train_modules",
+    "update_reward_stats",
+]

@@ -1,0 +1,194 @@
+"""Plain-Python reference of the LTM bookkeeping and of FARCuriosity's decisions (no JAX).
+
+Loops, dicts and float64 arithmetic, written to be read next to docs/far.md. The jitted versions in
+farc_jax.ltm / farc_jax.far must make the same decisions on the same streams. Besides the results,
+`decide` reports the smallest margin of any threshold comparison it made, so a test can tell a real
+disagreement from float32-vs-float64 rounding exactly at a threshold.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+NONE, FRAGMENT, RECALL = 0, 1, 2
+
+
+@dataclass
+class Slot:
+    count: float = 0.0
+    mean: float = 0.0
+    m2: float = 0.0
+    key: np.ndarray | None = None
+    key_valid: bool = False
+    last_used: int = -1
+    parent: int = -1
+    created: int = -1
+    live: bool = False
+
+
+@dataclass
+class RefLTM:
+    slots: dict[int, Slot]
+    clock: int = 0
+    fresh_inits: list[int] = field(default_factory=list)
+    """Slots that received a fresh predictor, in order (one entry per fresh_modules write)."""
+
+    @classmethod
+    def create(cls, capacity: int, initial_key=None) -> "RefLTM":
+        slots = {c: Slot() for c in range(capacity)}
+        slots[0].live, slots[0].last_used, slots[0].created = True, 0, 0
+        if initial_key is not None:
+            slots[0].key, slots[0].key_valid = _unit(initial_key), True
+        return cls(slots=slots)
+
+    @property
+    def capacity(self) -> int:
+        return len(self.slots)
+
+
+def _unit(x) -> np.ndarray:
+    x = np.asarray(x, np.float64)
+    n = math.sqrt(float(np.dot(x, x)))
+    return x / max(n, 1e-12)
+
+
+def allocate_lru(last_used: list[int], want: list[bool], protected: set[int]) -> tuple[list[int], list[bool]]:
+    """The j-th wanting env (env order) gets the j-th free slot by (last_used, index); -1 = none."""
+    free = sorted((c for c in range(len(last_used)) if c not in protected), key=lambda c: (last_used[c], c))
+    out, ok, j = [], [], 0
+    for w in want:
+        if w and j < len(free):
+            out.append(free[j])
+            ok.append(True)
+            j += 1
+        else:
+            out.append(-1)
+            ok.append(False)
+    return out, ok
+
+
+def best_key(ltm: RefLTM, feat) -> tuple[float, int, float]:
+    """(best cosine, its slot or -1, gap to the best similarity of another slot)."""
+    u = _unit(feat)
+    sims = [(float(np.dot(u, s.key)), c) for c, s in ltm.slots.items() if s.key_valid]
+    if not sims:
+        return -math.inf, -1, math.inf
+    best = max(v for v, _ in sims)
+    slot = min(c for v, c in sims if v == best)
+    others = [v for v, c in sims if c != slot]
+    gap = best - max(others) if others else math.inf
+    return best, slot, gap
+
+
+def decide(cfg, ltm: RefLTM, slots: list[int], events: list[int], surprisal, phi, reset_events: bool = True):
+    """Run the decisions of one call on `ltm` (mutated in place).
+
+    surprisal: [T][N]; phi: [T][N][F]. Returns (slots, events, records, margin) where records[t][n] =
+    (event, src, dst, scored) and margin is the smallest distance of any compared value to its
+    threshold (ties of the best key included).
+    """
+    T, N = len(surprisal), len(slots)
+    cap = cfg.events_per_rollout
+    start = list(slots)
+    slots = list(slots)
+    events = [0] * N if reset_events else list(events)
+    fresh = [True] * N
+    allocated: set[int] = set()
+    fragmented_into: list[int] = []
+    margin = math.inf
+    records = []
+    for t in range(T):
+        s = [float(v) for v in surprisal[t]]
+        recall, want, best_slot = [False] * N, [False] * N, [-1] * N
+        for n in range(N):
+            best, bslot, gap = best_key(ltm, phi[t][n])
+            best_slot[n] = bslot
+            can = cap == 0 or events[n] < cap
+            if not can:
+                continue
+            if bslot >= 0:
+                margin = min(margin, abs(best - cfg.psi), abs(best - cfg.cos_skip), gap)
+            if best >= cfg.psi and bslot != slots[n]:
+                recall[n] = True
+                continue
+            if not fresh[n]:
+                continue
+            mod = ltm.slots[slots[n]]
+            std = math.sqrt(mod.m2 / max(mod.count, 1.0))
+            if mod.count < cfg.warmup:
+                continue
+            if std > 0.0:
+                margin = min(margin, abs(std - cfg.min_std) / max(std, cfg.min_std))
+            if std < cfg.min_std or best >= cfg.cos_skip:
+                continue
+            if cfg.test == "ratio":
+                lhs, rhs = s[n], cfg.rho * mod.mean
+            else:
+                lhs, rhs = (s[n] - mod.mean) / std, cfg.rho
+            margin = min(margin, abs(lhs - rhs) / max(1.0, abs(rhs)))
+            want[n] = lhs >= rhs
+
+        protected = set(start) | allocated | set(slots) | {best_slot[n] for n in range(N) if recall[n]}
+        new, frag = allocate_lru([ltm.slots[c].last_used for c in range(ltm.capacity)], want, protected)
+        has_event = [recall[n] or frag[n] for n in range(N)]
+        contributes = [fresh[n] and not has_event[n] for n in range(N)]
+
+        # Pooled statistics of each pre-step slot (Chan's merge of this step's batch).
+        for k in sorted(set(slots)):
+            batch = [s[n] for n in range(N) if slots[n] == k and contributes[n]]
+            if not batch:
+                continue
+            mod = ltm.slots[k]
+            nb = float(len(batch))
+            mb = sum(batch) / nb
+            m2b = sum((x - mb) ** 2 for x in batch)
+            tot = mod.count + nb
+            delta = mb - mod.mean
+            mod.mean = mod.mean + delta * nb / tot
+            mod.m2 = mod.m2 + m2b + delta * delta * mod.count * nb / tot
+            mod.count = tot
+
+        after = list(slots)
+        for n in range(N):
+            if recall[n]:
+                after[n] = best_slot[n]
+            elif frag[n]:
+                d = new[n]
+                ltm.slots[d] = Slot(
+                    count=0.0, mean=0.0, m2=0.0, key=_unit(phi[t][n]), key_valid=True,
+                    last_used=ltm.slots[d].last_used, parent=slots[n], created=ltm.clock, live=True,
+                )
+                allocated.add(d)
+                fragmented_into.append(d)
+                after[n] = d
+        for n in range(N):
+            ltm.slots[slots[n]].last_used = ltm.clock
+        for n in range(N):
+            ltm.slots[after[n]].last_used = ltm.clock
+        records.append(
+            [
+                (RECALL if recall[n] else FRAGMENT if frag[n] else NONE, slots[n], after[n], contributes[n])
+                for n in range(N)
+            ]
+        )
+        for n in range(N):
+            if has_event[n]:
+                events[n] += 1
+                fresh[n] = False
+        slots = after
+        ltm.clock += 1
+    for d in fragmented_into:
+        ltm.slots[d].count, ltm.slots[d].mean, ltm.slots[d].m2 = 0.0, 0.0, 0.0
+        ltm.fresh_inits.append(d)
+    return slots, events, records, margin
+
+
+def pooled_groups(slots: list[int]) -> dict[int, list[int]]:
+    """slot -> the envs on it, in env order."""
+    groups: dict[int, list[int]] = {}
+    for n, k in enumerate(slots):
+        groups.setdefault(k, []).append(n)
+    return groups
