@@ -306,6 +306,8 @@ def load_runs(root: str | os.PathLike) -> list[SeedRun]:
         by_seed: dict[int, list] = {}
         for row in rows:
             by_seed.setdefault(int(row.get("seed", base_seed)), []).append(row)
+        if not by_seed:  # no metric line yet: listed, with no scores
+            by_seed = {base_seed + i: [] for i in range(int(_get(cfg, "num_seeds", 1)))}
         for seed, srows in sorted(by_seed.items()):
             out.append(
                 SeedRun(
@@ -504,7 +506,8 @@ def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef
     rows = []
     for g in games:
         frames = [r.frames for (gg, m), rs in main_runs(runs).items() if gg == g for r in rs]
-        row = [g, _frames(float(np.nanmean(frames))) if frames else "–"]
+        frames = [x for x in frames if math.isfinite(x)]
+        row = [g, _frames(float(np.mean(frames))) if frames else "–"]
         for m in methods:
             row += [_pm(*mean_se(rep.scores.get((g, m), []))), _f(refs[g].paper[m]) if g in refs else "–"]
         rows.append(row)

@@ -218,3 +218,15 @@ def test_report_from_synthetic_runs(runs_dir):
 def test_report_rejects_an_empty_folder(tmp_path, capsys):
     assert report.main([str(tmp_path)]) == 2
     assert "no run directories" in capsys.readouterr().err
+
+
+def test_a_run_without_metric_lines_is_listed(tmp_path):
+    d = tmp_path / "runs" / "Pong_far_s0-1"
+    d.mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps({"method": "far", "env": {"game": "Pong"}, "seed": 0, "num_seeds": 2, "total_frames": 2048}))
+    (d / "metrics.jsonl").write_text("")
+    write_run(tmp_path / "runs", "Pong_rnd_s0", "Pong", "rnd", [1.0])
+    assert report.main([str(tmp_path / "runs"), "--bootstrap", "50"]) == 0
+    md = (tmp_path / "runs" / "report" / "report.md").read_text()
+    assert "| Pong_far_s0-1 | 1 | Pong | FARCuriosity | rho=10 psi=0.99 | – / 2048 | 0 | no |" in md
+    assert "| Pong | 5120 | 1.0 ± 0.0 | 20.5 | – | 20.6 |" in md
