@@ -12,7 +12,7 @@ ARGS   ?=
 SPEC   ?= experiments/sweeps/smoke.toml
 RUNS   ?= runs/smoke
 
-.PHONY: install test toy toy-bench sweep report clean
+.PHONY: install test toy toy-bench rooms bench-ltm sweep report clean
 
 install: $(STAMP)
 
@@ -30,6 +30,12 @@ toy: $(STAMP)
 
 toy-bench: $(STAMP)
 	$(PY) -m farc_jax.cli toy --steps 1000000 --bench $(ARGS)
+
+rooms: $(STAMP)
+	$(PY) -m farc_jax.cli rooms $(ARGS)
+
+bench-ltm: $(STAMP)
+	$(PY) -m farc_jax.bench_ltm $(ARGS)
 
 sweep: $(STAMP)
 	$(PY) -m farc_jax.cli sweep $(SPEC) $(ARGS)
