@@ -172,6 +172,31 @@ def trajectory_heterogeneity(path: str | os.PathLike) -> float:
         return heterogeneity(data["frames"])
 
 
+def save_trajectory(run_dir: str | os.PathLike, frames: Any, **extra: Any) -> Path:
+    """Write `trajectory.npz` (frames [T, H, W] as uint8, plus scalar `extra` fields) into a run dir."""
+    x = np.asarray(frames)
+    if x.ndim < 3 or x.shape[0] < 2:
+        raise ValueError(f"frames must be [T, H, W] with T >= 2, got shape {x.shape}.")
+    path = Path(run_dir) / TRAJECTORY_FILE
+    np.savez_compressed(path, frames=np.clip(x, 0, 255).astype(np.uint8), **{k: np.asarray(v) for k, v in extra.items()})
+    return path
+
+
+def save_probe(run_dir: str | os.PathLike, game: str, method: str, seed: int, trajectory_frames: int,
+               checkpoints: dict[int, Sequence[float]], name: str = PROBE_FILE) -> Path:
+    """Write a checkpoint probe (`probe.json`): checkpoint frames -> intrinsic reward per trajectory step."""
+    lengths = {len(v) for v in checkpoints.values()}
+    if len(lengths) > 1:
+        raise ValueError(f"every checkpoint must score the same trajectory; got lengths {sorted(lengths)}.")
+    data = {
+        "game": game, "method": method, "seed": int(seed), "trajectory_frames": int(trajectory_frames),
+        "checkpoints": [{"frames": int(f), "intrinsic_reward": [float(x) for x in v]} for f, v in sorted(checkpoints.items())],
+    }
+    path = Path(run_dir) / name
+    path.write_text(json.dumps(data) + "\n")
+    return path
+
+
 def mean_se(values: Sequence[float]) -> tuple[float, float]:
     """Mean and standard error (sample std / sqrt(n); 0 for one value)."""
     x = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=np.float64)

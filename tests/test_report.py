@@ -149,10 +149,9 @@ def runs_dir(tmp_path):
     # A trajectory for Pong (heterogeneity 2.5) and a probe file for Pong FAR.
     frames = np.zeros((4, 84, 84), np.uint8)
     frames[1::2, :42, :] = 10
-    np.savez(root / "Pong_far_s0-1" / "trajectory.npz", frames=frames)
-    probe = {"game": "Pong", "method": "far", "seed": 0, "trajectory_frames": 20_000_000,
-             "checkpoints": [{"frames": f, "intrinsic_reward": [1.0 / (i + 1)] * 10} for i, f in enumerate([20_000_000, 60_000_000, 100_000_000])]}
-    (root / "Pong_far_s0-1" / "probe.json").write_text(json.dumps(probe))
+    report.save_trajectory(root / "Pong_far_s0-1", frames, frames_trained=4096)
+    report.save_probe(root / "Pong_far_s0-1", "Pong", "far", 0, 20_000_000,
+                      {f: [1.0 / (i + 1)] * 10 for i, f in enumerate([20_000_000, 60_000_000, 100_000_000])})
     # Sensitivity runs on Jamesbond in a sub-folder, with a sweep's _sweep folder beside them.
     sens = root / "sensitivity"
     write_run(sens, "Jamesbond_rnd_s0-1", "Jamesbond", "rnd", [100.0, 200.0], total_frames=8192)
