@@ -364,8 +364,16 @@ def _slot_label(env: dict[str, str], i: int) -> str:
     return f"gpu {gpu}" if gpu else f"cpu slot {i}"
 
 
-def _run_process(cmd: list[str], log: Path, extra_env: dict[str, str], where: str) -> tuple[int, float]:
-    """Run one training process with its output in `log`; returns (exit status, seconds)."""
+TIMEOUT_STATUS = 124
+"""Exit status recorded for a run that the sweep stopped at its time limit (as `timeout` does)."""
+
+
+def _run_process(cmd: list[str], log: Path, extra_env: dict[str, str], where: str, timeout_s: float | None = None) -> tuple[int, float]:
+    """Run one training process with its output in `log`; returns (exit status, seconds).
+
+    With `timeout_s`, a process still running then is stopped (SIGTERM, SIGKILL 30 s later) and
+    reported with status 124.
+    """
     log.parent.mkdir(parents=True, exist_ok=True)
     env = {**os.environ, **extra_env}
     t0 = time.time()
@@ -379,7 +387,17 @@ def _run_process(cmd: list[str], log: Path, extra_env: dict[str, str], where: st
             return 127, time.time() - t0
         _CHILDREN.add(proc)
         try:
-            rc = proc.wait()
+            try:
+                rc = proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                _kill_group(proc, signal.SIGTERM)
+                try:
+                    proc.wait(timeout=30)
+                except subprocess.TimeoutExpired:
+                    _kill_group(proc, signal.SIGKILL)
+                    proc.wait()
+                f.write(f"# stopped by the sweep at its time limit of {timeout_s:g} s\n")
+                rc = TIMEOUT_STATUS
         finally:
             _CHILDREN.discard(proc)
         f.write(f"# exit status {rc} after {time.time() - t0:.1f} s\n")
@@ -389,12 +407,16 @@ def _run_process(cmd: list[str], log: Path, extra_env: dict[str, str], where: st
 _CHILDREN: set[subprocess.Popen] = set()
 
 
+def _kill_group(proc: subprocess.Popen, sig: int) -> None:
+    try:
+        os.killpg(proc.pid, sig)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
 def _stop_children(sig: int = signal.SIGTERM) -> None:
     for proc in list(_CHILDREN):
-        try:
-            os.killpg(proc.pid, sig)
-        except (ProcessLookupError, PermissionError):
-            pass
+        _kill_group(proc, sig)
 
 
 def run_local(
@@ -404,9 +426,13 @@ def run_local(
     gpus: list[str],
     jobs: int = 1,
     runs_per_gpu: int = 1,
+    timeout_min: float = 0,
     echo=print,
 ) -> list[Result]:
-    """Run `runs` on a bounded pool of worker slots; a failure never stops the other runs."""
+    """Run `runs` on a bounded pool of worker slots; a failure never stops the other runs.
+
+    `timeout_min` > 0 stops a run that takes longer (it counts as failed, exit status 124).
+    """
     results: list[Result | None] = [None] * len(runs)
     todo: list[int] = []
     for i, run in enumerate(runs):
@@ -431,7 +457,7 @@ def run_local(
                 echo(f"[restart] {run.name}: it stopped before its first checkpoint; old directory moved to {stale}")
             cmd = run.command(prefix)
             echo(f"[start] {run.name} on {where}")
-            rc, secs = _run_process(cmd, log_path(run), slot_env, where)
+            rc, secs = _run_process(cmd, log_path(run), slot_env, where, timeout_min * 60 if timeout_min > 0 else None)
             ok = rc == 0
             res = Result(run.name, "ok" if ok else "failed", rc, str(log_path(run)), secs, where)
             results[i] = res
@@ -616,6 +642,8 @@ class SweepArgs:
     """GPU ids for the local queue, comma separated; 'auto' detects them, 'none' forces CPU runs."""
     runs_per_gpu: int = 0
     """Runs sharing one GPU (0: the spec's [local] runs_per_gpu, else 1)."""
+    timeout_min: float = -1
+    """Local backend: stop a run after this many minutes (0: never; -1: the spec's [local] timeout_min, else never)."""
     command: str = ""
     """Command prefix that trains one run (default: this Python's `-m farc_jax.cli train`)."""
     run_dir: str = ""
@@ -660,7 +688,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
 
     if args.backend == "local":
-        results = run_local(runs, prefix, gpus=gpus, jobs=jobs, runs_per_gpu=runs_per_gpu)
+        timeout_min = args.timeout_min if args.timeout_min >= 0 else float(local.get("timeout_min", 0))
+        results = run_local(runs, prefix, gpus=gpus, jobs=jobs, runs_per_gpu=runs_per_gpu, timeout_min=timeout_min)
     else:
         cluster = "slurm" if args.backend == "slurm" else "local"
         try:

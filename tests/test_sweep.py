@@ -216,3 +216,13 @@ def test_slurm_job_array_submission(tmp_path, monkeypatch):
     script = (tmp_path / "submitted.sh").read_text()
     for line in ("--array=0-3%2", "--time=90", "--gpus-per-node=1", "--partition=gpu", "--signal=USR2@120", "--job-name=farc-t"):
         assert line in script, line
+
+
+def test_a_hanging_run_is_stopped_at_the_time_limit(tmp_path):
+    spec = small_spec(tmp_path, games=["Pong"], methods=["rnd", "far"])
+    hang = [sys.executable, "-c", "import sys, time\nif 'far' in sys.argv[sys.argv.index('--method') + 1]: time.sleep(60)"]
+    results = run_local(spec.runs, hang, gpus=[], jobs=2, timeout_min=1.5 / 60, echo=lambda *_: None)
+    status = {r.name: (r.status, r.returncode) for r in results}
+    assert status == {"Pong_rnd_s0": ("ok", 0), "Pong_far_s0": ("failed", sweep.TIMEOUT_STATUS)}
+    far = next(r for r in results if r.name == "Pong_far_s0")
+    assert far.seconds < 30 and "time limit" in Path(far.log).read_text()
