@@ -12,11 +12,25 @@ import flax.linen as nn
 import jax.numpy as jnp
 import numpy as np
 
-_ORTHO = nn.initializers.orthogonal(np.sqrt(2))
+def scaled_normal(gain: float) -> nn.initializers.Initializer:
+    """Gaussian kernels with variance gain**2 / fan_in: the scale of an orthogonal init of that gain.
+
+    Why not `orthogonal`: it needs a LAPACK QR, and on XLA's CPU backend batched QRs that run
+    beside other work in one program can deadlock the thread pool for good (seen here with jax
+    0.10.2 on 2 cores: every worker idle, the caller waiting in BlockUntilReady). Networks here are
+    initialized under `vmap` (seeds) and inside jitted code (fresh curiosity modules), so every
+    kernel of the project uses this QR-free init.
+    """
+    return nn.initializers.variance_scaling(gain**2, "fan_in", "truncated_normal")
+
+
+_ORTHO = scaled_normal(np.sqrt(2))
+
+
 
 
 def _dense(features: int, gain: float = np.sqrt(2)) -> nn.Dense:
-    return nn.Dense(features, kernel_init=nn.initializers.orthogonal(gain), bias_init=nn.initializers.zeros)
+    return nn.Dense(features, kernel_init=scaled_normal(gain), bias_init=nn.initializers.zeros)
 
 
 class MLPTarget(nn.Module):
