@@ -135,12 +135,23 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
     events0 = jnp.where(cfg.reset_events, 0, state.events).astype(jnp.int32)
     start_prot = _onehot_mask(C, start)
 
+    # Similarities to the keys stored at the call start, for every step at once (one matmul). Keys
+    # written during the call (at most one new module per env) live in a small [N, F] buffer; the
+    # slots they went to are masked out of the precomputed similarities.
+    u_all = ltm_lib.unit(phi.astype(jnp.float32))
+    sim0 = jnp.einsum("tnf,cf->tnc", u_all, ltm.key, precision=_HIGHEST)
+    sim0 = jnp.where(ltm.key_valid[None, None, :], sim0, -jnp.inf)
+    view = ltm.replace(params=None, opt_state=None)
+
     def step(carry, xs):
-        meta, slot, events, fresh, alloc_prot, frag_slot = carry
-        s, f = xs
+        meta, slot, events, fresh, alloc_prot, frag_slot, new_key, new_parent, new_created = carry
+        s, u, sim_t = xs
         s = s.astype(jnp.float32)
-        view = ltm.replace(key=meta["key"], key_valid=meta["key_valid"], last_used=meta["last_used"])
-        best, best_slot = ltm_lib.best_key(view, f)
+        sim = jnp.where(alloc_prot[None, :], -jnp.inf, sim_t)
+        sim_new = jnp.dot(u, new_key.T, precision=_HIGHEST)  # [N envs, N buffer rows]
+        sim = sim.at[:, frag_slot].set(sim_new, mode="drop")
+        best = jnp.max(sim, axis=-1)
+        best_slot = jnp.where(jnp.isfinite(best), jnp.argmax(sim, axis=-1), C).astype(jnp.int32)
         can = (cfg.cap == 0) | (events < cfg.cap)
         recall = can & (best >= cfg.psi) & (best_slot != slot)
 
@@ -150,9 +161,12 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
         fires = jnp.where(cfg.zscore, (s - mu_k) / jnp.maximum(std_k, 1e-30) >= cfg.rho, s >= cfg.rho * mu_k)
         want = can & ~recall & fresh & (n_k >= cfg.warmup) & (std_k >= cfg.min_std) & (best < cfg.cos_skip) & fires
 
-        protected = start_prot | alloc_prot | _onehot_mask(C, slot) | _onehot_mask(C, jnp.where(recall, best_slot, C))
-        view = view.replace(last_used=meta["last_used"])
-        new_slot, frag = ltm_lib.allocate_lru(view, want, protected)
+        def allocate(_):
+            protected = start_prot | alloc_prot | _onehot_mask(C, slot) | _onehot_mask(C, jnp.where(recall, best_slot, C))
+            return ltm_lib.allocate_lru(view.replace(last_used=meta["last_used"]), want, protected)
+
+        none = (jnp.full((N,), C, jnp.int32), jnp.zeros((N,), bool))
+        new_slot, frag = jax.lax.cond(jnp.any(want), allocate, lambda _: none, None)
         has_event = recall | frag
         contributes = fresh & ~has_event
 
@@ -175,17 +189,15 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
         meta["mean"] = meta["mean"].at[slot].set(new_mean)
         meta["m2"] = meta["m2"].at[slot].set(new_m2)
 
-        # New modules: fresh statistics and metadata.
+        # New modules: fresh statistics now; key, parent, creation stamp and liveness after the scan.
         idx = jnp.where(frag, new_slot, C)
         clock = meta["clock"]
         z = jnp.zeros((N,), jnp.float32)
-        put = lambda name, v: meta[name].at[idx].set(v, mode="drop")  # noqa: E731
-        meta["count"], meta["mean"], meta["m2"] = put("count", z), put("mean", z), put("m2", z)
-        meta["key"] = put("key", ltm_lib.unit(f.astype(jnp.float32)))
-        meta["key_valid"] = put("key_valid", jnp.ones((N,), bool))
-        meta["parent"] = put("parent", slot)
-        meta["created"] = put("created", jnp.full((N,), clock, jnp.int32))
-        meta["live"] = put("live", jnp.ones((N,), bool))
+        for name in ("count", "mean", "m2"):
+            meta[name] = meta[name].at[idx].set(z, mode="drop")
+        new_key = jnp.where(frag[:, None], u, new_key)
+        new_parent = jnp.where(frag, slot, new_parent)
+        new_created = jnp.where(frag, clock, new_created)
 
         after = jnp.where(recall, best_slot, jnp.where(frag, new_slot, slot)).astype(jnp.int32)
         stamp = jnp.full((N,), clock, jnp.int32)
@@ -195,24 +207,27 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
         frag_slot = jnp.where(frag, new_slot, frag_slot)
         event = jnp.where(recall, RECALL, jnp.where(frag, FRAGMENT, NONE)).astype(jnp.int8)
         out = (event, slot, after, contributes)
-        carry = (meta, after, events + has_event.astype(events.dtype), contributes, alloc_prot, frag_slot)
+        carry = (meta, after, events + has_event.astype(events.dtype), contributes, alloc_prot, frag_slot,
+                 new_key, new_parent, new_created)
         return carry, out
 
-    meta0 = {
-        "count": ltm.count,
-        "mean": ltm.mean,
-        "m2": ltm.m2,
-        "key": ltm.key,
-        "key_valid": ltm.key_valid,
-        "last_used": ltm.last_used,
-        "parent": ltm.parent,
-        "created": ltm.created,
-        "live": ltm.live,
-        "clock": ltm.clock,
-    }
-    carry0 = (meta0, start, events0, jnp.ones((N,), bool), jnp.zeros((C,), bool), jnp.full((N,), C, jnp.int32))
-    (meta, slot, events, _, _, frag_slot), (event, src, dst, scored) = jax.lax.scan(step, carry0, (surprisal, phi))
-    ltm = ltm.replace(**meta)
+    meta0 = {"count": ltm.count, "mean": ltm.mean, "m2": ltm.m2, "last_used": ltm.last_used, "clock": ltm.clock}
+    F = phi.shape[-1]
+    minus1 = jnp.full((N,), -1, jnp.int32)
+    carry0 = (meta0, start, events0, jnp.ones((N,), bool), jnp.zeros((C,), bool), jnp.full((N,), C, jnp.int32),
+              jnp.zeros((N, F), jnp.float32), minus1, minus1)
+    (meta, slot, events, _, _, frag_slot, new_key, new_parent, new_created), (event, src, dst, scored) = jax.lax.scan(
+        step, carry0, (surprisal, u_all, sim0)
+    )
+    put = lambda x, v: x.at[frag_slot].set(v, mode="drop")  # noqa: E731
+    ltm = ltm.replace(
+        **meta,
+        key=put(ltm.key, new_key),
+        key_valid=put(ltm.key_valid, jnp.ones((N,), bool)),
+        parent=put(ltm.parent, new_parent),
+        created=put(ltm.created, new_created),
+        live=put(ltm.live, jnp.ones((N,), bool)),
+    )
     fragmented = frag_slot < C
     ltm = jax.lax.cond(
         jnp.any(fragmented),

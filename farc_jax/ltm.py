@@ -43,6 +43,8 @@ class ModuleSpec:
     """Optimizer of every module (its state is stored per slot)."""
     storage_dtype: str = "float32"
     """Dtype of the floating params/optimizer leaves in the LTM ("float32" or "bfloat16")."""
+    stochastic_rounding: bool = True
+    """Round to bfloat16 storage stochastically (unbiased); False rounds to nearest."""
 
     @property
     def dtype(self):
@@ -134,7 +136,7 @@ def _to_storage(spec: ModuleSpec, tree: Any, slots: jax.Array | None, rng: jax.A
     for i, x in enumerate(leaves):
         if not jnp.issubdtype(x.dtype, jnp.floating):
             out.append(x)
-        elif rng is None or dt != jnp.bfloat16:
+        elif rng is None or dt != jnp.bfloat16 or not spec.stochastic_rounding:
             out.append(x.astype(dt))
         else:
             keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(rng, i), s))(slots)
@@ -143,9 +145,21 @@ def _to_storage(spec: ModuleSpec, tree: Any, slots: jax.Array | None, rng: jax.A
 
 
 def _stochastic_round_bf16(key: jax.Array, x: jax.Array) -> jax.Array:
+    """float32 -> bfloat16, rounding up with probability equal to the dropped fraction.
+
+    The 16 noise bits per element come from a murmur3-style integer hash of the element index seeded
+    from `key` (a few integer ops per element; a threefry draw per element is several times slower
+    on CPU).
+    """
+    seed = jax.random.bits(key, (), jnp.uint32)
+    h = jax.lax.iota(jnp.uint32, x.size).reshape(x.shape) * jnp.uint32(0x9E3779B1) + seed
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x85EBCA6B)
+    h = h ^ (h >> 13)
+    h = h * jnp.uint32(0xC2B2AE35)
+    h = h ^ (h >> 16)
     bits = jax.lax.bitcast_convert_type(x, jnp.uint32)
-    noise = jax.random.bits(key, x.shape, jnp.uint32) & jnp.uint32(0xFFFF)
-    rounded = (bits + noise) & jnp.uint32(0xFFFF0000)
+    rounded = (bits + (h & jnp.uint32(0xFFFF))) & jnp.uint32(0xFFFF0000)
     y = jax.lax.bitcast_convert_type(rounded, jnp.float32)
     y = jnp.where(jnp.isfinite(x), y, x)
     return y.astype(jnp.bfloat16)
@@ -247,7 +261,9 @@ def fresh_modules(spec: ModuleSpec, ltm: LTM, slots: jax.Array, ok: jax.Array, r
     """
     n = slots.shape[0]
     k_init, k_round = jax.random.split(rng)
-    params = jax.vmap(spec.init)(jax.random.split(k_init, n))
+    # lax.map, not vmap: on the XLA CPU backend a vmapped orthogonal init (batched QR) compiled into
+    # the same program as the decision scan hangs at run time (jax 0.10.2); one init at a time does not.
+    params = jax.lax.map(spec.init, jax.random.split(k_init, n))
     opt_state = jax.vmap(spec.optimizer.init)(params)
     idx = jnp.where(ok, slots, ltm.capacity)
     ltm = scatter(spec, ltm, idx, params, opt_state, k_round)

@@ -337,3 +337,25 @@ def test_prediction_errors_use_each_envs_module():
         p = jax.tree.map(lambda a: a[int(slots[n])], l.params)
         expect = 0.5 * np.sum((np.asarray(SPEC.apply(p, x[:, n])) - y[:, n]) ** 2, axis=-1)
         np.testing.assert_allclose(err[:, n], expect, rtol=1e-5)
+
+
+def test_every_env_fragments_in_the_same_step():
+    """16 envs fragment at once: 16 distinct never-used slots in env order, each with a fresh predictor.
+
+    (These sizes also guard against a hang of vmapped orthogonal inits inside the scan program on CPU.)
+    """
+    N, T, C = 16, 16, 50
+    cfg = FARConfig(capacity=C, rho=10.0, warmup=5)
+    l = L.init(SPEC, jax.random.PRNGKey(0), C, K)
+    rng = np.random.default_rng(0)
+    s = (1.0 + 0.1 * rng.random((T, N))).astype(np.float32)
+    s[8] = 1000.0
+    phi = rng.normal(size=(T, N, K)).astype(np.float32)
+    before = _flat_params(l)
+    l, state, d = jax.jit(lambda l, s, p: far.decide(cfg, SPEC, l, far.init_state(N), s, p, jax.random.PRNGKey(1)))(l, s, phi)
+    np.testing.assert_array_equal(np.asarray(d.event[8]), [far.FRAGMENT] * N)
+    np.testing.assert_array_equal(np.asarray(state.slot), np.arange(1, N + 1))
+    after = _flat_params(l)
+    changed = np.abs(after - before).max(axis=1) > 0
+    np.testing.assert_array_equal(changed, np.isin(np.arange(C), np.arange(1, N + 1)))
+    assert len({after[i].tobytes() for i in range(1, N + 1)}) == N  # distinct random inits
