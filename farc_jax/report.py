@@ -459,8 +459,8 @@ def compute(runs: Sequence[SeedRun], refs: dict[str, GameRef], last_episodes: in
         rs = groups[(game, "far")]
         n = [last_value(r.rows, "n_modules") for r in rs]
         n_mean, n_se = mean_se(n)
-        frag = mean_se([sum(x.get("fragmentations") or 0 for x in r.rows) for r in rs])[0]
-        rec = mean_se([sum(x.get("recalls") or 0 for x in r.rows) for r in rs])[0]
+        frag = mean_se([sum(x.get("fragmentations") or 0 for x in r.rows) if r.rows else math.nan for r in rs])[0]
+        rec = mean_se([sum(x.get("recalls") or 0 for x in r.rows) if r.rows else math.nan for r in rs])[0]
         rep.fragments[game] = (n_mean, n_se, frag, rec)
     # Sensitivity: games whose FAR runs use more than one (rho, psi).
     for game in {r.game for r in runs}:
@@ -563,6 +563,10 @@ def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef
             point, lo, hi, n = rep.iqm[m]
             rows.append([METHOD_LABEL[m], _f(point, 3), f"[{_f(lo, 3)}, {_f(hi, 3)}]", n, _f(PAPER_IQM[m], 2)])
     L += _table(["method", "IQM", "95% CI", "scores pooled", "paper IQM"], rows) + [""]
+    game_sets = {m: sorted({g for (g, mm), v in rep.normalized.items() if mm == m and any(math.isfinite(x) for x in v)}) for m in rep.iqm}
+    if len({tuple(v) for v in game_sets.values()}) > 1:
+        L += ["The methods' IQMs pool different games, so they are not comparable: "
+              + "; ".join(f"{METHOD_LABEL[m]}: {', '.join(v)}" for m, v in game_sets.items()) + ".", ""]
     if rep.iqm:
         L += ["![IQM](iqm.png)", ""]
     # Relative improvement.

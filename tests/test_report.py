@@ -229,3 +229,5 @@ def test_a_run_without_metric_lines_is_listed(tmp_path):
     md = (tmp_path / "runs" / "report" / "report.md").read_text()
     assert "| Pong_far_s0-1 | 1 | Pong | FARCuriosity | rho=10 psi=0.99 | – / 2048 | 0 | no |" in md
     assert "| Pong | 5120 | 1.0 ± 0.0 | 20.5 | – | 20.6 |" in md
+    assert "| Pong | – | 2.2 | – | – | – |" in md  # no FAR metric lines: no module counts
+    assert "IQMs pool different games" not in md  # only RND has an IQM
