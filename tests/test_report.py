@@ -212,6 +212,8 @@ def test_report_from_synthetic_runs(runs_dir):
     assert "2.5 (n=1) | 2.2" in md  # Pong heterogeneity, paper 2.2
     assert "5339.8 (rho table)" in md and "12719.5 (psi table)" in md
     assert "**Final score**" in md and "last 100 finished episodes" in md
+    # PPO has no Jamesbond run: its IQM pools other games than RND's and FAR's, and the report says so.
+    assert "PPO: Breakout, Pong; RND: Breakout, Jamesbond, Pong" in md
 
 
 def test_report_rejects_an_empty_folder(tmp_path, capsys):
