@@ -444,7 +444,15 @@ def run_local(
     lock = threading.Lock()
     queue = list(todo)
 
+    finished = [threading.Event() for _ in slots]
+
     def worker(slot_i: int, slot_env: dict[str, str]) -> None:
+        try:
+            work(slot_i, slot_env)
+        finally:
+            finished[slot_i].set()
+
+    def work(slot_i: int, slot_env: dict[str, str]) -> None:
         where = _slot_label(slot_env, slot_i)
         while True:
             with lock:
@@ -464,20 +472,34 @@ def run_local(
             echo(f"[{'done' if ok else 'FAIL'}] {run.name} (exit {rc}, {secs:.0f} s) log: {res.log}")
 
     threads = [threading.Thread(target=worker, args=(i, env), daemon=True) for i, env in enumerate(slots)]
+    previous = {}
+    if threading.current_thread() is threading.main_thread():
+        # SIGTERM / SIGHUP end the sweep like Ctrl-C: the training processes (in their own sessions)
+        # are stopped too, and a later sweep resumes them from their checkpoints.
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            previous[sig] = signal.signal(sig, _interrupt)
     for t in threads:
         t.start()
+    # Wait with sleep, not Thread.join: a signal that interrupts join can leave the thread marked
+    # as stopped while it still runs.
     try:
-        for t in threads:
-            while t.is_alive():
-                t.join(0.2)
+        while not all(e.is_set() for e in finished):
+            time.sleep(0.2)
     except KeyboardInterrupt:
         with lock:
             queue.clear()
         _stop_children()
-        for t in threads:
-            t.join(30)
+        for e in finished:
+            e.wait(60)
         raise
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
     return [r for r in results if r is not None]
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
 
 
 class TrainJob:
@@ -497,7 +519,10 @@ class TrainJob:
         run = self.run
         if run.status() == "done":
             return {"name": run.name, "status": "skipped", "returncode": None, "log": str(log_path(run))}
-        where = f"slurm job {os.environ.get('SLURM_JOB_ID', os.environ.get('SUBMITIT_LOCAL_JOB_ID', 'local'))}"
+        if "SLURM_JOB_ID" in os.environ:
+            where = f"slurm job {os.environ.get('SLURM_ARRAY_JOB_ID', os.environ['SLURM_JOB_ID'])}_{os.environ.get('SLURM_ARRAY_TASK_ID', '0')}"
+        else:
+            where = f"submitit local job {os.environ.get('SUBMITIT_LOCAL_JOB_ID', '?')}"
         run.prepare()
         rc, secs = _run_process(run.command(self.prefix), log_path(run), self.env, where)
         if rc != 0:
@@ -689,7 +714,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     if args.backend == "local":
         timeout_min = args.timeout_min if args.timeout_min >= 0 else float(local.get("timeout_min", 0))
-        results = run_local(runs, prefix, gpus=gpus, jobs=jobs, runs_per_gpu=runs_per_gpu, timeout_min=timeout_min)
+        try:
+            results = run_local(runs, prefix, gpus=gpus, jobs=jobs, runs_per_gpu=runs_per_gpu, timeout_min=timeout_min)
+        except KeyboardInterrupt:
+            print("farc sweep: interrupted; the running trainings were stopped. Run the same command to resume.", file=sys.stderr)
+            return 130
     else:
         cluster = "slurm" if args.backend == "slurm" else "local"
         try:

@@ -226,3 +226,35 @@ def test_a_hanging_run_is_stopped_at_the_time_limit(tmp_path):
     assert status == {"Pong_rnd_s0": ("ok", 0), "Pong_far_s0": ("failed", sweep.TIMEOUT_STATUS)}
     far = next(r for r in results if r.name == "Pong_far_s0")
     assert far.seconds < 30 and "time limit" in Path(far.log).read_text()
+
+
+def test_sigterm_stops_the_sweep_and_its_trainings(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import time
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(f'preset = "test"\ngames = ["Pong"]\nmethods = ["ppo", "rnd"]\nseeds = [0]\nrun_dir = "{tmp_path / "runs"}"\n')
+    pidfile = tmp_path / "child.pid"
+    child = f"import os, time; open({str(pidfile)!r}, 'w').write(str(os.getpid())); time.sleep(120)"
+    cmd = [sys.executable, "-m", "farc_jax.cli", "sweep", str(spec), "--gpus", "none", "--command", f"{sys.executable} -c {__import__('shlex').quote(child)}"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        for _ in range(200):
+            if pidfile.exists() and pidfile.read_text():
+                break
+            time.sleep(0.1)
+        child_pid = int(pidfile.read_text())
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130 and "interrupted" in err
+    time.sleep(0.2)
+    with pytest.raises(ProcessLookupError):
+        os.kill(child_pid, 0)
+    log = (tmp_path / "runs" / "_sweep" / "logs" / "Pong_ppo_s0.log").read_text()
+    assert "# exit status -15" in log
+    assert not (tmp_path / "runs" / "_sweep" / "logs" / "Pong_rnd_s0.log").exists()  # the queue stopped
