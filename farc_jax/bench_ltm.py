@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -258,7 +259,9 @@ def write_markdown(path: Path, res: dict, cfg: BenchLTMConfig) -> None:
         "",
         f"Machine: {res['platform']} ({res['device']}), jax {res['jax_version']}. N={cfg.num_envs} envs, T={cfg.rollout_len} steps, "
         f"capacity {cfg.capacity}, keys of width {cfg.key_dim}; {cfg.shared_slots} distinct modules shared by the envs. "
-        f"Median of {cfg.repeats} runs after compilation; the LTM is donated to the jitted update.",
+        f"Median of {cfg.repeats} runs after compilation; the LTM is donated to the jitted update. "
+        f"{res['cpu_count']} CPUs, 1-minute load average {res['load_average_1min_at_start_and_end'][0]:.1f} at the start and "
+        f"{res['load_average_1min_at_start_and_end'][1]:.1f} at the end (other work on a shared machine inflates the timings).",
         "",
     ]
     for c in res["costs"]:
@@ -310,6 +313,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    load0 = os.getloadavg()[0]
     print(f"LTM benchmark: N={cfg.num_envs}, T={cfg.rollout_len}, capacity {cfg.capacity}, nets {', '.join(cfg.nets)}", flush=True)
     costs = []
     for net in cfg.nets:
@@ -321,6 +325,8 @@ def main(argv: list[str] | None = None) -> int:
     b16 = bf16_costs(cfg, cfg.nets[0], costs[0])
     print(json.dumps(b16, indent=1), flush=True)
     res = {
+        "load_average_1min_at_start_and_end": [load0, os.getloadavg()[0]],
+        "cpu_count": os.cpu_count(),
         "platform": jax.devices()[0].platform,
         "device": str(jax.devices()[0].device_kind),
         "jax_version": jax.__version__,

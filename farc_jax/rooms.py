@@ -70,7 +70,7 @@ class RoomsConfig:
     far: FARConfig = field(
         default_factory=lambda: FARConfig(capacity=32, rho=2.0, psi=0.99, cos_skip=0.75, warmup=25, events_per_rollout=1)
     )
-    """FARCuriosity settings (LTM capacity, thresholds, cooldown)."""
+    """FARCuriosity settings; rho is 2 here (paper: 10) because in runs this short a module's surprisal mean since it was made is dominated by its own initial learning transient."""
     probe_size: int = 256
     """Fixed probe observations per room for the forgetting measurement."""
     seeds: int = 5
