@@ -9,8 +9,10 @@ from __future__ import annotations
 from typing import Sequence
 
 import flax.linen as nn
+import jax
 import jax.numpy as jnp
 import numpy as np
+
 
 def scaled_normal(gain: float) -> nn.initializers.Initializer:
     """Gaussian kernels with variance gain**2 / fan_in: the scale of an orthogonal init of that gain.
@@ -27,6 +29,27 @@ def scaled_normal(gain: float) -> nn.initializers.Initializer:
 _ORTHO = scaled_normal(np.sqrt(2))
 
 
+def orthogonal_kernels(params, seed: int, gain: float = float(np.sqrt(2))):
+    """Replace every `kernel` leaf by a (gain-scaled) random orthogonal matrix, computed on the host.
+
+    RND and PPO traditionally use orthogonal init; this gives it without any QR inside an XLA
+    program (see `scaled_normal`). Kernels are flattened to [fan_in, fan_out]; biases are kept.
+    Use it on parameters made once per run, outside jit.
+    """
+    rng = np.random.default_rng(seed)
+
+    def ortho(path, leaf):
+        if getattr(path[-1], "key", None) != "kernel":
+            return leaf
+        shape = leaf.shape
+        rows, cols = int(np.prod(shape[:-1])), shape[-1]
+        a = rng.standard_normal((max(rows, cols), min(rows, cols)))
+        q, r = np.linalg.qr(a)
+        q = q * np.sign(np.diag(r))  # uniform (Haar) distribution
+        q = q if rows >= cols else q.T
+        return jnp.asarray(gain * q.reshape(shape), leaf.dtype)
+
+    return jax.tree_util.tree_map_with_path(ortho, params)
 
 
 def _dense(features: int, gain: float = np.sqrt(2)) -> nn.Dense:

@@ -51,3 +51,15 @@ def test_predictor_loss_gradient_only_reaches_predictor():
 def test_sample_mask_share():
     m = rnd.sample_mask(jax.random.PRNGKey(0), (10000,), 0.25)
     assert abs(float(m.mean()) - 0.25) < 0.02
+
+
+def test_orthogonal_kernels_are_orthogonal_with_gain():
+    params = nets.MLPTarget(hidden=16, features=8).init(jax.random.PRNGKey(0), jnp.ones((1, 32)))
+    ortho = nets.orthogonal_kernels(params, seed=0, gain=2.0)
+    for layer, (fan_in, fan_out) in (("Dense_0", (32, 16)), ("Dense_1", (16, 8))):
+        k = np.asarray(ortho["params"][layer]["kernel"])
+        assert k.shape == (fan_in, fan_out)
+        np.testing.assert_allclose(k.T @ k, 4.0 * np.eye(fan_out), atol=1e-5)
+        np.testing.assert_array_equal(ortho["params"][layer]["bias"], params["params"][layer]["bias"])
+    again = nets.orthogonal_kernels(params, seed=0, gain=2.0)
+    np.testing.assert_array_equal(again["params"]["Dense_0"]["kernel"], ortho["params"]["Dense_0"]["kernel"])
