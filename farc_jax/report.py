@@ -834,7 +834,31 @@ def build(args: ReportArgs) -> Report:
     make_figures(rep, runs, refs, out, args.smooth)
     rep.lines = write_markdown(rep, runs, refs, root, args.last_episodes, args.bootstrap)
     (out / "report.md").write_text("\n".join(rep.lines) + "\n")
+    write_scores_csv(runs, refs, out / "scores.csv", args.last_episodes)
     return rep
+
+
+def write_scores_csv(runs: Sequence[SeedRun], refs: dict[str, GameRef], path: Path, last_episodes: int = 100) -> Path:
+    """One row per (run directory, seed): its settings, final score and human-normalized score."""
+    fields = ["run", "seed", "game", "method", "rho", "psi", "total_frames", "frames", "done", "episodes",
+              "final_score", "human_normalized", "n_modules"]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for r in sorted(runs, key=lambda r: (r.run, r.seed)):
+            score = final_score(r.rows, last_episodes)
+            ref = refs.get(r.game)
+            norm = float(human_normalized(score, ref.random, ref.human)) if ref else math.nan
+            w.writerow({
+                "run": r.run, "seed": r.seed, "game": r.game, "method": r.method,
+                "rho": r.rho if r.method == "far" else "", "psi": r.psi if r.method == "far" else "",
+                "total_frames": r.total_frames, "frames": "" if not math.isfinite(r.frames) else int(r.frames),
+                "done": int(r.done), "episodes": int(sum(episodes_per_line(r.rows))),
+                "final_score": "" if not math.isfinite(score) else f"{score:.6g}",
+                "human_normalized": "" if not math.isfinite(norm) else f"{norm:.6g}",
+                "n_modules": "" if r.method != "far" or not math.isfinite(last_value(r.rows, "n_modules")) else int(last_value(r.rows, "n_modules")),
+            })
+    return path
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -848,7 +872,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     rep = build(args)
     out = Path(args.out) if args.out else root / "report"
-    print(f"wrote {out / 'report.md'} and {len(rep.figures)} figures ({', '.join(rep.figures)})")
+    print(f"wrote {out / 'report.md'}, {out / 'scores.csv'} and {len(rep.figures)} figures ({', '.join(rep.figures)})")
     return 0
 
 

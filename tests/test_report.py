@@ -212,6 +212,11 @@ def test_report_from_synthetic_runs(runs_dir):
     assert "2.5 (n=1) | 2.2" in md  # Pong heterogeneity, paper 2.2
     assert "5339.8 (rho table)" in md and "12719.5 (psi table)" in md
     assert "**Final score**" in md and "last 100 finished episodes" in md
+    rows = list(__import__("csv").DictReader((out / "scores.csv").read_text().splitlines()))
+    assert len(rows) == 20
+    pong_rnd = [r for r in rows if r["run"] == "Pong_rnd_s0-1"]
+    assert [float(r["final_score"]) for r in pong_rnd] == pytest.approx([14.6, -3.05])
+    assert [float(r["human_normalized"]) for r in pong_rnd] == pytest.approx([1.0, 0.5])
     # PPO has no Jamesbond run: its IQM pools other games than RND's and FAR's, and the report says so.
     assert "PPO: Breakout, Pong; RND: Breakout, Jamesbond, Pong" in md
 
