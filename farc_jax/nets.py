@@ -113,3 +113,196 @@ class AtariPredictor(nn.Module):
 def rnd_input(frames: jnp.ndarray) -> jnp.ndarray:
     """RND sees the last frame of the stack: [..., stack, 84, 84] uint8 -> [..., 84, 84, 1] float."""
     return frames[..., -1:, :, :].astype(jnp.float32).swapaxes(-3, -1).swapaxes(-3, -2)
+
+
+# --------------------------------------------------------------------------------------------
+# Policies. Every policy maps (carry, obs [T, B, stack, 84, 84] uint8, first [T, B] bool) to
+# (carry, logits [T, B, A], value_ext [T, B], value_int [T, B]); `first` marks the first observation
+# of an episode, where a recurrent policy starts from a zero state. The rollout calls it with T = 1,
+# the PPO update with the whole rollout of a minibatch of envs.
+# --------------------------------------------------------------------------------------------
+
+
+def _frames(obs: jnp.ndarray) -> jnp.ndarray:
+    """[..., stack, 84, 84] uint8 -> [..., 84, 84, stack] float in [0, 1]."""
+    x = obs.astype(jnp.float32) / 255.0
+    return jnp.moveaxis(x, -3, -1)
+
+
+class PatchConv(nn.Module):
+    """A VALID convolution computed as one matrix product over patches taken by reshapes and slices.
+
+    Same parameters and initialization as `nn.Conv(features, (k, k), (s, s), padding="VALID")`
+    (kernel [k, k, C, features] orthogonal, bias zeros) and the same result. Why: XLA:CPU computes
+    the kernel gradient of a real convolution slowly, and 10-50x slower inside a loop; a matrix
+    product and slices are fast everywhere. Needs `k % s == 0` and input sides divisible by `s`
+    (true for the Atari torsos: 84 -> 20 -> 9 -> 7 with 8/4, 4/2, 3/1).
+    """
+
+    features: int
+    kernel: int
+    stride: int
+
+    @nn.compact
+    def __call__(self, x):
+        k, s = self.kernel, self.stride
+        *lead, h, w, c = x.shape
+        kernel = self.param("kernel", _ORTHO, (k, k, c, self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        ho, wo = (h - k) // s + 1, (w - k) // s + 1
+        # Space to depth: [.., H/s, W/s, s, s, C]; a k x k patch is (k/s) x (k/s) neighbouring blocks.
+        hb, wb = ho - 1 + k // s, wo - 1 + k // s
+        x = x[..., : hb * s, : wb * s, :].reshape(tuple(lead) + (hb, s, wb, s, c))
+        x = jnp.moveaxis(x, -4, -3)  # [.., hb, wb, s, s, C]
+        blocks = [x[..., i : i + ho, j : j + wo, :, :, :] for i in range(k // s) for j in range(k // s)]
+        patches = jnp.stack(blocks, axis=-4)  # [.., ho, wo, (k/s)^2, s, s, C]
+        patches = patches.reshape(tuple(lead) + (ho, wo, k // s, k // s, s, s, c))
+        # Reorder to (bi, si, bj, sj, C) = (kh, kw, C), matching the HWIO kernel.
+        patches = jnp.moveaxis(patches, -3, -4)  # [.., ho, wo, bi, si, bj, sj, C]
+        patches = patches.reshape(tuple(lead) + (ho, wo, k * k * c))
+        return patches @ kernel.reshape(k * k * c, self.features) + bias
+
+
+def _conv(c: int, k: int, s: int) -> nn.Module:
+    return PatchConv(c, k, s)
+
+
+class _Heads(nn.Module):
+    """Actor logits and the two value heads (extrinsic, intrinsic)."""
+
+    num_actions: int
+
+    @nn.compact
+    def __call__(self, x):
+        logits = _dense(self.num_actions, 0.01)(x)
+        v_ext = _dense(1, 1.0)(x)[..., 0]
+        v_int = _dense(1, 1.0)(x)[..., 0]
+        return logits, v_ext, v_int
+
+
+class NatureCNNPolicy(nn.Module):
+    """Nature DQN torso (32/8s4, 64/4s2, 64/3s1, fc `hidden`, ReLU) with actor and two value heads.
+
+    Feed-forward: the carry is an unused [B, 1] array kept only for a common signature.
+    """
+
+    num_actions: int
+    hidden: int = 512
+
+    def initial_carry(self, batch: int):
+        return jnp.zeros((batch, 1), jnp.float32)
+
+    @nn.compact
+    def __call__(self, carry, obs, first):
+        x = _frames(obs)
+        for c, k, s in ((32, 8, 4), (64, 4, 2), (64, 3, 1)):
+            x = nn.relu(_conv(c, k, s)(x))
+        x = x.reshape(x.shape[:-3] + (-1,))
+        x = nn.relu(_dense(self.hidden)(x))
+        return (carry,) + _Heads(self.num_actions)(x)
+
+
+class _ResetLSTM(nn.Module):
+    """An LSTM scanned over time whose state is zeroed where `first` is set."""
+
+    hidden: int
+
+    @nn.compact
+    def __call__(self, carry, xs, first):
+        cell = nn.scan(
+            _ResetLSTMStep,
+            variable_broadcast="params",
+            split_rngs={"params": False},
+            in_axes=0,
+            out_axes=0,
+        )(self.hidden)
+        return cell(carry, (xs, first))
+
+
+class _ResetLSTMStep(nn.Module):
+    hidden: int
+
+    @nn.compact
+    def __call__(self, carry, inputs):
+        x, first = inputs
+        carry = tuple(jnp.where(first[:, None], 0.0, c) for c in carry)
+        carry, y = nn.OptimizedLSTMCell(self.hidden, kernel_init=_ORTHO, recurrent_kernel_init=scaled_normal(1.0))(carry, x)
+        return carry, y
+
+
+class LSTMPolicy(nn.Module):
+    """The paper's policy: conv 16/8s4, conv 32/4s2, fc `hidden`, LSTM `hidden`, then the heads.
+
+    The carry (c, h), each [B, hidden], flows through the rollout and is reset at episode starts.
+    """
+
+    num_actions: int
+    hidden: int = 512
+
+    def initial_carry(self, batch: int):
+        z = jnp.zeros((batch, self.hidden), jnp.float32)
+        return (z, z)
+
+    @nn.compact
+    def __call__(self, carry, obs, first):
+        x = _frames(obs)
+        for c, k, s in ((16, 8, 4), (32, 4, 2)):
+            x = nn.relu(_conv(c, k, s)(x))
+        x = x.reshape(x.shape[:-3] + (-1,))
+        x = nn.relu(_dense(self.hidden)(x))
+        carry, y = _ResetLSTM(self.hidden)(carry, x, first)
+        return (carry,) + _Heads(self.num_actions)(y)
+
+
+def make_policy(kind: str, num_actions: int, hidden: int) -> nn.Module:
+    """`cnn` or `lstm` (PPOConfig.policy)."""
+    if kind == "cnn":
+        return NatureCNNPolicy(num_actions, hidden)
+    if kind == "lstm":
+        return LSTMPolicy(num_actions, hidden)
+    raise ValueError(f"unknown policy {kind!r}; choose cnn or lstm.")
+
+
+# --------------------------------------------------------------------------------------------
+# RND's target and predictor with the convolutions computed by `PatchConv`: the same architecture
+# and initialization as AtariTarget/AtariPredictor, so the same functions of their inputs, but their
+# gradients are fast on XLA:CPU, also inside `lax.scan` (a real conv's kernel gradient is 10-50x
+# slower there). The trainer uses these for both RND and FARCuriosity.
+# --------------------------------------------------------------------------------------------
+
+
+class PatchAtariTorso(nn.Module):
+    """AtariTorso (8x8/4, 4x4/2, 3x3/1 convs, leaky ReLU) with PatchConv."""
+
+    channels: Sequence[int] = (32, 64, 64)
+
+    @nn.compact
+    def __call__(self, x):
+        for c, (k, s) in zip(self.channels, ((8, 4), (4, 2), (3, 1))):
+            x = nn.leaky_relu(PatchConv(c, k, s)(x))
+        return x.reshape(x.shape[:-3] + (-1,))
+
+
+class PatchAtariTarget(nn.Module):
+    """AtariTarget with PatchConv: conv stack + one linear layer to `width` features."""
+
+    channels: Sequence[int] = (32, 64, 64)
+    width: int = 512
+
+    @nn.compact
+    def __call__(self, x):
+        return _dense(self.width)(PatchAtariTorso(self.channels)(x))
+
+
+class PatchAtariPredictor(nn.Module):
+    """AtariPredictor with PatchConv: conv stack + three linear layers (ReLU between)."""
+
+    channels: Sequence[int] = (32, 64, 64)
+    width: int = 512
+
+    @nn.compact
+    def __call__(self, x):
+        x = PatchAtariTorso(self.channels)(x)
+        x = nn.relu(_dense(self.width)(x))
+        x = nn.relu(_dense(self.width)(x))
+        return _dense(self.width)(x)

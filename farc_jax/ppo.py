@@ -1,0 +1,154 @@
+"""PPO pieces as pure functions: GAE (a reverse `lax.scan`), the clipped loss with two value heads,
+and the epoch x minibatch update (`lax.scan` over both, whole envs per minibatch so that the recurrent
+policy replays each env's rollout from its stored initial state)."""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from .config import PPOConfig
+
+
+def gae(
+    rewards: jax.Array, values: jax.Array, last_value: jax.Array, dones: jax.Array, gamma: float, lam: float
+) -> tuple[jax.Array, jax.Array]:
+    """Generalized advantage estimation over the time axis of [T, N] arrays.
+
+    `dones[t]` cuts the return after step t (no bootstrap from step t + 1). `last_value` [N] is the
+    value of the observation after the rollout. Returns (advantages, returns = advantages + values).
+    """
+    next_values = jnp.concatenate([values[1:], last_value[None]], axis=0)
+    not_done = 1.0 - dones.astype(jnp.float32)
+    deltas = rewards + gamma * next_values * not_done - values
+
+    def step(carry, x):
+        delta, nd = x
+        carry = delta + gamma * lam * nd * carry
+        return carry, carry
+
+    _, adv = jax.lax.scan(step, jnp.zeros_like(last_value), (deltas, not_done), reverse=True)
+    return adv, adv + values
+
+
+class Batch(NamedTuple):
+    """One rollout laid out for the update: leading axes [T, N] (carry: [N, ...])."""
+
+    obs: jax.Array
+    first: jax.Array
+    actions: jax.Array
+    logp: jax.Array
+    advantages: jax.Array
+    ret_ext: jax.Array
+    ret_int: jax.Array
+    valid: jax.Array
+    carry: Any
+
+
+class LossAux(NamedTuple):
+    policy_loss: jax.Array
+    value_loss_ext: jax.Array
+    value_loss_int: jax.Array
+    entropy: jax.Array
+    approx_kl: jax.Array
+    clip_frac: jax.Array
+
+
+def _wmean(x: jax.Array, w: jax.Array) -> jax.Array:
+    return jnp.sum(x * w) / jnp.maximum(jnp.sum(w), 1.0)
+
+
+def loss_terms(
+    logits: jax.Array,
+    v_ext: jax.Array,
+    v_int: jax.Array,
+    actions: jax.Array,
+    logp_old: jax.Array,
+    advantages: jax.Array,
+    ret_ext: jax.Array,
+    ret_int: jax.Array,
+    valid: jax.Array,
+    cfg: PPOConfig,
+    use_int: bool,
+) -> tuple[jax.Array, LossAux]:
+    """Clipped PPO loss = policy + vf_coef * (ext + int value losses) - ent_coef * entropy.
+
+    Advantages are normalized over the valid samples of the minibatch when `cfg.norm_adv`. Policy
+    loss, entropy, KL and clip fraction average over `valid` samples (envpool's reset steps, whose
+    action had no effect, are left out); the value losses average over all samples. Value losses are
+    0.5 * squared error, unclipped (as RND).
+    """
+    w = valid.astype(jnp.float32)
+    if cfg.norm_adv:
+        mean = _wmean(advantages, w)
+        std = jnp.sqrt(_wmean(jnp.square(advantages - mean), w))
+        advantages = (advantages - mean) / (std + 1e-8)
+    logp_all = jax.nn.log_softmax(logits)
+    logp = jnp.take_along_axis(logp_all, actions[..., None].astype(jnp.int32), axis=-1)[..., 0]
+    log_ratio = logp - logp_old
+    ratio = jnp.exp(log_ratio)
+    pg = jnp.maximum(-advantages * ratio, -advantages * jnp.clip(ratio, 1.0 - cfg.clip_eps, 1.0 + cfg.clip_eps))
+    policy_loss = _wmean(pg, w)
+    entropy = _wmean(-jnp.sum(jnp.exp(logp_all) * logp_all, axis=-1), w)
+    v_loss_ext = 0.5 * jnp.mean(jnp.square(v_ext - ret_ext))
+    v_loss_int = 0.5 * jnp.mean(jnp.square(v_int - ret_int)) if use_int else jnp.zeros(())
+    loss = policy_loss + cfg.vf_coef * (v_loss_ext + v_loss_int) - cfg.ent_coef * entropy
+    approx_kl = _wmean((ratio - 1.0) - log_ratio, w)
+    clip_frac = _wmean((jnp.abs(ratio - 1.0) > cfg.clip_eps).astype(jnp.float32), w)
+    return loss, LossAux(policy_loss, v_loss_ext, v_loss_int, entropy, approx_kl, clip_frac)
+
+
+def make_optimizer(lr: float, max_grad_norm: float) -> optax.GradientTransformation:
+    """Adam (eps 1e-5), after a global-norm clip when `max_grad_norm` > 0."""
+    adam = optax.adam(lr, eps=1e-5)
+    return optax.chain(optax.clip_by_global_norm(max_grad_norm), adam) if max_grad_norm > 0 else adam
+
+
+def update(
+    params: Any,
+    opt_state: Any,
+    batch: Batch,
+    key: jax.Array,
+    apply_fn: Callable,
+    optimizer: optax.GradientTransformation,
+    cfg: PPOConfig,
+    use_int: bool,
+) -> tuple[Any, Any, LossAux]:
+    """`cfg.num_epochs` epochs of `cfg.num_minibatches` minibatches of whole envs.
+
+    `apply_fn(params, carry, obs [T, B, ...], first [T, B]) -> (carry, logits, v_ext, v_int)`.
+    Returns the new params and optimizer state and the loss terms averaged over all minibatches.
+    """
+    num_envs = batch.actions.shape[1]
+    mb = num_envs // cfg.num_minibatches
+
+    def loss_fn(p, b: Batch):
+        _, logits, v_ext, v_int = apply_fn(p, b.carry, b.obs, b.first)
+        return loss_terms(
+            logits, v_ext, v_int, b.actions, b.logp, b.advantages, b.ret_ext, b.ret_int, b.valid, cfg, use_int
+        )
+
+    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+
+    def take(b: Batch, idx: jax.Array) -> Batch:
+        timed = {k: jnp.take(v, idx, axis=1) for k, v in b._asdict().items() if k != "carry"}
+        return Batch(**timed, carry=jax.tree.map(lambda c: jnp.take(c, idx, axis=0), b.carry))
+
+    def minibatch(carry, idx):
+        p, o = carry
+        (_, aux), grads = grad_fn(p, take(batch, idx))
+        updates, o = optimizer.update(grads, o, p)
+        return (optax.apply_updates(p, updates), o), aux
+
+    def epoch(carry, k):
+        perm = jax.random.permutation(k, num_envs).reshape(cfg.num_minibatches, mb)
+        return jax.lax.scan(minibatch, carry, perm)
+
+    (params, opt_state), aux = jax.lax.scan(epoch, (params, opt_state), jax.random.split(key, cfg.num_epochs))
+    return params, opt_state, jax.tree.map(jnp.mean, aux)
+
+
+__all__ = ["Batch", "LossAux", "gae", "loss_terms", "make_optimizer", "update"]
