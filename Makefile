@@ -12,7 +12,7 @@ ARGS   ?=
 SPEC   ?= experiments/sweeps/smoke.toml
 RUNS   ?= runs/smoke
 
-.PHONY: install test toy toy-bench rooms bench-ltm sweep report clean
+.PHONY: install test toy toy-bench rooms bench-ltm sweep report atari clean
 
 install: $(STAMP)
 
@@ -42,6 +42,9 @@ sweep: $(STAMP)
 
 report: $(STAMP)
 	$(PY) -m farc_jax.cli report $(RUNS) $(ARGS)
+
+atari: $(STAMP)
+	$(PY) -m farc_jax.cli train --preset $(PRESET) --env.game $(GAME) --method $(METHOD) $(ARGS)
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache .hypothesis

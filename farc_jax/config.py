@@ -135,6 +135,8 @@ class PPOConfig:
     """Weight of the entropy bonus."""
     clip_eps: float = 0.1
     """PPO ratio clip."""
+    norm_adv: bool = True
+    """Normalize the combined advantage over each minibatch."""
     policy: Literal["cnn", "lstm"] = "lstm"
     """Policy network: Nature CNN or the paper's conv + LSTM policy."""
     hidden: int = 512
@@ -245,14 +247,15 @@ def _rnd_paper() -> TrainConfig:
 
 
 def _small() -> TrainConfig:
-    """A CPU-sized default that finishes on a laptop in about ten minutes."""
+    """A CPU-sized default that finishes on a 2-core laptop in about ten minutes (docs/atari.md)."""
     return TrainConfig(
         env=EnvConfig(num_envs=8),
-        ppo=PPOConfig(policy="cnn", hidden=256, lr=2.5e-4),
+        ppo=PPOConfig(policy="lstm", hidden=256, lr=2.5e-4),
         rnd=RNDConfig(channels=(16, 32, 32), width=256),
-        far=FARConfig(capacity=64),
-        total_frames=400_000,
-        iters_per_call=4,
+        far=FARConfig(capacity=32),
+        total_frames=200_000,
+        iters_per_call=2,
+        checkpoint_every=10,
     )
 
 
