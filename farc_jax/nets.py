@@ -136,7 +136,8 @@ class PatchConv(nn.Module):
     (kernel [k, k, C, features] orthogonal, bias zeros) and the same result. Why: XLA:CPU computes
     the kernel gradient of a real convolution slowly, and 10-50x slower inside a loop; a matrix
     product and slices are fast everywhere. Needs `k % s == 0` and input sides divisible by `s`
-    (true for the Atari torsos: 84 -> 20 -> 9 -> 7 with 8/4, 4/2, 3/1).
+    (true for the Atari torsos: 84 -> 20 -> 9 -> 7 with 8/4, 4/2, 3/1). On GPU/TPU it calls the
+    real convolution (`lax.conv_general_dilated`) with the same parameters.
     """
 
     features: int
@@ -150,6 +151,12 @@ class PatchConv(nn.Module):
         kernel = self.param("kernel", _ORTHO, (k, k, c, self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
         ho, wo = (h - k) // s + 1, (w - k) // s + 1
+        if jax.default_backend() != "cpu":
+            # Accelerators have fast convolutions (cuDNN): use the real one there.
+            y = jax.lax.conv_general_dilated(
+                x.reshape((-1, h, w, c)), kernel, (s, s), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
+            )
+            return y.reshape(tuple(lead) + y.shape[1:]) + bias
         # Space to depth: [.., H/s, W/s, s, s, C]; a k x k patch is (k/s) x (k/s) neighbouring blocks.
         hb, wb = ho - 1 + k // s, wo - 1 + k // s
         x = x[..., : hb * s, : wb * s, :].reshape(tuple(lead) + (hb, s, wb, s, c))

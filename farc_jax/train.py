@@ -688,7 +688,14 @@ def parse_args(argv: list[str]) -> tuple[TrainConfig, str, Path | None]:
         saved = json.loads(cfg_path.read_text())
         name = saved.pop("preset", name)
         default = from_dict(TrainConfig, saved)
-    cfg = tyro.cli(TrainConfig, default=default, args=rest, prog="farc train")
+    cfg = tyro.cli(
+        TrainConfig,
+        default=default,
+        args=rest,
+        prog="farc train",
+        description="Train PPO, RND or FARCuriosity on an Atari game. Also: --preset small|paper|rnd|test "
+        "(default small) picks the defaults below; --resume runs/NAME continues a run.",
+    )
     if resume is not None:
         a, b = _flatten(to_dict(default)), _flatten(to_dict(cfg))
         changed = [k for k in a if a[k] != b.get(k) and k not in RESUMABLE_CHANGES]

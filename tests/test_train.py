@@ -73,6 +73,17 @@ def test_patch_conv_equals_flax_conv(h, c, o, k, s):
     np.testing.assert_allclose(PatchConv(o, k, s).apply(params, x), conv.apply(params, x), rtol=1e-4, atol=1e-4)
 
 
+def test_patch_conv_accelerator_path_gives_the_same_result(monkeypatch):
+    from farc_jax.nets import PatchConv
+
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 5, 84, 84, 4))
+    conv = PatchConv(16, 8, 4)
+    params = conv.init(jax.random.PRNGKey(0), x)
+    y_cpu = conv.apply(params, x)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    np.testing.assert_allclose(conv.apply(params, x), y_cpu, rtol=1e-4, atol=1e-4)
+
+
 def test_patch_rnd_nets_equal_the_rnd_nets():
     from farc_jax import nets
 
