@@ -359,3 +359,31 @@ def test_every_env_fragments_in_the_same_step():
     changed = np.abs(after - before).max(axis=1) > 0
     np.testing.assert_array_equal(changed, np.isin(np.arange(C), np.arange(1, N + 1)))
     assert len({after[i].tobytes() for i in range(1, N + 1)}) == N  # distinct random inits
+
+
+def test_decide_and_train_vmap_over_seeds_like_separate_calls():
+    """Seeds packed with vmap (as the trainer does) give the same results as one call per seed."""
+    cfg = dataclasses.replace(CONFIGS[0], capacity=6)
+    N, T, S = 3, 16, 2
+    rng = np.random.default_rng(4)
+    protos = rng.normal(size=(10, K)) * 2.0
+    streams = [make_stream(rng, T, N, protos) for _ in range(S)]
+    s = np.stack([a for a, _ in streams])
+    phi = np.stack([b for _, b in streams])
+    ltms = [L.init(SPEC, jax.random.PRNGKey(i), 6, K) for i in range(S)]
+    stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *ltms)
+    states = jax.tree.map(lambda *xs: jnp.stack(xs), *[far.init_state(N)] * S)
+    keys = jax.random.split(jax.random.PRNGKey(9), S)
+    x = rng.normal(size=(S, T, N, OBS)).astype(np.float32)
+
+    def one(l, st, s, p, k, xx):
+        l, st, d = far.decide(cfg, SPEC, l, st, s, p, k)
+        l, info = far.train_modules(SPEC, l, d.start_slot, xx, p[..., :F], d.scored, k, 0.5)
+        return l, st, d.event, info["loss"]
+
+    packed = jax.jit(jax.vmap(one))(stacked, states, s, phi, keys, x)
+    assert (np.asarray(packed[2]) == far.FRAGMENT).any()  # the packed call fragments (fresh inits run)
+    for i in range(S):
+        single = jax.jit(one)(ltms[i], far.init_state(N), s[i], phi[i], keys[i], x[i])
+        for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(jax.tree.map(lambda v: v[i], packed))):
+            np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=1e-5, atol=1e-6)
