@@ -1,0 +1,261 @@
+"""envpool MiniGrid MultiRoom through its XLA interface, so that env steps run inside the jitted rollout.
+
+Same shape as `envs.atari`: a pool of S x N envs, an `EnvCarry` carried through the rollout and a
+`StepOut` per step with the same field names (a MiniGrid episode is a "game": no lives), plus
+`success`. The policy sees the 7x7x3 uint8 egocentric image (object, colour, state per cell); the
+7 actions are MiniGrid's (left, right, forward, pickup, drop, toggle, done).
+
+envpool facts this module relies on (checked against envpool 1.2.5 by tests/test_minigrid.py):
+* reward on reaching the goal at agent step t (t = 1 on the first step) is 1 - 0.9 t / max_steps, as
+  in MiniGrid, and 0 otherwise; max_steps = 20 x rooms: 40 for N2-S4, 120 for N4-S5 and N6;
+* an episode is truncated at t = max_steps. Reaching the goal ON step max_steps gives its reward 0.1
+  with terminated False, truncated True (MiniGrid reports terminated and truncated True). This
+  wrapper corrects it: `success` (reward > 0, only the goal gives reward in MultiRoom) counts as
+  terminal, so `terminated = terminated or success`;
+* `MiniGrid-MultiRoom-N4-S5-v0` has 6 rooms of size <= 5 (MiniGrid's legacy v0 configuration);
+* after a step that ended an episode, the NEXT step call resets that env (action ignored, reward 0,
+  first observation of a new episode): a "reset step", `valid` False;
+* envpool's room generator, unlike MiniGrid's, can put a door on a corner of the next room, which
+  then cannot be entered: many levels are unsolvable (about 30% of N2-S4, 67% of N6 and 84% of
+  N4-S5 layouts; `unsolvable_fraction` measures it on the host). This cannot be corrected inside
+  the XLA step; docs/minigrid.md discusses it.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from ..config import ConfigError
+
+MULTIROOM = ("MiniGrid-MultiRoom-N2-S4-v0", "MiniGrid-MultiRoom-N4-S5-v0", "MiniGrid-MultiRoom-N6-v0")
+"""MultiRoom ids envpool 1.2.5 registers."""
+
+OBS_SHAPE = (7, 7, 3)
+NUM_ACTIONS = 7
+
+
+def minigrid_envs() -> list[str]:
+    """MiniGrid ids envpool registers."""
+    from envpool.registration import registry
+
+    return sorted(k for k, v in registry.specs.items() if v[0] == "envpool.minigrid" and k.startswith("MiniGrid-"))
+
+
+def check_env(env_id: str) -> None:
+    """Stop with one sentence when envpool does not know the MiniGrid id."""
+    ids = minigrid_envs()
+    if env_id not in ids:
+        close = [e for e in ids if e.startswith(env_id[:18])]
+        hint = f" (did you mean {', '.join(close)}?)" if close else ""
+        raise ConfigError(f"unknown MiniGrid env {env_id!r}: envpool registers no {env_id}{hint}.")
+
+
+@struct.dataclass
+class EnvCarry:
+    """Per-env state carried through the jitted rollout (leading axis: all S x N envs)."""
+
+    obs: jax.Array
+    """[E, 7, 7, 3] uint8: what the agent sees now."""
+    first: jax.Array
+    """[E] bool: `obs` is the first observation of an episode."""
+    reset_step: jax.Array
+    """[E] bool: the last step ended an episode, so the next step call is envpool's reset step."""
+    game_start: jax.Array
+    """[E] bool: `obs` is the first observation of a new episode (same as `first` here)."""
+    score: jax.Array
+    """[E] float32: extrinsic return of the current episode so far."""
+    game_over: jax.Array
+    """[E] bool: the last step ended the episode."""
+
+
+@struct.dataclass
+class StepOut:
+    """What one env step returns to the rollout (leading axis E)."""
+
+    obs: jax.Array
+    """[E, 7, 7, 3] uint8: the next observation."""
+    reward: jax.Array
+    """[E] float32: extrinsic reward 1 - 0.9 t / max_steps on reaching the goal, else 0."""
+    done: jax.Array
+    """[E] bool: the episode ended (goal reached or truncated)."""
+    valid: jax.Array
+    """[E] bool: the action had an effect (False on envpool's reset step)."""
+    game_over: jax.Array
+    """[E] bool: same as `done` (no lives in MiniGrid)."""
+    game_score: jax.Array
+    """[E] float32: return of the episode that ended (0 where `game_over` is False)."""
+    game_length: jax.Array
+    """[E] int32: agent steps of the episode that ended (0 where `game_over` is False)."""
+    next_game_start: jax.Array
+    """[E] bool: the next observation is the first one of a new episode."""
+    terminated: jax.Array
+    """[E] bool: the goal was reached (no bootstrap); `done & ~terminated` is a time-limit truncation."""
+    success: jax.Array
+    """[E] bool: the goal was reached on this step."""
+
+
+@dataclass
+class MiniGridPool:
+    """One envpool pool of `num_envs` MiniGrid envs and its XLA step."""
+
+    env: Any
+    env_id: str
+    num_envs: int
+    num_actions: int
+    max_steps: int
+    xla_step: Callable
+    handle: Any
+
+    def reset(self) -> EnvCarry:
+        """Reset every env (host call) and return the carry for the first rollout."""
+        obs, _ = self.env.reset()
+        n = self.num_envs
+        return EnvCarry(
+            obs=jnp.asarray(obs["image"]),
+            first=jnp.ones(n, bool),
+            reset_step=jnp.zeros(n, bool),
+            game_start=jnp.ones(n, bool),
+            score=jnp.zeros(n, jnp.float32),
+            game_over=jnp.zeros(n, bool),
+        )
+
+    def step(self, handle: Any, carry: EnvCarry, actions: jax.Array) -> tuple[Any, EnvCarry, StepOut]:
+        """One env step inside jit: pure in (handle, carry, actions) as far as XLA is concerned."""
+        handle, (obs, reward, terminated, truncated, info) = self.xla_step(handle, actions.astype(jnp.int32))
+        reward = reward.astype(jnp.float32)
+        success = reward > 0
+        terminated = jnp.logical_or(terminated.astype(bool), success)
+        done = jnp.logical_or(terminated, truncated.astype(bool))
+        valid = jnp.logical_not(carry.reset_step)
+        score = carry.score + reward
+        out = StepOut(
+            obs=obs["image"],
+            reward=reward,
+            done=done,
+            valid=valid,
+            game_over=done,
+            game_score=jnp.where(done, score, 0.0),
+            game_length=jnp.where(done, info["elapsed_step"].astype(jnp.int32), 0),
+            next_game_start=carry.reset_step,
+            terminated=terminated,
+            success=success,
+        )
+        new = EnvCarry(
+            obs=obs["image"],
+            first=carry.reset_step,
+            reset_step=done,
+            game_start=carry.reset_step,
+            score=jnp.where(done, 0.0, score),
+            game_over=done,
+        )
+        return handle, new, out
+
+
+def make_pool(env_id: str, num_envs: int, seed: int) -> MiniGridPool:
+    """Build the pool (host call); `num_envs` is S x N for S packed seeds."""
+    import envpool
+
+    check_env(env_id)
+    env = envpool.make(env_id, env_type="gymnasium", num_envs=num_envs, batch_size=num_envs, seed=int(seed))
+    handle, _recv, _send, step = env.xla()
+    return MiniGridPool(
+        env=env,
+        env_id=env_id,
+        num_envs=num_envs,
+        num_actions=int(env.action_space.n),
+        max_steps=int(env.spec.config.max_episode_steps),
+        xla_step=step,
+        handle=handle,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Host-side level analysis (envpool's debug states: grid [width, height, (type, colour, state)])
+
+_DIRS = ((1, 0), (0, 1), (-1, 0), (0, -1))
+_PASSABLE = (1, 3, 4, 8)  # empty, floor, door, goal
+
+
+def _grid(state: Any) -> np.ndarray:
+    return np.asarray(state.grid).reshape(state.width, state.height, 3)
+
+
+def shortest_path(state: Any) -> list[tuple[int, int]] | None:
+    """Cells from the agent to the goal through empty cells and doors (BFS), None if unreachable.
+
+    Walls are never passable in MultiRoom and doors are closed but not locked, so None means the
+    level cannot be solved.
+    """
+    g = _grid(state)
+    start, goal = tuple(state.agent_pos), tuple(state.goal_pos)
+    prev: dict[tuple[int, int], Any] = {start: None}
+    queue = deque([start])
+    while queue:
+        c = queue.popleft()
+        if c == goal:
+            path = [c]
+            while prev[path[-1]] is not None:
+                path.append(prev[path[-1]])
+            return path[::-1]
+        for dx, dy in _DIRS:
+            n = (c[0] + dx, c[1] + dy)
+            if 0 <= n[0] < g.shape[0] and 0 <= n[1] < g.shape[1] and n not in prev and g[n][0] in _PASSABLE:
+                prev[n] = c
+                queue.append(n)
+    return None
+
+
+def solve_actions(state: Any) -> list[int] | None:
+    """Actions (turn, toggle closed doors, forward) that walk the shortest path to the goal."""
+    path = shortest_path(state)
+    if path is None:
+        return None
+    g = _grid(state)
+    acts, d = [], int(state.agent_dir)
+    for a, b in zip(path, path[1:]):
+        want = _DIRS.index((b[0] - a[0], b[1] - a[1]))
+        while d != want:
+            if (want - d) % 4 == 1:
+                acts.append(1)
+                d = (d + 1) % 4
+            else:
+                acts.append(0)
+                d = (d - 1) % 4
+        if g[b][0] == 4 and g[b][2] != 0:
+            acts.append(5)
+        acts.append(2)
+    return acts
+
+
+def unsolvable_fraction(env_id: str, num_levels: int = 500, seed: int = 0) -> float:
+    """Fraction of envpool's freshly reset levels whose goal cannot be reached (host call)."""
+    import envpool
+
+    env = envpool.make(env_id, env_type="gymnasium", num_envs=num_levels, seed=int(seed))
+    env.reset()
+    states = env.debug_states(list(range(num_levels)))
+    env.close()
+    return sum(shortest_path(s) is None for s in states) / num_levels
+
+
+__all__ = [
+    "EnvCarry",
+    "MULTIROOM",
+    "MiniGridPool",
+    "NUM_ACTIONS",
+    "OBS_SHAPE",
+    "StepOut",
+    "check_env",
+    "make_pool",
+    "minigrid_envs",
+    "shortest_path",
+    "solve_actions",
+    "unsolvable_fraction",
+]
