@@ -751,6 +751,7 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
 
     acc = MetricAccumulator()
     writer = JsonlWriter(metrics_path)
+    tb = _tensorboard(run_dir / "tb")
     bar = _Progress(trainer.num_calls, start_call, enabled=progress)
     t_last, steps_last, t0 = time.time(), None, time.time()
     status = 0
@@ -776,6 +777,10 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
                 rows = acc.rows(cfg, iteration, steps_per_iter, sps, now - t0)
                 for r in rows:
                     writer.write(r)
+                    if tb is not None:
+                        for k, v in r.items():
+                            if isinstance(v, (int, float)) and k not in ("seed", "step", "iteration"):
+                                tb.add_scalar(f"seed{r['seed']}/{k}", v, r["step"])
                 t_last, steps_last = now, done_calls
                 bar.update(done_calls, rows[0])
             if done_calls % cfg.checkpoint_every == 0 or done_calls == trainer.num_calls:
@@ -789,10 +794,21 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
     finally:
         bar.close()
         writer.close()
+        if tb is not None:
+            tb.close()
         ckpt.close()
         trainer.close()
         if status:
             raise SystemExit(status)
+
+
+def _tensorboard(path: Path):
+    """A TensorBoard writer into `runs/<name>/tb/` (tensorboardX), or None when it is not installed."""
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(str(path))
 
 
 class _Progress:

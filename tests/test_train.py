@@ -299,6 +299,7 @@ def test_resume_after_a_crash_continues_the_run(tmp_path, monkeypatch, capsys):
     rows_a = _rows(a / "metrics.jsonl")
     assert [r["iteration"] for r in rows_a] == [1, 2, 3, 4]
     assert json.loads((a / "config.json").read_text())["preset"] == "test"
+    assert any((a / "tb").iterdir())  # TensorBoard event file
 
     real_call = train.Trainer.call
     calls = {"n": 0}
