@@ -44,14 +44,16 @@ _M2 = np.uint32(0xC2B2AE35)
 
 @struct.dataclass
 class CountTable:
-    """Hash table of decaying visit counts (leading axis: slots)."""
+    """Hash table of decaying visit counts.
 
-    fingerprint: jax.Array
-    """[size] uint32: key of the observation in the slot, 0 when empty."""
-    count: jax.Array
-    """[size] float32: decayed count as of `last`."""
-    last: jax.Array
-    """[size] int32: clock value of the slot's last update."""
+    One uint32 array [size, 3] holds per slot (fingerprint, float32 bits of the count, clock of the
+    last update): a visit reads its probe window with one gather and writes one row with a
+    dynamic-update-slice, which XLA does in place inside a scan (three separate arrays with scatters
+    made XLA CPU copy the whole table on every visit).
+    """
+
+    slots: jax.Array
+    """[size, 3] uint32: (fingerprint, 0 when empty; count as float32 bits; last update clock)."""
     coef: jax.Array
     """[2, obs_bytes] uint32: hash coefficients (fixed by the table's seed)."""
     gamma: float = struct.field(pytree_node=False, default=1.0)
@@ -61,23 +63,31 @@ class CountTable:
 
     @property
     def size(self) -> int:
-        return int(self.count.shape[0])
+        return int(self.slots.shape[-2])
+
+    @property
+    def fingerprint(self) -> jax.Array:
+        return self.slots[..., 0]
+
+    @property
+    def count(self) -> jax.Array:
+        """Counts as of each slot's last update (not decayed to now)."""
+        return jax.lax.bitcast_convert_type(self.slots[..., 1], jnp.float32)
+
+    @property
+    def last(self) -> jax.Array:
+        return self.slots[..., 2].astype(jnp.int32)
 
 
 def init(size: int, obs_bytes: int, gamma: float = 1.0, probe: int = 8, seed: int = 0) -> CountTable:
     """An empty table of `size` slots for observations of `obs_bytes` bytes."""
     if size < probe:
         raise ValueError(f"table size {size} is smaller than the probe window {probe}")
+    if not 0.0 < gamma <= 1.0:
+        raise ValueError(f"decay gamma must be in (0, 1], got {gamma}")
     rng = np.random.default_rng(np.random.SeedSequence([0xC0DE, seed]))
     coef = rng.integers(0, 2**32, size=(2, obs_bytes), dtype=np.uint64).astype(np.uint32) | np.uint32(1)
-    return CountTable(
-        fingerprint=jnp.zeros(size, jnp.uint32),
-        count=jnp.zeros(size, jnp.float32),
-        last=jnp.zeros(size, jnp.int32),
-        coef=jnp.asarray(coef),
-        gamma=float(gamma),
-        probe=int(probe),
-    )
+    return CountTable(slots=jnp.zeros((size, 3), jnp.uint32), coef=jnp.asarray(coef), gamma=float(gamma), probe=int(probe))
 
 
 def _fmix32(h: jax.Array) -> jax.Array:
@@ -107,28 +117,16 @@ def _obs_ndim(obs: jax.Array, n: int) -> int:
     raise ValueError(f"observation of shape {obs.shape} has no trailing block of {n} bytes")
 
 
-def _decay(table: CountTable, count: jax.Array, last: jax.Array, t: jax.Array) -> jax.Array:
-    if table.gamma == 1.0:
-        return count
-    dt = (t - last).astype(jnp.float32)
-    return count * jnp.exp(dt * jnp.float32(np.log(table.gamma)))
-
-
-def _window(table: CountTable, h1: jax.Array) -> jax.Array:
-    return ((h1 % jnp.uint32(table.size)).astype(jnp.int32) + jnp.arange(table.probe, dtype=jnp.int32)) % table.size
-
-
-def _find(table: CountTable, h1: jax.Array, fp: jax.Array, t: jax.Array):
-    """Slot a visit of (h1, fp) at clock t uses, whether it is found, and whether it evicts."""
-    idx = _window(table, h1)
-    keys = table.fingerprint[idx]
-    hit = keys == fp
-    empty = keys == 0
-    decayed = _decay(table, table.count[idx], table.last[idx], t)
-    found = jnp.any(hit)
-    has_empty = jnp.any(empty)
-    slot = jnp.where(found, idx[jnp.argmax(hit)], jnp.where(has_empty, idx[jnp.argmax(empty)], idx[jnp.argmin(decayed)]))
-    return slot, found, jnp.logical_not(jnp.logical_or(found, has_empty))
+def _window(table: CountTable, h1: jax.Array, t: jax.Array):
+    """Slot indices of the probe window of home hash h1 and their (keys, counts decayed to t)."""
+    idx = ((h1 % jnp.uint32(table.size)).astype(jnp.int32) + jnp.arange(table.probe, dtype=jnp.int32)) % table.size
+    rows = table.slots[idx]
+    keys = rows[:, 0]
+    count = jax.lax.bitcast_convert_type(rows[:, 1], jnp.float32)
+    if table.gamma != 1.0:
+        dt = (t - rows[:, 2].astype(jnp.int32)).astype(jnp.float32)
+        count = count * jnp.exp(dt * jnp.float32(np.log(table.gamma)))
+    return idx, keys, count
 
 
 def visit(table: CountTable, obs: jax.Array, t: jax.Array, mask: jax.Array | None = None):
@@ -144,20 +142,24 @@ def visit(table: CountTable, obs: jax.Array, t: jax.Array, mask: jax.Array | Non
     if mask is None:
         mask = jnp.ones(h1.shape, bool)
 
-    def one(tab: CountTable, x):
+    def one(slots: jax.Array, x):
         a, f, m = x
-        slot, found, evict = _find(tab, a, f, t)
-        old = jnp.where(found, _decay(tab, tab.count[slot], tab.last[slot], t), 0.0)
+        idx, keys, decayed = _window(table.replace(slots=slots), a, t)
+        hit = keys == f
+        empty = keys == 0
+        found = jnp.any(hit)
+        has_empty = jnp.any(empty)
+        j = jnp.where(found, jnp.argmax(hit), jnp.where(has_empty, jnp.argmax(empty), jnp.argmin(decayed)))
+        old = jnp.where(found, decayed[j], 0.0)
         new = old + 1.0
-        tab = tab.replace(
-            fingerprint=tab.fingerprint.at[slot].set(jnp.where(m, f, tab.fingerprint[slot])),
-            count=tab.count.at[slot].set(jnp.where(m, new, tab.count[slot])),
-            last=tab.last.at[slot].set(jnp.where(m, t, tab.last[slot])),
-        )
-        return tab, (jnp.where(m, new, old), jnp.logical_and(evict, m))
+        row = jnp.stack([f, jax.lax.bitcast_convert_type(new, jnp.uint32), t.astype(jnp.uint32)])
+        row = jnp.where(m, row, slots[idx[j]])
+        slots = jax.lax.dynamic_update_slice(slots, row[None], (idx[j], jnp.int32(0)))
+        evict = jnp.logical_not(jnp.logical_or(found, has_empty))
+        return slots, (jnp.where(m, new, old), jnp.logical_and(evict, m))
 
-    table, (counts, evicted) = jax.lax.scan(one, table, (h1, fp, mask))
-    return table, counts, evicted
+    slots, (counts, evicted) = jax.lax.scan(one, table.slots, (h1, fp, mask))
+    return table.replace(slots=slots), counts, evicted
 
 
 def reward(counts: jax.Array) -> jax.Array:
@@ -171,10 +173,9 @@ def lookup(table: CountTable, obs: jax.Array, t: jax.Array) -> jax.Array:
     h1, fp = hash_obs(table.coef, obs)
 
     def one(a, f):
-        idx = _window(table, a)
-        hit = table.fingerprint[idx] == f
-        slot = idx[jnp.argmax(hit)]
-        return jnp.where(jnp.any(hit), _decay(table, table.count[slot], table.last[slot], t), 0.0)
+        _, keys, decayed = _window(table, a, t)
+        hit = keys == f
+        return jnp.where(jnp.any(hit), decayed[jnp.argmax(hit)], 0.0)
 
     return jax.vmap(one)(h1, fp)
 

@@ -122,3 +122,21 @@ def test_mask_reward_hash_and_vmap_over_seeds():
 def test_table_smaller_than_probe_is_refused():
     with pytest.raises(ValueError, match="smaller than the probe"):
         counts.init(4, 2, probe=8)
+
+
+def test_visits_update_a_large_table_in_place():
+    """A visit costs about the same in a 2^20-slot table as in a 2^10 one (no whole-table copy)."""
+    import time
+
+    obs = jnp.asarray(np.random.default_rng(0).integers(0, 11, size=(100, 16, 7, 7, 3), dtype=np.uint8))
+    xs = (obs, jnp.arange(100, dtype=jnp.int32))
+    took = {}
+    for size in (1 << 10, 1 << 20):
+        tab = counts.init(size, 147, gamma=0.999)
+        f = jax.jit(lambda tab, xs: jax.lax.scan(lambda tb, x: counts.visit(tb, x[0], x[1])[:2], tab, xs))
+        jax.block_until_ready(f(tab, xs))
+        t0 = time.perf_counter()
+        jax.block_until_ready(f(tab, xs))
+        took[size] = time.perf_counter() - t0
+    # Copying 12 MiB per visit would make the large table ~100x slower.
+    assert took[1 << 20] < 10 * took[1 << 10] + 0.05, took
