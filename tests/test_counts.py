@@ -11,17 +11,9 @@ from farc_jax import counts
 @pytest.fixture(scope="module")
 def trajectory():
     """2000 egocentric views of a random policy in MultiRoom-N6 (4 envs x 500 steps, host steps)."""
-    import envpool
+    from farc_jax.envs.minigrid import record_views
 
-    env = envpool.make("MiniGrid-MultiRoom-N6-v0", env_type="gymnasium", num_envs=4, seed=0)
-    obs, _ = env.reset()
-    rng = np.random.default_rng(0)
-    views = [obs["image"]]
-    for _ in range(499):
-        obs, *_ = env.step(rng.integers(0, 7, size=4))
-        views.append(obs["image"])
-    env.close()
-    return np.stack(views).reshape(-1, 7, 7, 3)
+    return record_views("MiniGrid-MultiRoom-N6-v0", 4, 500, seed=0)
 
 
 def test_table_counts_equal_an_exact_dict(trajectory):
@@ -119,9 +111,19 @@ def test_mask_reward_hash_and_vmap_over_seeds():
     np.testing.assert_allclose(np.asarray(c), [[1, 2], [1, 1]])
 
 
-def test_table_smaller_than_probe_is_refused():
+def test_bad_tables_are_refused():
     with pytest.raises(ValueError, match="smaller than the probe"):
         counts.init(4, 2, probe=8)
+    with pytest.raises(ValueError, match="gamma must be in"):
+        counts.init(64, 2, gamma=1.5)
+
+
+def test_command_line_report(capsys):
+    import json
+
+    counts.main(["--env", "MiniGrid-MultiRoom-N2-S4-v0", "--envs", "2", "--steps", "100", "--size", "256"])
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["visits"] == 200 and rep["size"] == 256 and 0 <= rep["collision_rate"] < 1
 
 
 def test_visits_update_a_large_table_in_place():

@@ -245,6 +245,22 @@ def unsolvable_fraction(env_id: str, num_levels: int = 500, seed: int = 0) -> fl
     return sum(shortest_path(s) is None for s in states) / num_levels
 
 
+def record_views(env_id: str, num_envs: int, steps: int, seed: int = 0) -> np.ndarray:
+    """Egocentric views [steps * num_envs, 7, 7, 3] of a uniform random policy (host steps)."""
+    import envpool
+
+    check_env(env_id)
+    env = envpool.make(env_id, env_type="gymnasium", num_envs=num_envs, seed=int(seed))
+    obs, _ = env.reset()
+    rng = np.random.default_rng(seed)
+    views = [obs["image"]]
+    for _ in range(steps - 1):
+        obs, *_ = env.step(rng.integers(0, NUM_ACTIONS, size=num_envs))
+        views.append(obs["image"])
+    env.close()
+    return np.stack(views).reshape((-1,) + OBS_SHAPE)
+
+
 __all__ = [
     "EnvCarry",
     "MULTIROOM",
@@ -255,6 +271,7 @@ __all__ = [
     "check_env",
     "make_pool",
     "minigrid_envs",
+    "record_views",
     "shortest_path",
     "solve_actions",
     "unsolvable_fraction",
