@@ -113,6 +113,41 @@ def test_envpool_generates_unsolvable_levels():
     assert mg.unsolvable_fraction("MiniGrid-MultiRoom-N6-v0", num_levels=200, seed=0) > 0.4
 
 
+def test_a_dead_end_door_really_blocks_the_agent():
+    """Walk into a dead-end door of an unsolvable level: no move leaves it except back."""
+    import envpool
+
+    env = envpool.make("MiniGrid-MultiRoom-N2-S4-v0", env_type="gymnasium", num_envs=1, seed=1)
+    env.reset()
+    for _ in range(20):
+        state = env.debug_states([0])[0]
+        doors = mg.dead_end_doors(state)
+        if mg.shortest_path(state) is None and doors and mg.shortest_path(state, doors[0]) is not None:
+            break
+        for _ in range(41):  # no-ops to the limit, then the reset step
+            env.step(np.array([DONE]))
+    else:
+        pytest.fail("no unsolvable level with a reachable dead-end door in 20 levels")
+    path = mg.shortest_path(state, doors[0])
+
+    def act(*actions):
+        for a in actions:
+            _, _, te, tr, info = env.step(np.array([a]))
+            assert not (te[0] or tr[0])  # all within one episode
+        return tuple(info["agent_pos"][0])
+
+    assert act(*mg.solve_actions(state, doors[0])) == doors[0]
+    reached = set()
+    for _ in range(4):  # face each direction in turn and try to step forward
+        pos = act(2)
+        reached.add(pos)
+        if pos != doors[0]:
+            assert act(0, 0, 2, 0, 0) == doors[0]  # step back in, facing the same way
+        act(1)
+    env.close()
+    assert reached <= {doors[0], path[-2]}
+
+
 def test_episode_statistics_inside_jit():
     pool = mg.make_pool("MiniGrid-MultiRoom-N2-S4-v0", 4, seed=1)
     carry = pool.reset()

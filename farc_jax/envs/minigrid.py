@@ -187,14 +187,15 @@ def _grid(state: Any) -> np.ndarray:
     return np.asarray(state.grid).reshape(state.width, state.height, 3)
 
 
-def shortest_path(state: Any) -> list[tuple[int, int]] | None:
-    """Cells from the agent to the goal through empty cells and doors (BFS), None if unreachable.
+def shortest_path(state: Any, target: tuple[int, int] | None = None) -> list[tuple[int, int]] | None:
+    """Cells from the agent to `target` (default: the goal) through empty cells and doors (BFS).
 
-    Walls are never passable in MultiRoom and doors are closed but not locked, so None means the
-    level cannot be solved.
+    None if unreachable. Walls are never passable in MultiRoom and doors are closed but not locked,
+    so None for the goal means the level cannot be solved.
     """
     g = _grid(state)
-    start, goal = tuple(state.agent_pos), tuple(state.goal_pos)
+    start = tuple(state.agent_pos)
+    goal = tuple(state.goal_pos) if target is None else tuple(target)
     prev: dict[tuple[int, int], Any] = {start: None}
     queue = deque([start])
     while queue:
@@ -212,9 +213,9 @@ def shortest_path(state: Any) -> list[tuple[int, int]] | None:
     return None
 
 
-def solve_actions(state: Any) -> list[int] | None:
-    """Actions (turn, toggle closed doors, forward) that walk the shortest path to the goal."""
-    path = shortest_path(state)
+def solve_actions(state: Any, target: tuple[int, int] | None = None) -> list[int] | None:
+    """Actions (turn, toggle closed doors, forward) that walk the shortest path to `target` (goal)."""
+    path = shortest_path(state, target)
     if path is None:
         return None
     g = _grid(state)
@@ -232,6 +233,16 @@ def solve_actions(state: Any) -> list[int] | None:
             acts.append(5)
         acts.append(2)
     return acts
+
+
+def dead_end_doors(state: Any) -> list[tuple[int, int]]:
+    """Doors with walls on three sides: placed on a corner of the next room, they lead nowhere."""
+    g = _grid(state)
+    out = []
+    for x, y in np.argwhere(g[..., 0] == 4):
+        if sum(g[x + dx, y + dy, 0] != 2 for dx, dy in _DIRS) < 2:
+            out.append((int(x), int(y)))
+    return out
 
 
 def unsolvable_fraction(env_id: str, num_levels: int = 500, seed: int = 0) -> float:
@@ -269,6 +280,7 @@ __all__ = [
     "OBS_SHAPE",
     "StepOut",
     "check_env",
+    "dead_end_doors",
     "make_pool",
     "minigrid_envs",
     "record_views",
