@@ -252,7 +252,7 @@ def _small() -> TrainConfig:
         env=EnvConfig(num_envs=8),
         ppo=PPOConfig(policy="lstm", hidden=256, lr=2.5e-4),
         rnd=RNDConfig(channels=(16, 32, 32), width=256),
-        far=FARConfig(capacity=32),
+        far=FARConfig(capacity=32, rho=5.0),
         total_frames=200_000,
         iters_per_call=2,
         checkpoint_every=10,
