@@ -12,7 +12,7 @@ ARGS   ?=
 SPEC   ?= experiments/sweeps/smoke.toml
 RUNS   ?= runs/smoke
 
-.PHONY: install test toy toy-bench rooms bench-ltm sweep report atari clean
+.PHONY: install test toy toy-bench rooms bench bench-ltm sweep report atari clean
 
 install: $(STAMP)
 
@@ -33,6 +33,9 @@ toy-bench: $(STAMP)
 
 rooms: $(STAMP)
 	$(PY) -m farc_jax.cli rooms $(ARGS)
+
+bench: $(STAMP)
+	$(PY) -m farc_jax.cli bench $(ARGS)
 
 bench-ltm: $(STAMP)
 	$(PY) -m farc_jax.bench_ltm $(ARGS)
