@@ -45,7 +45,7 @@ class BenchConfig:
     methods: tuple[str, ...] = ("ppo", "rnd", "far")
     """Methods timed."""
     iterations: int = 4
-    """Timed iterations per method (after one warm-up call that compiles), taken round robin."""
+    """Timed iterations per method (after one warm-up call that compiles)."""
     env_steps: int = 512
     """Random-action steps per env for the environment ceiling."""
     ltm_capacities: tuple[int, ...] = (100, 400, 800, 1600)
@@ -110,33 +110,37 @@ def env_ceiling(cfg: BenchConfig) -> dict:
 
 
 def time_trainers(cfg: BenchConfig) -> dict:
-    """Compile every method's trainer, then time their iterations round robin.
+    """Per method: build and compile its trainer, time `iterations` calls, close its env pool.
 
-    Alternating the methods spreads the machine's changing load over all of them alike, so their
-    ratios stay fair on a shared machine.
+    One trainer at a time, so that only one envpool pool is open at once (several open pools in
+    one process have hung here). The load is printed beside the figures: run on a quiet machine.
     """
     from .train import make_train
 
-    trainers, states, res = {}, {}, {}
+    res = {}
     for m in cfg.methods:
-        print(f"bench: compiling the {m} trainer", flush=True)
-        trainers[m] = make_train(train_config(cfg, m))
-        states[m] = trainers[m].init()
+        print(f"bench: {m} trainer", flush=True)
+        trainer = make_train(train_config(cfg, m))
+        state = trainer.init()
         t0 = time.perf_counter()
-        states[m], _ = trainers[m].call(states[m])
-        res[m] = {"first_call_s": time.perf_counter() - t0, "iteration_s_all": [], "peak_rss_gb": peak_rss_gb()}
-    for i in range(cfg.iterations):
-        for m in cfg.methods:
+        state, _ = trainer.call(state)  # compiles
+        first = time.perf_counter() - t0
+        times = []
+        for _ in range(cfg.iterations):
             t = time.perf_counter()
-            states[m], _ = trainers[m].call(states[m])
-            res[m]["iteration_s_all"].append(time.perf_counter() - t)
-        print("  round", i + 1, {m: round(res[m]["iteration_s_all"][-1], 2) for m in cfg.methods}, flush=True)
-    for m in cfg.methods:
-        trainers[m].close()
-        r = res[m]
-        r["iteration_s"] = float(np.median(r["iteration_s_all"]))
-        r["steps_per_s"] = cfg.num_envs * cfg.rollout_len / r["iteration_s"]
-        r["compile_s"] = r["first_call_s"] - r["iteration_s"]
+            state, _ = trainer.call(state)
+            times.append(time.perf_counter() - t)
+        trainer.close()
+        per_iter = float(np.median(times))
+        res[m] = {
+            "iteration_s": per_iter,
+            "iteration_s_all": times,
+            "steps_per_s": cfg.num_envs * cfg.rollout_len / per_iter,
+            "compile_s": first - per_iter,
+            "peak_rss_gb": peak_rss_gb(),
+            "load_average": round(os.getloadavg()[0], 2),
+        }
+        print(f"  {res[m]['steps_per_s']:.1f} steps/s, {per_iter:.2f} s/iteration, compile {first - per_iter:.1f} s", flush=True)
     return res
 
 
@@ -163,7 +167,7 @@ def write_markdown(path: Path, res: dict) -> None:
         f"Config: {c['game']}, {c['num_envs']} envs x {c['rollout_len']} steps, {c['policy']} policy, "
         f"{'full-size' if c['full_nets'] else 'small'} nets, LTM capacity {c['capacity']}.",
         "",
-        "Trainer iterations are timed round robin over the methods; medians.",
+        "Trainer iterations: median of the timed calls after the compiling one; one method at a time.",
         "",
         "| what | steps/s | ratio to env ceiling | s / iteration | compile s |",
         "|---|---|---|---|---|",
