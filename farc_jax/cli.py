@@ -13,7 +13,6 @@ COMMANDS = {
     "toy": ("farc_jax.toy", "grid-toy forgetting experiment (paper Fig. 2)"),
     "rooms": ("farc_jax.rooms", "heterogeneous rooms toy: RND vs FARCuriosity forgetting and fragment quality"),
     "train": ("farc_jax.train", "train PPO, RND or FARCuriosity on an Atari game"),
-    "minigrid": ("farc_jax.minigrid", "count-based exploration with decaying counts on MiniGrid"),
     "sweep": ("farc_jax.sweep", "expand a sweep spec into runs and launch them locally or on SLURM"),
     "report": ("farc_jax.report", "tables and figures of the paper from run directories"),
     "bench": ("farc_jax.bench", "throughput, FAR overhead and LTM cost benchmarks"),
