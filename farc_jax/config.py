@@ -94,6 +94,13 @@ class EnvConfig:
     envpool id when suite is minigrid."""
     num_envs: int = 8
     """Parallel environments per seed."""
+    minigrid_backend: Literal["jax", "envpool"] = "jax"
+    """MiniGrid only. jax: MultiRoom written in JAX on levels made by MiniGrid's own generator (every
+    level solvable; envs/multiroom.py); envpool: envpool's XLA step (its generator makes many levels
+    that cannot be solved, docs/minigrid.md)."""
+    num_levels: int = 20_000
+    """MiniGrid jax backend: levels generated once per run (MiniGrid's generator, about 1 ms each);
+    every reset draws one of them uniformly."""
     episodic_life: bool = True
     """End an episode for the agent at every life loss (the score keeps counting)."""
     reward_clip: bool = True
@@ -258,6 +265,9 @@ class TrainConfig:
             _check(self.method in ("ppo", "count"),
                    f"method {self.method} needs Atari frames; on MiniGrid use ppo or count.")
             _check(self.ppo.policy == "grid", f"MiniGrid needs ppo.policy grid, got {self.ppo.policy!r}.")
+            _check(self.env.minigrid_backend in ("jax", "envpool"),
+                   f"env.minigrid_backend must be jax or envpool, got {self.env.minigrid_backend!r}.")
+            _check(self.env.num_levels >= 1, f"env.num_levels must be at least 1, got {self.env.num_levels}.")
         else:
             _check(self.ppo.policy != "grid", "ppo.policy grid is for MiniGrid (env.suite minigrid).")
         if self.method == "count":
@@ -317,7 +327,7 @@ def _minigrid() -> TrainConfig:
         method="count",
         env=EnvConfig(suite="minigrid", game="MiniGrid-MultiRoom-N6-v0", num_envs=16),
         ppo=PPOConfig(
-            policy="grid", hidden=64, lr=2.5e-4, max_grad_norm=0.5, clip_eps=0.2, ent_coef=0.01,
+            policy="grid", hidden=64, lr=1e-3, max_grad_norm=0.5, clip_eps=0.2, ent_coef=0.01,
             vf_coef=0.5, gamma_ext=0.99, gamma_int=0.99, int_episodic=False, ext_adv_coef=2.0, int_adv_coef=0.2,
         ),
         count=CountConfig(gamma=1.0, table_size=1 << 21),
@@ -334,7 +344,7 @@ def _minigrid_test() -> TrainConfig:
     cfg = _minigrid()
     return replace(
         cfg,
-        env=replace(cfg.env, game="MiniGrid-MultiRoom-N2-S4-v0", num_envs=4),
+        env=replace(cfg.env, game="MiniGrid-MultiRoom-N2-S4-v0", num_envs=4, num_levels=64),
         ppo=replace(cfg.ppo, hidden=16, num_minibatches=2, num_epochs=1),
         count=CountConfig(table_size=1 << 12),
         rollout_len=8,

@@ -1,6 +1,8 @@
 """`farc minigrid`: count-based exploration with decaying counts on MiniGrid MultiRoom (paper Fig. 3).
 
-One configuration is one `farc train` run of the `minigrid` preset with its seeds packed in one process:
+One configuration is one `farc train` run of the `minigrid` preset with its seeds packed in one process,
+on the JAX MultiRoom with MiniGrid's level generator (`--backend jax`, the default) or on envpool's
+MultiRoom (`--backend envpool`, whose generator makes many unsolvable levels, docs/minigrid.md):
 PPO with the intrinsic reward 1/sqrt(N(o)) of decaying visit counts (`--gamma 0.999 | 0.9995 | 1`) or
 plain PPO (`--gamma ppo`). `--fig3` runs all four. Runs live in `<out>/runs/<label>/` (metrics.jsonl,
 config.json, checkpoints); a finished run is reused, an interrupted one resumes. After every command
@@ -9,8 +11,7 @@ the results of all runs found under `<out>/runs/` are gathered into
 * `<out>/curves.csv`: gamma,seed,step,episodic_return,first_obs_intrinsic (one row per metric line);
 * `<out>/fig3.png`: intrinsic reward of the first observation of each episode, and the extrinsic
   return, over training (mean over seeds, the band spans the seeds), with the shortest-path return
-  of the env's levels as the ceiling any policy can reach (envpool generates unsolvable levels,
-  docs/minigrid.md);
+  of the backend's levels as the ceiling any policy can reach;
 * `<out>/config.json`: the experiment's settings, the ceiling, and every run's wall time.
 """
 
@@ -62,7 +63,8 @@ def run_config(args: argparse.Namespace, gamma: str) -> TrainConfig:
     cfg = replace(
         cfg,
         method="ppo" if gamma == "ppo" else "count",
-        env=replace(cfg.env, game=args.env_id, num_envs=args.num_envs),
+        env=replace(cfg.env, game=args.env_id, num_envs=args.num_envs, minigrid_backend=args.backend,
+                    num_levels=args.levels),
         count=cfg.count if gamma == "ppo" else replace(cfg.count, gamma=float(gamma)),
         num_seeds=args.seeds,
         seed=args.seed,
@@ -210,24 +212,36 @@ def plot_fig3(path: Path, rows: list[dict], ceiling: float | None, env_id: str, 
     plt.close(fig)
 
 
-def gather(args: argparse.Namespace, log=print) -> None:
-    """Write curves.csv, fig3.png and config.json from every run under `args.out`."""
+def ceiling(args: argparse.Namespace, num_levels: int = 500) -> float:
+    """Mean shortest-path return over `num_levels` levels of the chosen backend: the best any policy
+    can average (envpool's unsolvable levels count 0)."""
+    if args.backend == "jax":
+        from .envs import multiroom
+
+        bank = multiroom.make_bank(args.env_id, min(num_levels, args.levels), args.seed)
+        return multiroom.oracle_return(bank, num_levels)
     from .envs import minigrid as mg
 
+    return mg.oracle_return(args.env_id, num_levels=num_levels, seed=args.seed)
+
+
+def gather(args: argparse.Namespace, log=print) -> None:
+    """Write curves.csv, fig3.png and config.json from every run under `args.out`."""
     out = Path(args.out)
     rows, runs = collect(out)
     if not rows:
         log(f"no runs under {out / 'runs'} yet.")
         return
     write_curves(out / "curves.csv", rows)
-    ceiling = mg.oracle_return(args.env_id, num_levels=500, seed=args.seed) if args.ceiling else None
-    plot_fig3(out / "fig3.png", rows, ceiling, args.env_id)
+    top = ceiling(args) if args.ceiling else None
+    plot_fig3(out / "fig3.png", rows, top, f"{args.env_id} ({args.backend})")
     example = run_config(args, "1.0")
     save_config(out, {
         "experiment": "paper Sec. 3.4 / Fig. 3: decaying visit counts on MiniGrid MultiRoom",
-        "env_id": args.env_id, "steps_per_seed": args.steps, "seeds": args.seeds, "base_seed": args.seed,
+        "env_id": args.env_id, "backend": args.backend, "num_levels": args.levels if args.backend == "jax" else None,
+        "steps_per_seed": args.steps, "seeds": args.seeds, "base_seed": args.seed,
         "num_envs": args.num_envs, "gamma_unit": "one training iteration (rollout + PPO update)",
-        "shortest_path_return": ceiling, "trainer_config_gamma_1": to_dict(example), "runs": runs,
+        "shortest_path_return": top, "trainer_config_gamma_1": to_dict(example), "runs": runs,
     })
     log(f"wrote {out / 'curves.csv'}, {out / 'fig3.png'}, {out / 'config.json'}")
     for g, info in runs.items():
@@ -262,7 +276,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, default=3, help="seeds packed in one process (default 3)")
     p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
     p.add_argument("--num-envs", type=int, default=16, help="envs per seed (default 16)")
-    p.add_argument("--env-id", default="MiniGrid-MultiRoom-N6-v0", help="envpool MiniGrid id")
+    p.add_argument("--env-id", default="MiniGrid-MultiRoom-N6-v0", help="MiniGrid MultiRoom id")
+    p.add_argument("--backend", choices=("jax", "envpool"), default="jax",
+                   help="jax: MultiRoom in JAX on MiniGrid's own levels (default); envpool: envpool's MultiRoom")
+    p.add_argument("--levels", type=int, default=20_000, help="jax backend: levels in the bank (default 20000)")
     p.add_argument("--out", default="results/minigrid", help="output folder (default results/minigrid)")
     p.add_argument("--restart", action="store_true", help="discard existing runs of the chosen configurations")
     p.add_argument("--gather-only", action="store_true", help="only rewrite curves.csv, fig3.png, config.json")
@@ -271,13 +288,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .envs import minigrid as mg
+    from . import envs
 
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
     args.progress = sys.stdout.isatty()
     try:
-        mg.check_env(args.env_id)
+        envs.check(run_config(args, "ppo").env)
         gammas = list(RUN_ORDER) if args.fig3 else [parse_gamma(args.gamma)]
         for g in gammas:
             run_config(args, g)  # every config is checked before the first run starts

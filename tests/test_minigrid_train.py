@@ -1,5 +1,5 @@
-"""The trainer on MiniGrid with decaying visit counts (method `count`), through the real envpool XLA
-path: the intrinsic rewards equal an exact dict of eagerly decayed counts, decay raises the first
+"""The trainer on MiniGrid with decaying visit counts (method `count`), on the default JAX MultiRoom
+(envpool's backend where said): the intrinsic rewards equal an exact dict of eagerly decayed counts, decay raises the first
 observation's intrinsic reward, and `farc minigrid` writes its results."""
 
 import csv
@@ -53,7 +53,9 @@ def test_count_rewards_equal_an_eager_dict_over_iterations():
 
 
 def _first_obs_intrinsic(gamma, iterations=24):
-    cfg = _cfg(rollout_len=20, count=replace(preset("minigrid-test").count, gamma=gamma))
+    base = preset("minigrid-test")
+    # Few levels, so that the first views recur as in every MultiRoom (the start room looks alike).
+    cfg = _cfg(rollout_len=20, env=replace(base.env, num_levels=8), count=replace(base.count, gamma=gamma))
     tr = train.make_train(cfg)
     state = tr.init()
     vals = []
@@ -83,8 +85,13 @@ def test_minigrid_config_errors():
         _cfg(method="far").validate()
     with pytest.raises(ConfigError, match="count.gamma"):
         _cfg(count=replace(preset("minigrid-test").count, gamma=1.5)).validate()
+    bad = replace(preset("minigrid-test").env, game="MiniGrid-MultiRom-N6-v0")
+    with pytest.raises(ConfigError, match="runs MultiRoom only"):
+        train.make_train(_cfg(env=bad))
     with pytest.raises(ConfigError, match="unknown MiniGrid env"):
-        train.make_train(_cfg(env=replace(preset("minigrid-test").env, game="MiniGrid-MultiRom-N6-v0")))
+        train.make_train(_cfg(env=replace(bad, minigrid_backend="envpool")))
+    with pytest.raises(ConfigError, match="minigrid_backend"):
+        _cfg(env=replace(bad, minigrid_backend="gym")).validate()
     with pytest.raises(ConfigError, match="--gamma"):
         minigrid.parse_gamma("0")
     assert minigrid.parse_gamma("1") == "1.0" and minigrid.parse_gamma("PPO") == "ppo"
@@ -115,28 +122,31 @@ def test_farc_minigrid_writes_curves_figure_and_config(tmp_path, capsys):
 
 
 
-def _distinct_views(int_adv_coef, steps=100_000):
+def _goal_return(method, steps=800_000):
+    """Extrinsic return collected over training on N4-S5 (6 rooms of size <= 5), per seed."""
     base = preset("minigrid")
     cfg = replace(
         base,
-        env=replace(base.env, game="MiniGrid-MultiRoom-N2-S4-v0", num_envs=8),
-        ppo=replace(base.ppo, int_adv_coef=int_adv_coef),
-        count=replace(base.count, table_size=1 << 16),
+        method=method,
+        env=replace(base.env, game="MiniGrid-MultiRoom-N4-S5-v0", num_levels=2000),
+        count=replace(base.count, table_size=1 << 19),
         num_seeds=2,
         total_frames=steps,
-        iters_per_call=4,
     )
     tr = train.make_train(cfg)
     state = tr.init()
+    total = np.zeros(cfg.num_seeds)
     for _ in range(tr.num_calls):
         state, m = tr.call(state)
+        total += np.asarray(m["sum_return"])
     tr.close()
-    return np.asarray(m["last_table_load"]) * (1 << 16)
+    return total
 
 
-def test_counts_drive_exploration_on_a_small_multiroom():
-    """With gamma = 1 the count bonus makes the agent see many more distinct views than PPO does
-    (PPO here = the same trainer with the intrinsic advantage weighted 0: its table only watches)."""
-    curious = _distinct_views(0.2)
-    plain = _distinct_views(0.0)
-    assert curious.min() > 1.2 * plain.max(), (curious, plain)
+def test_counts_beat_ppo_on_a_small_multiroom():
+    """gamma = 1 against plain PPO, same preset, 800k steps per seed on N4-S5: the goal is six rooms
+    away and 120 steps allow little detour. PPO never reaches it; the count agent does, on every seed."""
+    curious = _goal_return("count")
+    plain = _goal_return("ppo")
+    print(f"return collected over training, count gamma=1: {curious}, PPO: {plain}")
+    assert curious.min() > max(1.0, 3.0 * plain.max()), (curious, plain)

@@ -1,7 +1,7 @@
 """Env suites behind one interface: `make_pool(env_cfg, num_envs, seed)` and `check(env_cfg)`.
 
 Each pool has `reset() -> EnvCarry`, `step(handle, carry, actions) -> (handle, carry, StepOut)` (inside
-jit), `handle`, `num_envs`, `num_actions` and `obs_shape`; the structures are `envs.common`'s.
+jit), `handle` (envpool's, or the JAX env's state), `num_envs`, `num_actions` and `obs_shape`; the structures are `envs.common`'s.
 """
 
 from __future__ import annotations
@@ -11,7 +11,11 @@ from ..config import EnvConfig
 
 def check(cfg: EnvConfig) -> None:
     """Stop with one sentence when envpool does not know the game / env id of `cfg`."""
-    if cfg.suite == "minigrid":
+    if cfg.suite == "minigrid" and cfg.minigrid_backend == "jax":
+        from . import multiroom
+
+        multiroom.check_env(cfg.game)
+    elif cfg.suite == "minigrid":
         from . import minigrid
 
         minigrid.check_env(cfg.game)
@@ -22,7 +26,11 @@ def check(cfg: EnvConfig) -> None:
 
 
 def make_pool(cfg: EnvConfig, num_envs: int, seed: int):
-    """The envpool pool of `num_envs` envs (S x N for S packed seeds) of `cfg`'s suite."""
+    """The pool of `num_envs` envs (S x N for S packed seeds) of `cfg`'s suite."""
+    if cfg.suite == "minigrid" and cfg.minigrid_backend == "jax":
+        from . import multiroom
+
+        return multiroom.make_pool(cfg.game, num_envs, seed, cfg.num_levels)
     if cfg.suite == "minigrid":
         from . import minigrid
 

@@ -59,6 +59,9 @@ class AtariPool:
         obs, _ = self.env.reset()
         return EnvCarry.fresh(obs)
 
+    def close(self) -> None:
+        self.env.close()
+
     def step(self, handle: Any, carry: EnvCarry, actions: jax.Array) -> tuple[Any, EnvCarry, StepOut]:
         """One env step inside jit: pure in (handle, carry, actions) as far as XLA is concerned."""
         handle, (obs, reward, terminated, truncated, info) = self.xla_step(handle, actions.astype(jnp.int32))

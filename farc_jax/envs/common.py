@@ -69,4 +69,32 @@ class StepOut:
     """[E] bool: the next observation is the first one of a new game."""
 
 
-__all__ = ["EnvCarry", "StepOut"]
+def step_out(carry: EnvCarry, obs, reward, terminated, truncated, elapsed) -> tuple[EnvCarry, StepOut]:
+    """Carry and step output of a suite without lives (a MiniGrid episode is a game), given the env's
+    (obs, reward, terminated, truncated, elapsed steps) of a step that followed envpool's convention:
+    after a step that ends an episode, the next call is a reset step (`carry.reset_step`)."""
+    done = jnp.logical_or(terminated, truncated)
+    score = carry.score + reward
+    out = StepOut(
+        obs=obs,
+        reward=reward,
+        done=done,
+        terminated=terminated,
+        valid=jnp.logical_not(carry.reset_step),
+        game_over=done,
+        game_score=jnp.where(done, score, 0.0),
+        game_length=jnp.where(done, elapsed.astype(jnp.int32), 0),
+        next_game_start=carry.reset_step,
+    )
+    new = EnvCarry(
+        obs=obs,
+        first=carry.reset_step,
+        reset_step=done,
+        game_start=carry.reset_step,
+        score=jnp.where(done, 0.0, score),
+        game_over=done,
+    )
+    return new, out
+
+
+__all__ = ["EnvCarry", "StepOut", "step_out"]

@@ -30,7 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from ..config import ConfigError
-from .common import EnvCarry, StepOut
+from .common import EnvCarry, StepOut, step_out
 
 MULTIROOM = ("MiniGrid-MultiRoom-N2-S4-v0", "MiniGrid-MultiRoom-N4-S5-v0", "MiniGrid-MultiRoom-N6-v0")
 """MultiRoom ids envpool 1.2.5 registers."""
@@ -74,34 +74,15 @@ class MiniGridPool:
         obs, _ = self.env.reset()
         return EnvCarry.fresh(obs["image"])
 
+    def close(self) -> None:
+        self.env.close()
+
     def step(self, handle: Any, carry: EnvCarry, actions: jax.Array) -> tuple[Any, EnvCarry, StepOut]:
         """One env step inside jit: pure in (handle, carry, actions) as far as XLA is concerned."""
         handle, (obs, reward, terminated, truncated, info) = self.xla_step(handle, actions.astype(jnp.int32))
         reward = reward.astype(jnp.float32)
-        success = reward > 0
-        terminated = jnp.logical_or(terminated.astype(bool), success)
-        done = jnp.logical_or(terminated, truncated.astype(bool))
-        valid = jnp.logical_not(carry.reset_step)
-        score = carry.score + reward
-        out = StepOut(
-            obs=obs["image"],
-            reward=reward,
-            done=done,
-            valid=valid,
-            game_over=done,
-            game_score=jnp.where(done, score, 0.0),
-            game_length=jnp.where(done, info["elapsed_step"].astype(jnp.int32), 0),
-            next_game_start=carry.reset_step,
-            terminated=terminated,
-        )
-        new = EnvCarry(
-            obs=obs["image"],
-            first=carry.reset_step,
-            reset_step=done,
-            game_start=carry.reset_step,
-            score=jnp.where(done, 0.0, score),
-            game_over=done,
-        )
+        terminated = jnp.logical_or(terminated.astype(bool), reward > 0)  # success (only the goal rewards)
+        new, out = step_out(carry, obs["image"], reward, terminated, truncated.astype(bool), info["elapsed_step"])
         return handle, new, out
 
 
