@@ -442,7 +442,9 @@ class Trainer:
             handle, rms = self._init_norm(self.pool.handle, env, agent.obs_rms, keys)
             self.pool.handle = handle
             agent = agent.replace(obs_rms=rms)
-            agent = jax.jit(self._over_seeds(self._refresh_first_key))(agent, self._per_seed(env.obs))
+            # Donated: FAR's LTM is the bulk of the agent, and a second copy would double peak memory.
+            refresh = jax.jit(self._over_seeds(self._refresh_first_key), donate_argnums=(0,))
+            agent = refresh(agent, self._per_seed(env.obs))
             env = self.pool.reset()
         return TrainState(agent=agent, env=env, iteration=jnp.zeros((), jnp.int32))
 
@@ -637,7 +639,7 @@ class Trainer:
 
     def close(self) -> None:
         try:
-            self.pool.env.close()
+            self.pool.close()
         except Exception:  # noqa: BLE001 - closing is best effort
             pass
 
