@@ -106,7 +106,7 @@ def test_pool_follows_envpools_reset_step():
 
 
 def test_unknown_id_and_bad_bank():
-    with pytest.raises(ConfigError, match="MultiRoom only.*envpool"):
+    with pytest.raises(ConfigError, match="MultiRoom only.*envpool backend"):
         mr.check_env("MiniGrid-Empty-5x5-v0")
     with pytest.raises(ConfigError, match="at least one level"):
         mr.make_bank("MiniGrid-MultiRoom-N2-S4-v0", 0, 0)
