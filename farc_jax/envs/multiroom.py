@@ -52,7 +52,8 @@ def check_env(env_id: str) -> None:
     if env_id not in MULTIROOM:
         raise ConfigError(
             f"the jax MiniGrid backend runs MultiRoom only ({', '.join(MULTIROOM)}), got {env_id!r}; "
-            "other MiniGrid ids need the envpool backend (farc train: --env.minigrid-backend envpool; farc minigrid: --backend envpool)."
+            "other MiniGrid ids need the envpool backend (farc train: --env.minigrid-backend envpool; "
+            "farc minigrid: --backend envpool)."
         )
 
 
