@@ -213,12 +213,16 @@ class MultiRoomPool:
 
     env_id: str
     num_envs: int
-    max_steps: int
     bank: LevelBank
     seed: int
     handle: GridState = None
     num_actions: int = NUM_ACTIONS
     obs_shape: tuple[int, ...] = OBS_SHAPE
+
+    @property
+    def max_steps(self) -> int:
+        """Agent steps before truncation (the bank's levels all share it)."""
+        return self.bank.max_steps
 
     def __post_init__(self):
         self._reset = jax.jit(partial(_reset_all, num_envs=self.num_envs))
@@ -235,15 +239,14 @@ class MultiRoomPool:
     def step(self, handle: GridState, carry: EnvCarry, actions: jax.Array):
         """One env step inside jit, with envpool's reset step after an episode ends."""
         s = handle
-        key, k = jax.random.split(s.key)
-        idx = jax.random.randint(k, (self.num_envs,), 0, s.bank_dir.shape[0])
+        key, new_cells, new_pos, new_dir = _draw(s.key, s.bank_cells, s.bank_pos, s.bank_dir, self.num_envs)
         cells, pos, d, t, reward, terminated, truncated = move(
             s.cells, s.pos, s.dir, s.t, actions.astype(jnp.int32), self.max_steps
         )
         r = carry.reset_step
-        cells = jnp.where(r[:, None, None, None], s.bank_cells[idx], cells)
-        pos = jnp.where(r[:, None], s.bank_pos[idx], pos)
-        d = jnp.where(r, s.bank_dir[idx], d)
+        cells = jnp.where(r[:, None, None, None], new_cells, cells)
+        pos = jnp.where(r[:, None], new_pos, pos)
+        d = jnp.where(r, new_dir, d)
         t = jnp.where(r, 0, t)
         reward = jnp.where(r, 0.0, reward)
         terminated, truncated = terminated & ~r, truncated & ~r
@@ -256,10 +259,15 @@ class MultiRoomPool:
         """Nothing to release (the envs are arrays)."""
 
 
-def _reset_all(key, bank_cells, bank_pos, bank_dir, num_envs):
+def _draw(key, bank_cells, bank_pos, bank_dir, num_envs):
+    """A uniformly drawn bank level per env: (next key, cells, pos, dir)."""
     key, k = jax.random.split(key)
     idx = jax.random.randint(k, (num_envs,), 0, bank_dir.shape[0])
-    cells, pos, d = bank_cells[idx], bank_pos[idx], bank_dir[idx]
+    return key, bank_cells[idx], bank_pos[idx], bank_dir[idx]
+
+
+def _reset_all(key, bank_cells, bank_pos, bank_dir, num_envs):
+    key, cells, pos, d = _draw(key, bank_cells, bank_pos, bank_dir, num_envs)
     state = GridState(cells=cells, pos=pos, dir=d, t=jnp.zeros(num_envs, jnp.int32), key=key,
                       bank_cells=bank_cells, bank_pos=bank_pos, bank_dir=bank_dir)
     return state, observe(cells, pos, d)
@@ -268,7 +276,7 @@ def _reset_all(key, bank_cells, bank_pos, bank_dir, num_envs):
 def make_pool(env_id: str, num_envs: int, seed: int, num_levels: int) -> MultiRoomPool:
     """Build the bank (MiniGrid's generator, host) and the pool of `num_envs` (S x N) envs."""
     bank = make_bank(env_id, num_levels, seed)
-    return MultiRoomPool(env_id=env_id, num_envs=num_envs, max_steps=bank.max_steps, bank=bank, seed=int(seed))
+    return MultiRoomPool(env_id=env_id, num_envs=num_envs, bank=bank, seed=int(seed))
 
 
 def level_state(bank: LevelBank, k: int):
