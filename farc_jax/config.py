@@ -106,7 +106,10 @@ class EnvConfig:
     reward_clip: bool = True
     """Clip extrinsic rewards to their sign for learning (scores are logged unclipped)."""
     noop_max: int = 30
-    """Maximum number of no-op actions at reset."""
+    """Atari: envpool runs U{1..noop_max} no-op emulator frames at every reset (one less when
+    fire_reset presses FIRE), also after a life loss with episodic life; 1 is the fewest it runs."""
+    fire_reset: bool = True
+    """Atari: press FIRE after the no-ops at reset in games that have it (envpool's default)."""
     sticky_actions: float = 0.0
     """Probability of repeating the previous action (0.25 in the RND paper)."""
     max_episode_steps: int = 4500
@@ -257,6 +260,8 @@ class TrainConfig:
                 f"LTM capacity {self.far.capacity} is smaller than num_envs={self.env.num_envs}.",
             )
         _check(0.0 < self.rnd.sample_share <= 1.0, f"sample_share must be in (0, 1], got {self.rnd.sample_share}.")
+        _check(self.env.noop_max >= 1,
+               f"env.noop_max must be at least 1 (envpool runs 1 to noop_max no-ops), got {self.env.noop_max}.")
         _check(0.0 <= self.env.sticky_actions < 1.0, f"sticky_actions must be in [0, 1), got {self.env.sticky_actions}.")
         _check(self.far.test in ("ratio", "zscore"), f"far.test must be 'ratio' or 'zscore', got {self.far.test!r}.")
         _check(self.method in METHODS, f"method must be one of {', '.join(METHODS)}, got {self.method!r}.")
@@ -289,7 +294,10 @@ def _rnd_paper() -> TrainConfig:
     """The RND paper's settings."""
     return TrainConfig(
         method="rnd",
-        env=EnvConfig(num_envs=128, sticky_actions=0.25, max_episode_steps=18000 // 4),
+        # RND's Atari wrappers: sticky actions, 18,000-frame episodes, no episodic life, no no-op
+        # starts and no FIRE at reset. envpool runs at least one no-op frame per reset: noop_max=1.
+        env=EnvConfig(num_envs=128, sticky_actions=0.25, max_episode_steps=18000 // 4, episodic_life=False,
+                      noop_max=1, fire_reset=False),
         ppo=PPOConfig(gamma_ext=0.999, ext_adv_coef=2.0, int_episodic=False, max_grad_norm=0.0, policy="cnn"),
         total_frames=100_000_000,
     )

@@ -34,7 +34,7 @@ import optax
 from flax import struct
 
 from . import counts, envs, nets, ppo, rnd
-from .config import ConfigError, TrainConfig, from_dict, preset, to_dict
+from .config import ConfigError, PPOConfig, TrainConfig, from_dict, preset, to_dict
 from .envs.common import EnvCarry
 from .stats import RunningMeanStd, forward_filter
 
@@ -176,6 +176,20 @@ def predictor_spec(cfg: TrainConfig):
     if cfg.ppo.max_grad_norm > 0:
         opt = optax.chain(optax.clip_by_global_norm(cfg.ppo.max_grad_norm), opt)
     return ltm.ModuleSpec(init=lambda k: model.init(k, dummy), apply=model.apply, optimizer=opt)
+
+
+def advantages(p: PPOConfig, traj: Transition, reward_int: jax.Array, last_v_ext: jax.Array, last_v_int: jax.Array,
+               use_int: bool) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Two-stream GAE of one seed's [T, N] rollout: (combined advantage, extrinsic return, intrinsic
+    return). The extrinsic stream is cut at every `done`; the intrinsic stream too when
+    `p.int_episodic`, else it runs on through episode ends (RND's non-episodic intrinsic return).
+    The advantage PPO sees is `ext_adv_coef * A_ext + int_adv_coef * A_int` (A_int only when the
+    method has an intrinsic reward)."""
+    adv_ext, ret_ext = ppo.gae(traj.reward, traj.v_ext, last_v_ext, traj.done, p.gamma_ext, p.gae_lambda)
+    int_dones = traj.done if p.int_episodic else jnp.zeros_like(traj.done)
+    adv_int, ret_int = ppo.gae(reward_int, traj.v_int, last_v_int, int_dones, p.gamma_int, p.gae_lambda)
+    adv = p.ext_adv_coef * adv_ext + (p.int_adv_coef * adv_int if use_int else 0.0)
+    return adv, ret_ext, ret_int
 
 
 def _minibatch_envs(key, num_envs, cfg: TrainConfig):
@@ -481,14 +495,16 @@ class Trainer:
 
         def step(c, k):
             handle, env, rms = c
-            actions = jax.random.randint(k, (self.S * self.N,), 0, self.pool.num_actions)
+            actions = jax.vmap(lambda ki: jax.random.randint(ki, (self.N,), 0, self.pool.num_actions))(k).reshape(-1)
             handle, env, _ = self.pool.step(handle, env, actions)
             x = self._per_seed(nets.rnd_input(env.obs))
             rms = self._over_seeds(lambda r, xi: r.update(xi))(rms, x)
             return (handle, env, rms), None
 
-        ks = jax.random.split(keys[0], self.cfg.rnd.init_norm_steps)
-        (handle, _, rms), _ = jax.lax.scan(step, (handle, env, rms), ks)
+        # Each seed draws its own actions from its own key, so packed seed s warms up exactly as a
+        # single-seed run with seed `cfg.seed + s` does.
+        ks = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, 1), self.cfg.rnd.init_norm_steps))(keys)
+        (handle, _, rms), _ = jax.lax.scan(step, (handle, env, rms), jnp.swapaxes(ks, 0, 1))
         return handle, rms
 
     # ---- pieces -------------------------------------------------------------------------------
@@ -558,13 +574,9 @@ class Trainer:
         ctx = Context(next_obs=next_obs, iteration=iteration)
         cstate, rew_filter, scored = cur.score(agent.curiosity, x, phi, agent.rew_filter, k_score, ctx)
 
-        # Two-stream GAE.
         p = cfg.ppo
-        adv_ext, ret_ext = ppo.gae(traj.reward, traj.v_ext, last_v_ext[0], traj.done, p.gamma_ext, p.gae_lambda)
-        int_dones = traj.done if p.int_episodic else jnp.zeros_like(traj.done)
-        adv_int, ret_int = ppo.gae(scored.reward, traj.v_int, last_v_int[0], int_dones, p.gamma_int, p.gae_lambda)
         use_int = cur.intrinsic
-        adv = p.ext_adv_coef * adv_ext + (p.int_adv_coef * adv_int if use_int else 0.0)
+        adv, ret_ext, ret_int = advantages(p, traj, scored.reward, last_v_ext[0], last_v_int[0], use_int)
 
         batch = ppo.Batch(
             obs=traj.obs,

@@ -61,16 +61,81 @@ def test_truncation_ends_the_game_and_the_next_step_is_a_reset_step(episodes):
     assert first[0].all()
 
 
-def test_scores_are_unclipped_and_rewards_clipped(episodes):
-    _, out = episodes
+@pytest.fixture(scope="module")
+def lives():
+    """Riverraid with episodic life, 2 envs, 1000 random steps in one jit; the same actions replayed
+    through envpool's host API on a second pool of the same seed, whose info (lives, unclipped
+    reward, game over, elapsed steps) is the reference."""
+    cfg = EnvConfig(num_envs=2, episodic_life=True, max_episode_steps=4500)
+    pool, host = atari.make_pool(cfg, 2, seed=3), atari.make_pool(cfg, 2, seed=3)
+    carry = pool.reset()
+    steps = 1000
+
+    def run(handle, carry, key):
+        def step(c, k):
+            handle, carry = c
+            actions = jax.random.randint(k, (2,), 0, pool.num_actions)
+            handle, new, out = pool.step(handle, carry, actions)
+            return (handle, new), (actions, out)
+
+        (handle, _), (actions, outs) = jax.lax.scan(step, (handle, carry), jax.random.split(key, steps))
+        return handle, actions, outs
+
+    handle, actions, outs = jax.jit(run)(pool.handle, carry, jax.random.PRNGKey(1))
+    pool.handle = handle
+    _, info0 = host.env.reset()
+    ref = {k: [] for k in ("lives", "reward", "terminated", "truncated", "elapsed_step", "clipped")}
+    for a in np.asarray(actions):
+        _, r, _, trunc, info = host.env.step(a)
+        for k in ("lives", "reward", "terminated", "elapsed_step"):
+            ref[k].append(np.asarray(info[k]))
+        ref["truncated"].append(np.asarray(trunc))
+        ref["clipped"].append(np.asarray(r))
+    ref = {k: np.stack(v) for k, v in ref.items()}
+    yield jax.tree.map(np.asarray, outs), ref, np.asarray(info0["lives"])
+    pool.close()
+    host.close()
+
+
+def test_episodic_life_ends_episodes_at_life_losses_and_games_at_game_over(lives):
+    out, ref, lives0 = lives
+    game_over = ref["terminated"].astype(bool) | ref["truncated"].astype(bool)
+    np.testing.assert_array_equal(out.game_over, game_over)
+    np.testing.assert_array_equal(out.reward, ref["clipped"])
+    prev = np.concatenate([lives0[None], ref["lives"][:-1]])
+    life_loss = (ref["lives"] < prev) & ~game_over
+    # An agent episode ends at every life loss, a game only at the real game over.
+    np.testing.assert_array_equal(out.done & ~out.game_over, life_loss)
+    for n in range(2):
+        ends = np.flatnonzero(out.game_over[:, n])
+        assert len(ends) >= 1, "no game ended within the window: pick another key"
+        assert life_loss[: ends[0], n].sum() >= 2
+        # The first game spans every life: one agent episode per life, the last ending at game over.
+        assert out.done[: ends[0] + 1, n].sum() == lives0[n]
+        np.testing.assert_array_equal(out.game_length[ends, n], ref["elapsed_step"][ends, n])
+        # After a life loss the next step is a reset step inside the same game; after a game over it
+        # starts a new game.
+        for t in np.flatnonzero(out.done[:, n])[:-1]:
+            assert not out.valid[t + 1, n]
+            assert out.next_game_start[t + 1, n] == out.game_over[t, n]
+    assert np.all(out.game_length[~out.game_over] == 0)
+
+
+def test_scores_are_unclipped_and_rewards_clipped(lives):
+    out, ref, _ = lives
     assert set(np.unique(out.reward)).issubset({-1.0, 0.0, 1.0})
-    # Riverraid pays 30+ points per target: the logged game score exceeds the clipped sum of the game.
+    assert np.sum(out.reward != 0) >= 10
+    np.testing.assert_array_equal(out.reward, np.sign(ref["reward"]))
+    checked = 0
     for n in range(2):
         start = 0
         for t in np.flatnonzero(out.game_over[:, n]):
             clipped = out.reward[start : t + 1, n].sum()
-            assert out.game_score[t, n] >= clipped
-            if clipped > 0:
-                assert out.game_score[t, n] > clipped
+            # The game's score is every unclipped point of all its lives.
+            np.testing.assert_allclose(out.game_score[t, n], ref["reward"][start : t + 1, n].sum())
+            assert clipped > 0
+            assert out.game_score[t, n] > clipped  # Riverraid pays 30 points and more per target
+            checked += 1
             start = t + 1
+    assert checked >= 2
     assert np.all(out.game_score[~out.game_over] == 0)

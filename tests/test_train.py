@@ -112,22 +112,6 @@ def _cfg(method, **kw):
     return replace(cfg, method=method, **kw)
 
 
-def test_num_seeds_packs_independent_agents():
-    # Runs before the module's shared trainers open their pools.
-    cfg = _cfg("rnd", num_seeds=2)
-    tr = train.make_train(cfg)
-    state = tr.init()
-    assert tr.pool.num_envs == 2 * cfg.env.num_envs
-    state, m = tr.call(state)
-    tr.close()
-    _finite_losses(m, "rnd")
-    assert m["policy_loss"].shape == (2,)
-    w = jax.tree.leaves(state.agent.policy)[0]
-    assert not np.allclose(np.asarray(w[0]), np.asarray(w[1]))
-
-
-
-
 def _trained(cfg, calls):
     """A trainer of `cfg` after `calls` jitted calls: yields (trainer, state, per-call metrics)."""
     tr = train.make_train(cfg)

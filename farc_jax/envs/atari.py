@@ -92,7 +92,10 @@ class AtariPool:
 
 
 def make_pool(cfg: EnvConfig, num_envs: int, seed: int) -> AtariPool:
-    """Build the pool (host call); `num_envs` is S x N for S packed seeds."""
+    """Build the pool (host call); `num_envs` is S x N for S packed seeds (N = `cfg.num_envs`).
+
+    envpool seeds env i of a pool with `pool seed + i`; the pool seed is `seed * N`, so env n of
+    packed seed s gets `(seed + s) * N + n`: the envs a single-seed run with seed `seed + s` has."""
     import envpool
 
     check_game(cfg.game)
@@ -104,11 +107,12 @@ def make_pool(cfg: EnvConfig, num_envs: int, seed: int) -> AtariPool:
         episodic_life=cfg.episodic_life,
         reward_clip=cfg.reward_clip,
         noop_max=cfg.noop_max,
+        use_fire_reset=cfg.fire_reset,
         repeat_action_probability=cfg.sticky_actions,
         max_episode_steps=cfg.max_episode_steps,
         frame_skip=cfg.frame_skip,
         stack_num=cfg.stack,
-        seed=int(seed),
+        seed=int(seed) * cfg.num_envs,
     )
     handle, _recv, _send, step = env.xla()
     return AtariPool(env=env, num_envs=num_envs, num_actions=int(env.action_space.n), xla_step=step, handle=handle,

@@ -1,0 +1,339 @@
+"""The trainer's wiring: what `Trainer._learn` hands to the pieces that tests/test_ppo.py,
+test_rnd.py and test_far.py hold to their references. Each test runs the trainer's real jitted path
+(preset `test`: 4 envs, 8-step rollouts, tiny nets) and checks one connection against a NumPy or
+plain-Python statement of it: the carry the PPO update replays from, the episode cuts of GAE, the
+valid-sample advantage normalization, the forward-filtered reward statistics, that the predictor
+learns, and that packed seeds are independent runs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from farc_jax import nets, ppo, rnd, train
+from farc_jax.config import PPOConfig, preset, replace
+
+
+def _cfg(method, **kw):
+    return replace(preset("test"), method=method, **kw)
+
+
+def _split_iteration(tr, state):
+    """One iteration through the trainer's own pieces, split at the rollout: returns (agent after
+    the rollout, its trajectory, the rollout's start carry, the agent after `_learn`, the metrics)."""
+    agent, env, handle, traj, start_carry = jax.jit(tr._rollout)(state, tr.pool.handle)
+    tr.pool.handle = handle
+    last_obs, last_first = tr._per_seed(env.obs), tr._per_seed(env.first)
+    it = jnp.broadcast_to(state.iteration, (tr.S,))
+    learned, metrics = jax.jit(tr._over_seeds(tr._learn))(agent, traj, start_carry, last_obs, last_first, it)
+    return agent, traj, last_obs, learned, metrics
+
+
+def _seed0(tree):
+    return jax.tree.map(lambda x: x[0], tree)
+
+
+def _rnd_inputs(tr, agent, next_obs):
+    """The RND input and the shared target's features of next_obs [T, N, ...] for one seed's agent."""
+    x = agent.obs_rms.normalize(nets.rnd_input(next_obs), tr.cfg.rnd.obs_clip)
+    t, n = x.shape[:2]
+    phi = tr.target.apply(agent.target, x.reshape((t * n,) + x.shape[2:])).reshape(t, n, -1)
+    return x, phi
+
+
+def _np_forward_filter(state, values, gamma):
+    state = np.asarray(state, np.float64).copy()
+    out = np.zeros(values.shape, np.float64)
+    for t in range(values.shape[0]):
+        state = gamma * state + values[t]
+        out[t] = state
+    return state, out
+
+
+def _np_merge(mean, var, count, batch):
+    """Chan et al.'s merge of a batch of scalars into (mean, var, count), in float64."""
+    batch = np.asarray(batch, np.float64).reshape(-1)
+    bm, bv, bn = batch.mean(), batch.var(), batch.size
+    delta, tot = bm - mean, count + bn
+    m2 = var * count + bv * bn + delta**2 * count * bn / tot
+    return mean + delta * bn / tot, m2 / tot, tot
+
+
+# ----------------------------------------------------------------------------------------------
+# GAE: the extrinsic stream is cut at every done, the intrinsic one only when episodic
+# ----------------------------------------------------------------------------------------------
+
+
+def _np_gae(rewards, values, last_value, dones, gamma, lam):
+    T, N = rewards.shape
+    adv = np.zeros((T, N))
+    for n in range(N):
+        a = 0.0
+        for t in reversed(range(T)):
+            nv = last_value[n] if t == T - 1 else values[t + 1, n]
+            nd = 0.0 if dones[t, n] else 1.0
+            delta = rewards[t, n] + gamma * nv * nd - values[t, n]
+            a = delta + gamma * lam * nd * a
+            adv[t, n] = a
+    return adv
+
+
+def _hand_trajectory(rng, T=7, N=3):
+    z = np.zeros((T, N), np.float32)
+    done = np.zeros((T, N), bool)
+    done[2, 0] = done[5, 0] = done[3, 1] = True  # env 2 never ends
+    f = lambda a: jnp.asarray(a)  # noqa: E731
+    return train.Transition(
+        obs=f(z), first=f(z.astype(bool)), action=f(z.astype(np.int32)), logp=f(z),
+        v_ext=f(rng.normal(size=(T, N)).astype(np.float32)), v_int=f(rng.normal(size=(T, N)).astype(np.float32)),
+        reward=f(rng.choice([-1.0, 0.0, 1.0], size=(T, N)).astype(np.float32)), done=f(done), valid=f(~z.astype(bool)),
+        game_over=f(done), game_score=f(z), game_length=f(z.astype(np.int32)), next_game_start=f(z.astype(bool)),
+    )
+
+
+@pytest.mark.parametrize("int_episodic", [True, False])
+def test_advantages_cut_the_extrinsic_stream_at_done(int_episodic):
+    rng = np.random.default_rng(0)
+    traj = _hand_trajectory(rng)
+    r_int = jnp.asarray(rng.uniform(size=traj.reward.shape).astype(np.float32))
+    last_ext, last_int = jnp.asarray([0.3, -0.2, 0.7]), jnp.asarray([1.1, 0.4, -0.5])
+    p = PPOConfig(gamma_ext=0.97, gamma_int=0.9, gae_lambda=0.8, ext_adv_coef=2.0, int_adv_coef=0.5,
+                  int_episodic=int_episodic)
+    adv, ret_ext, ret_int = train.advantages(p, traj, r_int, last_ext, last_int, use_int=True)
+    d = np.asarray(traj.done)
+    a_ext = _np_gae(np.asarray(traj.reward), np.asarray(traj.v_ext), np.asarray(last_ext), d, 0.97, 0.8)
+    a_int = _np_gae(np.asarray(r_int), np.asarray(traj.v_int), np.asarray(last_int), d if int_episodic else 0 * d,
+                    0.9, 0.8)
+    np.testing.assert_allclose(np.asarray(ret_ext), a_ext + np.asarray(traj.v_ext), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(ret_int), a_int + np.asarray(traj.v_int), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(adv), 2.0 * a_ext + 0.5 * a_int, rtol=1e-5, atol=1e-5)
+    # Without an intrinsic reward PPO sees the extrinsic advantage alone.
+    adv_ppo, _, _ = train.advantages(p, traj, r_int, last_ext, last_int, use_int=False)
+    np.testing.assert_allclose(np.asarray(adv_ppo), 2.0 * a_ext, rtol=1e-5, atol=1e-5)
+    # The cut, seen directly: what happens after env 0's done at step 2 does not reach steps 0-2.
+    later = traj._replace(reward=traj.reward.at[3:, 0].add(5.0), v_ext=traj.v_ext.at[3:, 0].add(3.0))
+    _, ret_later, _ = train.advantages(p, later, r_int, last_ext, last_int, use_int=True)
+    np.testing.assert_allclose(np.asarray(ret_later[:3, 0]), np.asarray(ret_ext[:3, 0]), rtol=1e-6)
+    assert not np.allclose(np.asarray(ret_later[3:, 0]), np.asarray(ret_ext[3:, 0]))
+
+
+# ----------------------------------------------------------------------------------------------
+# Advantage normalization: over the valid samples only
+# ----------------------------------------------------------------------------------------------
+
+
+def test_advantage_normalization_ignores_invalid_samples():
+    rng = np.random.default_rng(1)
+    T, N, A = 6, 4, 5
+    cfg = PPOConfig(norm_adv=True, clip_eps=0.1)
+    logits = jnp.asarray(rng.normal(size=(T, N, A)).astype(np.float32))
+    actions = jnp.asarray(rng.integers(0, A, size=(T, N)).astype(np.int32))
+    lp = np.take_along_axis(np.asarray(jax.nn.log_softmax(logits)), np.asarray(actions)[..., None], -1)[..., 0]
+    logp_old = jnp.asarray(lp + rng.normal(scale=0.2, size=(T, N)).astype(np.float32))  # ratios away from 1
+    valid = rng.uniform(size=(T, N)) > 0.3
+    valid[0, 0] = False
+    adv = rng.normal(size=(T, N)).astype(np.float32)
+    v = jnp.zeros((T, N))
+
+    def terms(a):
+        return ppo.loss_terms(logits, v, v, actions, logp_old, jnp.asarray(a), v, v, jnp.asarray(valid), cfg, True)
+
+    loss, aux = terms(adv)
+    wild = np.where(valid, adv, 1e3).astype(np.float32)  # invalid samples must not move the statistics
+    loss_wild, aux_wild = terms(wild)
+    np.testing.assert_allclose(float(loss_wild), float(loss), rtol=1e-6)
+    np.testing.assert_allclose(float(aux_wild.policy_loss), float(aux.policy_loss), rtol=1e-6)
+    # NumPy: normalize with the valid samples' mean and std, clipped objective averaged over them.
+    a = adv[valid].astype(np.float64)
+    a = (a - a.mean()) / (a.std() + 1e-8)
+    ratio = np.exp(lp[valid] - np.asarray(logp_old)[valid])
+    pg = np.maximum(-a * ratio, -a * np.clip(ratio, 0.9, 1.1))
+    np.testing.assert_allclose(float(aux.policy_loss), pg.mean(), rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------------------------
+# The LSTM update replays each env from the rollout's START carry
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def lstm_one_minibatch():
+    """One epoch of one minibatch: the update's only forward pass sees the rollout's own params. A
+    ratio clip of 1e-5 turns `clip_frac` into a count of samples whose ratio is not 1 to 1e-5."""
+    base = preset("test")
+    cfg = _cfg("ppo", ppo=replace(base.ppo, policy="lstm", num_epochs=1, num_minibatches=1, clip_eps=1e-5))
+    tr = train.make_train(cfg)
+    state = tr.init()
+    out = []
+    for _ in range(3):
+        state, m = tr.call(state)
+        out.append(m)
+    yield tr, state, out
+    tr.close()
+
+
+def test_first_minibatch_ratio_is_one_with_an_lstm_policy(lstm_one_minibatch):
+    """Replaying the rollout from its start carry reproduces the rollout's log-probabilities, so
+    the PPO ratio of the first minibatch is 1 up to float rounding: KL ~ 0, no ratio off 1 by 1e-5.
+    (Replayed from the final carry instead, 94% of the samples are off from the second call on; the
+    first call cannot tell, since every env starts an episode at its first step.)"""
+    _, _, out = lstm_one_minibatch
+    for m in out:
+        assert float(m["approx_kl"][0]) < 1e-9, float(m["approx_kl"][0])
+        assert float(m["clip_frac"][0]) == 0.0
+
+
+def test_lstm_carry_matters_for_the_replay(lstm_one_minibatch):
+    """The test above can fail: replaying from the rollout's final carry gives other log-probs."""
+    tr, state, _ = lstm_one_minibatch
+    agent, env, handle, traj, start_carry = jax.jit(tr._rollout)(state, tr.pool.handle)
+    tr.pool.handle = handle
+    params, t0 = _seed0(agent.policy), _seed0(traj)
+    apply = jax.jit(tr.policy.apply)
+
+    def logp(carry):
+        _, logits, _, _ = apply(params, carry, t0.obs, t0.first)
+        return np.asarray(jnp.take_along_axis(jax.nn.log_softmax(logits), t0.action[..., None], -1)[..., 0])
+
+    np.testing.assert_allclose(logp(_seed0(start_carry)), np.asarray(t0.logp), rtol=1e-4, atol=1e-5)
+    wrong = logp(_seed0(agent.carry)) - np.asarray(t0.logp)
+    assert np.max(np.abs(wrong)) > 1e-4
+
+
+# ----------------------------------------------------------------------------------------------
+# Reward statistics: the forward-filtered intrinsic returns, per module
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def rnd_trainer():
+    # Every sample trains the predictor, at a high lr: its loss moves visibly within a few calls.
+    tr = train.make_train(_cfg("rnd", rnd=replace(preset("test").rnd, lr=1e-3, sample_share=1.0)))
+    yield tr
+    tr.close()
+
+
+def test_rnd_reward_statistics_equal_a_numpy_forward_filter(rnd_trainer):
+    tr = rnd_trainer
+    state, _ = tr.call(tr.init())  # a filter and statistics that are not at their start values
+    agent, traj, last_obs, learned, _ = _split_iteration(tr, state)
+    a0, t0 = _seed0(agent), _seed0(traj)
+    next_obs = jnp.concatenate([t0.obs[1:], last_obs[0][None]], axis=0)
+    x, phi = _rnd_inputs(tr, a0, next_obs)
+    t, n = x.shape[:2]
+    pred = tr.curiosity.spec.apply(a0.curiosity.params, x.reshape((t * n,) + x.shape[2:])).reshape(t, n, -1)
+    err = 0.5 * np.sum(np.square(np.asarray(pred, np.float64) - np.asarray(phi, np.float64)), axis=-1)
+    filt, filtered = _np_forward_filter(a0.rew_filter, err, tr.cfg.ppo.gamma_int)
+    old = a0.curiosity.rew_rms
+    mean, var, count = _np_merge(float(old.mean), float(old.var), float(old.count), filtered)
+    new = _seed0(learned.curiosity.rew_rms)
+    np.testing.assert_allclose(np.asarray(_seed0(learned.rew_filter)), filt, rtol=1e-4)
+    np.testing.assert_allclose([float(new.mean), float(new.var), float(new.count)], [mean, var, count], rtol=1e-4)
+    # The filter runs over time: the raw errors' statistics are measurably different.
+    _, var_raw, _ = _np_merge(float(old.mean), float(old.var), float(old.count), err)
+    assert abs(var_raw - var) > 0.01 * var
+
+
+@pytest.fixture(scope="module")
+def far_trainer():
+    base = preset("test")
+    cfg = _cfg(
+        "far",
+        env=replace(base.env, max_episode_steps=10),
+        far=replace(base.far, rho=1.0, psi=0.5, cos_skip=1.5, warmup=4),
+    )
+    tr = train.make_train(cfg)
+    state = tr.init()
+    for _ in range(3):  # envs spread over several modules
+        state, _ = tr.call(state)
+    yield tr, state
+    tr.close()
+
+
+def test_far_reward_statistics_equal_a_numpy_forward_filter(far_trainer):
+    """Each env's start module scores its rollout; the forward-filtered errors of the envs on a slot,
+    pooled, merge into that slot's reward statistics (a module that fragments off keeps its own)."""
+    tr, state = far_trainer
+    agent, traj, last_obs, learned, _ = _split_iteration(tr, state)
+    a0, t0 = _seed0(agent), _seed0(traj)
+    next_obs = jnp.concatenate([t0.obs[1:], last_obs[0][None]], axis=0)
+    x, phi = _rnd_inputs(tr, a0, next_obs)
+    ltm0, slots = a0.curiosity.ltm, np.asarray(a0.curiosity.far.slot)
+    err = np.zeros(x.shape[:2], np.float64)
+    for n, k in enumerate(slots):
+        params = tr.curiosity.ltm.gather(tr.curiosity.spec, ltm0, jnp.asarray([k]))[0]
+        pred = tr.curiosity.spec.apply(_seed0(params), x[:, n])
+        err[:, n] = 0.5 * np.sum(np.square(np.asarray(pred, np.float64) - np.asarray(phi[:, n], np.float64)), -1)
+    filt, filtered = _np_forward_filter(a0.rew_filter, err, tr.cfg.ppo.gamma_int)
+    np.testing.assert_allclose(np.asarray(_seed0(learned.rew_filter)), filt, rtol=1e-4)
+    new = _seed0(learned.curiosity.ltm).rew
+    assert len(set(slots.tolist())) > 1, "the fixture should spread the envs over several modules"
+    for k in sorted(set(slots.tolist())):
+        on_k = slots == k
+        ref = _np_merge(float(ltm0.rew.mean[k]), float(ltm0.rew.var[k]), float(ltm0.rew.count[k]), filtered[:, on_k])
+        got = [float(new.mean[k]), float(new.var[k]), float(new.count[k])]
+        np.testing.assert_allclose(got, ref, rtol=1e-4, err_msg=f"slot {k}")
+
+
+# ----------------------------------------------------------------------------------------------
+# The predictor learns
+# ----------------------------------------------------------------------------------------------
+
+
+def test_rnd_predictor_loss_on_a_fixed_batch_falls(rnd_trainer):
+    tr = rnd_trainer
+    state = tr.init()
+    agent, env, handle, traj, _ = jax.jit(tr._rollout)(state, tr.pool.handle)
+    tr.pool.handle = handle
+    x, phi = _rnd_inputs(tr, _seed0(state.agent), _seed0(traj).obs)  # a fixed batch, fixed statistics
+    t, n = x.shape[:2]
+    x, phi = x.reshape((t * n,) + x.shape[2:]), phi.reshape(t * n, -1)
+    loss = jax.jit(lambda p: rnd.predictor_loss(phi, tr.curiosity.spec.apply(p, x)))
+    losses = [float(loss(_seed0(state.agent.curiosity.params)))]
+    for _ in range(4):
+        state, _ = tr.call(state)
+        losses.append(float(loss(_seed0(state.agent.curiosity.params))))
+    assert all(b < a for a, b in zip(losses, losses[1:])), losses
+    # Measured: 7.07 -> 6.66 and 4.24 -> 4.08 over 4 calls (two pool states); without learning, flat.
+    assert losses[-1] < 0.98 * losses[0], losses
+
+
+# ----------------------------------------------------------------------------------------------
+# Packed seeds are independent runs
+# ----------------------------------------------------------------------------------------------
+
+
+def _run_calls(cfg, calls):
+    tr = train.make_train(cfg)
+    state = tr.init()
+    out = []
+    for _ in range(calls):
+        state, m = tr.call(state)
+        out.append(m)
+    tr.close()
+    return tr, state, out
+
+
+def test_packed_seeds_equal_separate_single_seed_runs():
+    """S = 2 seeds packed in one pool and one vmapped program give, seed for seed, the metrics and
+    params of two single-seed runs with seeds 0 and 1: same envs (envpool seed (seed + s) * N + n),
+    same keys, no data shared between seeds. Equal up to float rounding: the packed program runs the
+    seeds under vmap, a single seed without it."""
+    cfg = _cfg("rnd")
+    tr, packed, out_p = _run_calls(replace(cfg, num_seeds=2), 2)
+    assert tr.pool.num_envs == 2 * cfg.env.num_envs
+    for m in out_p:
+        assert m["policy_loss"].shape == (2,)
+        for k in ("policy_loss", "value_loss_ext", "value_loss_int", "predictor_loss", "entropy", "intrinsic_reward"):
+            assert np.all(np.isfinite(m[k])), k
+    for s in range(2):
+        _, single, out_s = _run_calls(replace(cfg, seed=s), 2)
+        for mp, ms in zip(out_p, out_s):
+            for k in ms:
+                np.testing.assert_allclose(mp[k][s], ms[k][0], rtol=2e-3, atol=1e-5, err_msg=k)
+        for a, b in zip(jax.tree.leaves(packed.agent.policy), jax.tree.leaves(single.agent.policy)):
+            np.testing.assert_allclose(np.asarray(a[s]), np.asarray(b[0]), rtol=1e-3, atol=1e-5)
+    # The two seeds are different runs.
+    assert not np.allclose(out_p[-1]["intrinsic_error"][0], out_p[-1]["intrinsic_error"][1])
+    w = jax.tree.leaves(packed.agent.policy)[0]
+    assert not np.allclose(np.asarray(w[0]), np.asarray(w[1]))
