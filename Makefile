@@ -39,7 +39,7 @@ bench: $(STAMP)
 	$(PY) -m farc_jax.cli bench $(ARGS)
 
 bench-ltm: $(STAMP)
-	$(PY) -m farc_jax.bench_ltm $(ARGS)
+	$(PY) -m farc_jax.cli bench-ltm $(ARGS)
 
 sweep: $(STAMP)
 	$(PY) -m farc_jax.cli sweep $(SPEC) $(ARGS)

@@ -1,7 +1,7 @@
 """One command line: `farc <command> [options]`; `farc <command> --help` documents each option.
 
-Each command lives in its own module with a `main(argv)`; they are imported only when used, so
-`farc report` does not pay for compiling a trainer.
+Each command lives in its own module of `farc_jax.commands` with a `main(argv)`; they are imported
+only when used, so `farc report` does not pay for compiling a trainer.
 """
 
 from __future__ import annotations
@@ -10,19 +10,21 @@ import importlib
 import sys
 
 COMMANDS = {
-    "toy": ("farc_jax.toy", "grid-toy forgetting experiment (paper Fig. 2)"),
-    "rooms": ("farc_jax.rooms", "heterogeneous rooms toy: RND vs FARCuriosity forgetting and fragment quality"),
-    "train": ("farc_jax.train", "train PPO, RND or FARCuriosity on an Atari game (or counts on MiniGrid)"),
-    "minigrid": ("farc_jax.minigrid", "decaying visit counts on MiniGrid MultiRoom (paper Fig. 3)"),
-    "sweep": ("farc_jax.sweep", "expand a sweep spec into runs and launch them locally or on SLURM"),
-    "report": ("farc_jax.report", "tables and figures of the paper from run directories"),
-    "bench": ("farc_jax.bench", "throughput, FAR overhead and LTM cost benchmarks"),
+    "train": ("farc_jax.commands.train", "train PPO, RND or FARCuriosity on an Atari game (or counts on MiniGrid)"),
+    "toy": ("farc_jax.commands.toy", "grid-toy forgetting experiment (paper Fig. 2)"),
+    "rooms": ("farc_jax.commands.rooms", "heterogeneous rooms toy: RND vs FARCuriosity forgetting and fragment quality"),
+    "minigrid": ("farc_jax.commands.minigrid", "decaying visit counts on MiniGrid MultiRoom (paper Fig. 3)"),
+    "sweep": ("farc_jax.commands.sweep", "expand a sweep spec into runs and launch them locally or on SLURM"),
+    "report": ("farc_jax.commands.report", "tables and figures of the paper from run directories"),
+    "bench": ("farc_jax.commands.bench", "throughput, FAR overhead and LTM cost benchmarks"),
+    "bench-ltm": ("farc_jax.commands.bench_ltm", "the LTM's memory and time against capacity and envs"),
+    "count-collisions": ("farc_jax.commands.count_collisions", "collision rate of the count table's keys on MiniGrid views"),
 }
 
 
 def _usage() -> str:
     lines = ["usage: farc <command> [options]", "", "commands:"]
-    lines += [f"  {name:<9} {doc}" for name, (_, doc) in COMMANDS.items()]
+    lines += [f"  {name:<17} {doc}" for name, (_, doc) in COMMANDS.items()]
     return "\n".join(lines)
 
 

@@ -258,31 +258,3 @@ def collision_report(obs: np.ndarray, size: int, probe: int = 8, batch: int = 1,
 
 
 __all__ = ["CountTable", "collision_report", "eager_counts", "hash_obs", "init", "lookup", "peek_reward", "reward", "visit"]
-
-
-def main(argv: list[str] | None = None) -> None:
-    """`python -m farc_jax.counts`: collision report on a random-policy MiniGrid trajectory."""
-    import argparse
-    import json
-    import time
-
-    from .envs import minigrid
-
-    p = argparse.ArgumentParser(description=main.__doc__)
-    p.add_argument("--env", default="MiniGrid-MultiRoom-N6-v0")
-    p.add_argument("--envs", type=int, default=16, help="parallel envs, also visits per clock tick")
-    p.add_argument("--steps", type=int, default=12500, help="steps per env")
-    p.add_argument("--size", type=int, nargs="+", default=[1 << 20, 1 << 16, 1 << 13])
-    p.add_argument("--probe", type=int, default=8)
-    p.add_argument("--seed", type=int, default=0)
-    a = p.parse_args(argv)
-    views = minigrid.record_views(a.env, a.envs, a.steps, a.seed)
-    for size in a.size:
-        t0 = time.perf_counter()
-        rep = collision_report(views, size=size, probe=a.probe, batch=a.envs, seed=a.seed)
-        rep = {k: v for k, v in rep.items() if not k.endswith("_counts")}
-        print(json.dumps({"env": a.env, **rep, "seconds": round(time.perf_counter() - t0, 1)}), flush=True)
-
-
-if __name__ == "__main__":
-    main()

@@ -21,7 +21,7 @@ from . import ltm as ltm_lib
 from .config import FARConfig
 from .ltm import LTM, ModuleSpec
 from .rnd import prediction_error, sample_indices
-from .stats import RunningMeanStd
+from .stats import RunningMeanStd, forward_filter
 
 NONE, FRAGMENT, RECALL = 0, 1, 2
 _HIGHEST = jax.lax.Precision.HIGHEST
@@ -318,6 +318,21 @@ def train_modules(
     return ltm, {"loss": loss, "samples": n_samples}
 
 
+def score(
+    spec: ModuleSpec, ltm: LTM, slots: jax.Array, inputs: jax.Array, targets: jax.Array, filter_state: jax.Array,
+    gamma: float,
+) -> tuple[LTM, jax.Array, jax.Array, jax.Array]:
+    """Each env's module scores its rollout: the raw errors [B, N] (`prediction_errors`), their
+    discounted return filtered over time per env (`stats.forward_filter`, carried in `filter_state`
+    [N]) merged into each module's reward statistics (pooled over the envs on it), and the errors
+    divided by the updated std. Returns (ltm, filter_state, errors, rewards [B, N]); the rewards are
+    the surprisal `decide` tests. (The rooms toy uses gamma = 0: the statistics of the errors.)"""
+    err = prediction_errors(spec, ltm, slots, inputs, targets)
+    filter_state, filtered = forward_filter(filter_state, err, gamma)
+    ltm = update_reward_stats(ltm, slots, filtered, jnp.ones_like(err, bool))
+    return ltm, filter_state, err, err / reward_std(ltm, slots)[None]
+
+
 def reward_std(ltm: LTM, slots: jax.Array) -> jax.Array:
     """[N] std of each env's module's reward-normalization statistics."""
     return jnp.sqrt(ltm.rew.var[slots])
@@ -366,6 +381,7 @@ __all__ = [
     "init_state",
     "prediction_errors",
     "reward_std",
+    "score",
     "summary",
     "train_modules",
     "training_rows",

@@ -226,8 +226,14 @@ def init(
     slot0 = jnp.zeros((1,), jnp.int32)
     ltm = scatter(spec, ltm, slot0, jax.tree.map(lambda x: x[None], params0), jax.tree.map(lambda x: jnp.asarray(x)[None], opt0))
     if initial_key is not None:
-        ltm = ltm.replace(key=ltm.key.at[0].set(unit(jnp.asarray(initial_key, jnp.float32))), key_valid=ltm.key_valid.at[0].set(True))
+        ltm = set_key(ltm, 0, initial_key)
     return ltm
+
+
+def set_key(ltm: LTM, slot: int | jax.Array, feature: jax.Array) -> LTM:
+    """Store `unit(feature)` ([F], any norm) as the key of `slot` and mark it valid."""
+    key = ltm.key.at[slot].set(unit(jnp.asarray(feature, jnp.float32)))
+    return ltm.replace(key=key, key_valid=ltm.key_valid.at[slot].set(True))
 
 
 def unit(x: jax.Array) -> jax.Array:
@@ -320,6 +326,7 @@ __all__ = [
     "ModuleSpec",
     "allocate_lru",
     "atari_spec",
+    "set_key",
     "best_key",
     "fresh_modules",
     "gather",

@@ -73,16 +73,22 @@ class MLPPredictor(MLPTarget):
 
 
 class AtariTorso(nn.Module):
-    """RND's conv stack: 8x8/4, 4x4/2, 3x3/1 convs with leaky ReLU, on [..., 84, 84, C] inputs."""
+    """RND's conv stack: 8x8/4, 4x4/2, 3x3/1 convs with leaky ReLU, on [..., 84, 84, C] inputs.
+
+    The convolutions are `PatchConv`s: a matrix product over patches on the CPU (fast gradients,
+    also inside `lax.scan`), the real convolution on accelerators; same parameters either way."""
 
     channels: Sequence[int] = (32, 64, 64)
 
     @nn.compact
     def __call__(self, x):
         for c, (k, s) in zip(self.channels, ((8, 4), (4, 2), (3, 1))):
-            x = nn.Conv(c, (k, k), (s, s), padding="VALID", kernel_init=_ORTHO, bias_init=nn.initializers.zeros)(x)
-            x = nn.leaky_relu(x)
+            x = nn.leaky_relu(PatchConv(c, k, s)(x))
         return x.reshape(x.shape[:-3] + (-1,))
+
+
+# The torso's submodule name is the one earlier versions gave it, so their checkpoints restore.
+_TORSO = "PatchAtariTorso_0"
 
 
 class AtariTarget(nn.Module):
@@ -93,7 +99,7 @@ class AtariTarget(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        return _dense(self.width)(AtariTorso(self.channels)(x))
+        return _dense(self.width)(AtariTorso(self.channels, name=_TORSO)(x))
 
 
 class AtariPredictor(nn.Module):
@@ -104,7 +110,7 @@ class AtariPredictor(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        x = AtariTorso(self.channels)(x)
+        x = AtariTorso(self.channels, name=_TORSO)(x)
         x = nn.relu(_dense(self.width)(x))
         x = nn.relu(_dense(self.width)(x))
         return _dense(self.width)(x)
@@ -301,48 +307,3 @@ def make_policy(kind: str, num_actions: int, hidden: int) -> nn.Module:
     if kind == "grid":
         return GridPolicy(num_actions, hidden)
     raise ValueError(f"unknown policy {kind!r}; choose cnn, lstm or grid.")
-
-
-# --------------------------------------------------------------------------------------------
-# RND's target and predictor with the convolutions computed by `PatchConv`: the same architecture
-# and initialization as AtariTarget/AtariPredictor, so the same functions of their inputs, but their
-# gradients are fast on XLA:CPU, also inside `lax.scan` (a real conv's kernel gradient is 10-50x
-# slower there). The trainer uses these for both RND and FARCuriosity.
-# --------------------------------------------------------------------------------------------
-
-
-class PatchAtariTorso(nn.Module):
-    """AtariTorso (8x8/4, 4x4/2, 3x3/1 convs, leaky ReLU) with PatchConv."""
-
-    channels: Sequence[int] = (32, 64, 64)
-
-    @nn.compact
-    def __call__(self, x):
-        for c, (k, s) in zip(self.channels, ((8, 4), (4, 2), (3, 1))):
-            x = nn.leaky_relu(PatchConv(c, k, s)(x))
-        return x.reshape(x.shape[:-3] + (-1,))
-
-
-class PatchAtariTarget(nn.Module):
-    """AtariTarget with PatchConv: conv stack + one linear layer to `width` features."""
-
-    channels: Sequence[int] = (32, 64, 64)
-    width: int = 512
-
-    @nn.compact
-    def __call__(self, x):
-        return _dense(self.width)(PatchAtariTorso(self.channels)(x))
-
-
-class PatchAtariPredictor(nn.Module):
-    """AtariPredictor with PatchConv: conv stack + three linear layers (ReLU between)."""
-
-    channels: Sequence[int] = (32, 64, 64)
-    width: int = 512
-
-    @nn.compact
-    def __call__(self, x):
-        x = PatchAtariTorso(self.channels)(x)
-        x = nn.relu(_dense(self.width)(x))
-        x = nn.relu(_dense(self.width)(x))
-        return _dense(self.width)(x)

@@ -70,9 +70,16 @@ def forward_filter(state: jax.Array, rewards: jax.Array, gamma: float) -> tuple[
     return jax.lax.scan(step, state, rewards)
 
 
-def reward_scale_update(
-    rms: RunningMeanStd, filter_state: jax.Array, rewards: jax.Array, gamma: float
-) -> tuple[RunningMeanStd, jax.Array]:
-    """RND's intrinsic-reward normalizer: filter [T, N] rewards over time, merge the filtered values."""
-    filter_state, filtered = forward_filter(filter_state, rewards, gamma)
-    return rms.update(filtered.reshape(-1)), filter_state
+def normalize_intrinsic(
+    rms: RunningMeanStd, filter_state: jax.Array, errors: jax.Array, gamma: float
+) -> tuple[jax.Array, RunningMeanStd, jax.Array]:
+    """RND's intrinsic-reward normalization for one module over a [T, N] rollout.
+
+    The discounted intrinsic return is filtered over TIME per env (`forward_filter` scans axis 0 and
+    keeps one filter value per env), its variance merges into `rms`, and the rewards are divided by
+    the updated std. Returns (normalized rewards [T, N], rms, filter state [N]). FAR's per-module
+    version, pooled over the envs sharing a module, is `far.score`.
+    """
+    filter_state, filtered = forward_filter(filter_state, errors, gamma)
+    rms = rms.update(filtered.reshape(-1))
+    return errors / jnp.sqrt(rms.var + 1e-8), rms, filter_state

@@ -1,7 +1,6 @@
 """The envpool XLA path: episode bookkeeping inside jit, on a real Riverraid pool."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

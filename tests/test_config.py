@@ -54,3 +54,15 @@ def test_bad_toy_config():
     with pytest.raises(ConfigError, match="multiple of unroll"):
         ToyConfig(fixed_len=205).validate()
     assert dataclasses.is_dataclass(ToyConfig)
+
+
+def test_override_sets_nested_fields_and_names_unknown_ones():
+    from farc_jax.config import override
+
+    cfg = override(override(preset("test"), "far.rho", 5), "env.num-envs", 8)
+    assert cfg.far.rho == 5.0 and isinstance(cfg.far.rho, float) and cfg.env.num_envs == 8
+    assert override(cfg, "rnd.channels", [1, 2, 3]).rnd.channels == (1, 2, 3)
+    with pytest.raises(ConfigError, match=r"EnvConfig has no field 'gmae' \(did you mean 'game'\?\)"):
+        override(cfg, "env.gmae", "Pong")
+    with pytest.raises(ConfigError, match="num_envs must be an int, got 2.5"):
+        override(cfg, "env.num_envs", 2.5)

@@ -11,7 +11,7 @@ from farc_jax import counts
 @pytest.fixture(scope="module")
 def trajectory():
     """2000 egocentric views of a random policy in MultiRoom-N6 (4 envs x 500 steps, host steps)."""
-    from farc_jax.envs.minigrid import record_views
+    from farc_jax.envs.envpool_minigrid import record_views
 
     return record_views("MiniGrid-MultiRoom-N6-v0", 4, 500, seed=0)
 
@@ -119,11 +119,16 @@ def test_bad_tables_are_refused():
 
 
 def test_command_line_report(capsys):
+    """`farc count-collisions`: one JSON line per table size; a size that is no power of two stops."""
     import json
 
-    counts.main(["--env", "MiniGrid-MultiRoom-N2-S4-v0", "--envs", "2", "--steps", "100", "--size", "256"])
+    from farc_jax.commands import count_collisions
+
+    assert count_collisions.main(["--env", "MiniGrid-MultiRoom-N2-S4-v0", "--envs", "2", "--steps", "100", "--size", "256"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["visits"] == 200 and rep["size"] == 256 and 0 <= rep["collision_rate"] < 1
+    assert count_collisions.main(["--size", "100"]) == 2
+    assert "power of two" in capsys.readouterr().err
 
 
 def test_visits_update_a_large_table_in_place():

@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 from farc_jax.config import ToyConfig
 from farc_jax.envs import grid_toy
-from farc_jax.toy import binned_curve, run_experiment
+from farc_jax.commands.toy import binned_curve, run_experiment
 
 SIZE, START = 10, (5, 5)
 START_CELL = START[0] * SIZE + START[1]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from farc_jax.config import ConfigError
-from farc_jax.envs import minigrid as mg
+from farc_jax.envs import envpool_minigrid as mg
 
 DONE = 6  # MiniGrid's "done" action: a no-op in MultiRoom
 

@@ -9,7 +9,8 @@ import jax
 import numpy as np
 import pytest
 
-from farc_jax import minigrid, train
+from farc_jax import curiosity, trainer
+from farc_jax.commands import minigrid
 from farc_jax.config import ConfigError, preset, replace
 
 
@@ -22,8 +23,8 @@ def test_count_rewards_equal_an_eager_dict_over_iterations():
     the clock; the rewards equal 1/sqrt(N) of an exact dict with the decay applied every tick."""
     gamma = 0.9
     cfg = _cfg(count=replace(preset("minigrid-test").count, gamma=gamma))
-    cur = train.CountCuriosity(cfg, (7, 7, 3))
-    state = cur.init(jax.random.PRNGKey(0), None)
+    cur = curiosity.CountCuriosity(cfg, (7, 7, 3))
+    state = cur.init(jax.random.PRNGKey(0), None, None, None)
     rng = np.random.default_rng(0)
     # A few distinct views, repeated often, so counts grow and decay.
     views = rng.integers(0, 11, size=(5, 7, 7, 3), dtype=np.uint8)
@@ -33,7 +34,7 @@ def test_count_rewards_equal_an_eager_dict_over_iterations():
     score = jax.jit(cur.score)
     got = []
     for p, t in zip(picks, ticks):
-        ctx = train.Context(next_obs=views[p], iteration=np.int32(t))
+        ctx = curiosity.Context(next_obs=views[p], iteration=np.int32(t))
         z = np.zeros((T, N), np.float32)
         state, _, scored = score(state, z, z, np.zeros(N, np.float32), jax.random.PRNGKey(1), ctx)
         got.append(np.asarray(scored.reward))
@@ -56,13 +57,13 @@ def _first_obs_intrinsic(gamma, iterations=24):
     base = preset("minigrid-test")
     # Few levels, so that the first views recur as in every MultiRoom (the start room looks alike).
     cfg = _cfg(rollout_len=20, env=replace(base.env, num_levels=8), count=replace(base.count, gamma=gamma))
-    tr = train.make_train(cfg)
+    tr = trainer.make_train(cfg)
     state = tr.init()
     vals = []
     for _ in range(iterations):
         state, m = tr.call(state)
-        if m["sum_first_count"][0] > 0:
-            vals.append(m["sum_first_int"][0] / m["sum_first_count"][0])
+        if m["first_count"][0] > 0:
+            vals.append(m["first_int"][0] / m["first_count"][0])
         for k in ("policy_loss", "value_loss_ext", "value_loss_int", "intrinsic_reward"):
             assert np.all(np.isfinite(m[k])), k
     tr.close()
@@ -87,9 +88,9 @@ def test_minigrid_config_errors():
         _cfg(count=replace(preset("minigrid-test").count, gamma=1.5)).validate()
     bad = replace(preset("minigrid-test").env, game="MiniGrid-MultiRom-N6-v0")
     with pytest.raises(ConfigError, match="runs MultiRoom only"):
-        train.make_train(_cfg(env=bad))
+        trainer.make_train(_cfg(env=bad))
     with pytest.raises(ConfigError, match="unknown MiniGrid env"):
-        train.make_train(_cfg(env=replace(bad, minigrid_backend="envpool")))
+        trainer.make_train(_cfg(env=replace(bad, minigrid_backend="envpool")))
     with pytest.raises(ConfigError, match="minigrid_backend"):
         _cfg(env=replace(bad, minigrid_backend="gym")).validate()
     with pytest.raises(ConfigError, match="--gamma"):
@@ -133,12 +134,12 @@ def _goal_return(method, steps=800_000):
         num_seeds=2,
         total_frames=steps,
     )
-    tr = train.make_train(cfg)
+    tr = trainer.make_train(cfg)
     state = tr.init()
     total = np.zeros(cfg.num_seeds)
     for _ in range(tr.num_calls):
         state, m = tr.call(state)
-        total += np.asarray(m["sum_return"])
+        total += np.asarray(m["return"])
     tr.close()
     return total
 

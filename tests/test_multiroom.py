@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from farc_jax.config import ConfigError
-from farc_jax.envs import minigrid as mg
+from farc_jax.envs import envpool_minigrid as mg
 from farc_jax.envs import multiroom as mr
 
 # Random actions with forward and toggle favoured, so that doors get opened and rooms crossed.

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from farc_jax import report
-from farc_jax.report import (
+from farc_jax.commands import report
+from farc_jax.commands.report import (
     final_score,
     heterogeneity,
     human_normalized,

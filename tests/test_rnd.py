@@ -4,7 +4,7 @@ import numpy as np
 import optax
 import pytest
 
-from farc_jax import nets, rnd, train
+from farc_jax import curiosity, nets, rnd
 from farc_jax.config import preset, replace
 
 
@@ -94,7 +94,7 @@ def test_sample_indices_pick_every_sample_equally_often():
 
 def _rnd_setup():
     cfg = replace(preset("test"), method="rnd")
-    cur = train.RNDCuriosity(cfg)
+    cur = curiosity.RNDCuriosity(cfg, (4, 84, 84))
     T, N = cfg.rollout_len, cfg.env.num_envs
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.normal(size=(T, N, 84, 84, 1)), jnp.float32)
@@ -104,7 +104,7 @@ def _rnd_setup():
 
 def _rnd_state(cur, seed):
     """A predictor state with random params made on the host (compiling the nets' init takes seconds)."""
-    shapes = jax.eval_shape(cur.init, jax.random.PRNGKey(0), None)
+    shapes = jax.eval_shape(lambda k: cur.init(k, None, None, None), jax.random.PRNGKey(0))
     rng = np.random.default_rng(seed)
     params = jax.tree.map(lambda s: jnp.asarray(0.1 * rng.normal(size=s.shape), s.dtype), shapes.params)
     return shapes.replace(params=params, opt_state=cur.spec.optimizer.init(params), rew_rms=None)
@@ -124,12 +124,12 @@ def test_rnd_subset_gradient_equals_masked_full_batch_gradient():
     T, N = x.shape[:2]
     params = _rnd_state(cur, 1).params
     ids = jnp.array([3, 1], jnp.int32)
-    rows = train.minibatch_rows(jax.random.PRNGKey(2), T, N, ids, cfg.rnd.sample_share)
+    rows = curiosity.minibatch_rows(jax.random.PRNGKey(2), T, N, ids, cfg.rnd.sample_share)
     r = np.asarray(rows)
     assert r.shape == (rnd.sample_count(T * 2, cfg.rnd.sample_share),)
     assert len(np.unique(r)) == len(r) and set((r % N).tolist()) <= {1, 3}
     flat = x.reshape((T * N,) + x.shape[2:]), phi.reshape(T * N, -1)
-    subset = jax.jit(jax.value_and_grad(lambda p, r: train.rnd_subset_loss(cur.spec.apply, p, *flat, r)))
+    subset = jax.jit(jax.value_and_grad(lambda p, r: curiosity.rnd_subset_loss(cur.spec.apply, p, *flat, r)))
     full = jax.jit(jax.value_and_grad(lambda p, r: _masked_full_loss(cur, p, x, phi, ids, r)))
     loss_s, g_s = subset(params, rows)
     loss_f, g_f = full(params, rows)
@@ -148,12 +148,12 @@ def test_rnd_learn_equals_masked_full_batch_updates():
     new, metrics = jax.jit(cur.learn)(state, x, phi, None, key)
     # The same draws learn makes (documented order: split into permutation and row keys).
     k_perm, k_rows = jax.random.split(key)
-    idx = train._minibatch_envs(k_perm, N, cfg).reshape(-1, N // cfg.ppo.num_minibatches)
+    idx = curiosity.minibatch_envs(k_perm, N, cfg)
     keys = jax.random.split(k_rows, idx.shape[0])
 
     @jax.jit
     def reference_step(p, o, ids, k):
-        rows = train.minibatch_rows(k, T, N, ids, cfg.rnd.sample_share)
+        rows = curiosity.minibatch_rows(k, T, N, ids, cfg.rnd.sample_share)
         loss, g = jax.value_and_grad(lambda q: _masked_full_loss(cur, q, x, phi, ids, rows))(p)
         upd, o = cur.spec.optimizer.update(g, o, p)
         return optax.apply_updates(p, upd), o, loss

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 
-from farc_jax import rooms
+from farc_jax.commands import rooms
 
 
 def test_purity_nmi_by_hand():

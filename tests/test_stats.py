@@ -4,7 +4,7 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from farc_jax.stats import RunningMeanStd, forward_filter, reward_scale_update
+from farc_jax.stats import RunningMeanStd, forward_filter, normalize_intrinsic
 
 
 @settings(deadline=None, max_examples=25)
@@ -57,9 +57,42 @@ def test_forward_filter_is_not_a_filter_across_envs():
     assert float(filtered[3, 0]) > 9.0
 
 
-def test_reward_scale_update_uses_filtered_values():
+def test_reward_normalization_uses_filtered_values():
     rewards = jax.random.uniform(jax.random.PRNGKey(0), (8, 4))
-    rms, state = reward_scale_update(RunningMeanStd.create(), jnp.zeros(4), rewards, 0.99)
+    _, rms, state = normalize_intrinsic(RunningMeanStd.create(), jnp.zeros(4), rewards, 0.99)
     _, filtered = forward_filter(jnp.zeros(4), rewards, 0.99)
     np.testing.assert_allclose(rms.mean, filtered.mean() * 32 / (32 + 1e-4), rtol=1e-4)
     np.testing.assert_allclose(state, filtered[-1])
+
+
+# ----------------------------------------------------------------------------------------------
+# Intrinsic-reward normalization: over time per env, never across envs
+# ----------------------------------------------------------------------------------------------
+
+
+def test_intrinsic_normalization_filters_over_time_per_env():
+    gamma = 0.9
+    errors = np.zeros((6, 3), np.float32)
+    errors[:, 0] = 1.0  # env 0 always surprised, env 1 never, env 2 once
+    errors[2, 2] = 4.0
+    filt0 = np.array([0.5, 0.0, 0.0], np.float32)
+    rewards, rms, filt = normalize_intrinsic(RunningMeanStd.create(()), jnp.asarray(filt0), jnp.asarray(errors), gamma)
+    # Reference: the discounted return of each env over ITS OWN time axis.
+    ref = np.zeros_like(errors)
+    state = filt0.copy()
+    for t in range(6):
+        state = gamma * state + errors[t]
+        ref[t] = state
+    np.testing.assert_allclose(np.asarray(filt), ref[-1], rtol=1e-6)
+    ref_rms = RunningMeanStd.create(()).update(jnp.asarray(ref.reshape(-1)))
+    np.testing.assert_allclose(float(rms.var), float(ref_rms.var), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(rewards), errors / np.sqrt(float(ref_rms.var) + 1e-8), rtol=1e-5)
+    # The common mistake (filtering along the env axis) gives another scale on this input.
+    wrong = np.zeros_like(errors)
+    for t in range(6):
+        s = 0.0
+        for n in range(3):
+            s = gamma * s + errors[t, n]
+            wrong[t, n] = s
+    wrong_var = float(RunningMeanStd.create(()).update(jnp.asarray(wrong.reshape(-1))).var)
+    assert abs(wrong_var - float(rms.var)) > 0.05

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from farc_jax import sweep
-from farc_jax.sweep import SpecError, expand, load_spec, run_local, run_submitit, summarize
+from farc_jax.commands import sweep
+from farc_jax.commands.sweep import SpecError, expand, load_spec, run_local, run_submitit, summarize
 
 SWEEPS = Path(__file__).resolve().parents[1] / "experiments" / "sweeps"
 
@@ -258,3 +258,19 @@ def test_sigterm_stops_the_sweep_and_its_trainings(tmp_path):
     log = (tmp_path / "runs" / "_sweep" / "logs" / "Pong_ppo_s0.log").read_text()
     assert "# exit status -15" in log
     assert not (tmp_path / "runs" / "_sweep" / "logs" / "Pong_rnd_s0.log").exists()  # the queue stopped
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        ({"far.rh": 5}, r"FARConfig has no field 'rh' \(did you mean 'rho'\?\)"),
+        ({"far.rho": "five"}, "rho must be a float, got 'five'"),
+        ({"env.num-envs": 5}, "num_envs=5 is not divisible by num_minibatches"),
+        ({"ppo": 1}, "ppo is a group of fields"),
+    ],
+)
+def test_a_bad_override_stops_the_expansion_naming_the_run(overrides, message):
+    """`farc sweep --dry-run` expands the spec, so a misspelt key fails there, not when a run starts."""
+    spec = {"games": ["Pong"], "methods": ["far"], "seeds": [0], "preset": "test", "overrides": overrides}
+    with pytest.raises(SpecError, match="run Pong_far_s0: " + message):
+        expand(spec)

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from farc_jax import nets, ppo, rnd, train
+from farc_jax import ltm, nets, ppo, rnd, trainer
 from farc_jax.config import PPOConfig, preset, replace
 
 
@@ -37,7 +37,7 @@ def _rnd_inputs(tr, agent, next_obs):
     """The RND input and the shared target's features of next_obs [T, N, ...] for one seed's agent."""
     x = agent.obs_rms.normalize(nets.rnd_input(next_obs), tr.cfg.rnd.obs_clip)
     t, n = x.shape[:2]
-    phi = tr.target.apply(agent.target, x.reshape((t * n,) + x.shape[2:])).reshape(t, n, -1)
+    phi = tr.curiosity.target.apply(agent.target, x.reshape((t * n,) + x.shape[2:])).reshape(t, n, -1)
     return x, phi
 
 
@@ -83,7 +83,7 @@ def _hand_trajectory(rng, T=7, N=3):
     done = np.zeros((T, N), bool)
     done[2, 0] = done[5, 0] = done[3, 1] = True  # env 2 never ends
     f = lambda a: jnp.asarray(a)  # noqa: E731
-    return train.Transition(
+    return trainer.Transition(
         obs=f(z), first=f(z.astype(bool)), action=f(z.astype(np.int32)), logp=f(z),
         v_ext=f(rng.normal(size=(T, N)).astype(np.float32)), v_int=f(rng.normal(size=(T, N)).astype(np.float32)),
         reward=f(rng.choice([-1.0, 0.0, 1.0], size=(T, N)).astype(np.float32)), done=f(done), valid=f(~z.astype(bool)),
@@ -99,7 +99,7 @@ def test_advantages_cut_the_extrinsic_stream_at_done(int_episodic):
     last_ext, last_int = jnp.asarray([0.3, -0.2, 0.7]), jnp.asarray([1.1, 0.4, -0.5])
     p = PPOConfig(gamma_ext=0.97, gamma_int=0.9, gae_lambda=0.8, ext_adv_coef=2.0, int_adv_coef=0.5,
                   int_episodic=int_episodic)
-    adv, ret_ext, ret_int = train.advantages(p, traj, r_int, last_ext, last_int, use_int=True)
+    adv, ret_ext, ret_int = trainer.advantages(p, traj, r_int, last_ext, last_int, use_int=True)
     d = np.asarray(traj.done)
     a_ext = _np_gae(np.asarray(traj.reward), np.asarray(traj.v_ext), np.asarray(last_ext), d, 0.97, 0.8)
     a_int = _np_gae(np.asarray(r_int), np.asarray(traj.v_int), np.asarray(last_int), d if int_episodic else 0 * d,
@@ -108,11 +108,11 @@ def test_advantages_cut_the_extrinsic_stream_at_done(int_episodic):
     np.testing.assert_allclose(np.asarray(ret_int), a_int + np.asarray(traj.v_int), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(adv), 2.0 * a_ext + 0.5 * a_int, rtol=1e-5, atol=1e-5)
     # Without an intrinsic reward PPO sees the extrinsic advantage alone.
-    adv_ppo, _, _ = train.advantages(p, traj, r_int, last_ext, last_int, use_int=False)
+    adv_ppo, _, _ = trainer.advantages(p, traj, r_int, last_ext, last_int, use_int=False)
     np.testing.assert_allclose(np.asarray(adv_ppo), 2.0 * a_ext, rtol=1e-5, atol=1e-5)
     # The cut, seen directly: what happens after env 0's done at step 2 does not reach steps 0-2.
     later = traj._replace(reward=traj.reward.at[3:, 0].add(5.0), v_ext=traj.v_ext.at[3:, 0].add(3.0))
-    _, ret_later, _ = train.advantages(p, later, r_int, last_ext, last_int, use_int=True)
+    _, ret_later, _ = trainer.advantages(p, later, r_int, last_ext, last_int, use_int=True)
     np.testing.assert_allclose(np.asarray(ret_later[:3, 0]), np.asarray(ret_ext[:3, 0]), rtol=1e-6)
     assert not np.allclose(np.asarray(ret_later[3:, 0]), np.asarray(ret_ext[3:, 0]))
 
@@ -162,7 +162,7 @@ def lstm_one_minibatch():
     ratio clip of 1e-5 turns `clip_frac` into a count of samples whose ratio is not 1 to 1e-5."""
     base = preset("test")
     cfg = _cfg("ppo", ppo=replace(base.ppo, policy="lstm", num_epochs=1, num_minibatches=1, clip_eps=1e-5))
-    tr = train.make_train(cfg)
+    tr = trainer.make_train(cfg)
     state = tr.init()
     out = []
     for _ in range(3):
@@ -208,7 +208,7 @@ def test_lstm_carry_matters_for_the_replay(lstm_one_minibatch):
 @pytest.fixture(scope="module")
 def rnd_trainer():
     # Every sample trains the predictor, at a high lr: its loss moves visibly within a few calls.
-    tr = train.make_train(_cfg("rnd", rnd=replace(preset("test").rnd, lr=1e-3, sample_share=1.0)))
+    tr = trainer.make_train(_cfg("rnd", rnd=replace(preset("test").rnd, lr=1e-3, sample_share=1.0)))
     yield tr
     tr.close()
 
@@ -242,7 +242,7 @@ def far_trainer():
         env=replace(base.env, max_episode_steps=10),
         far=replace(base.far, rho=1.0, psi=0.5, cos_skip=1.5, warmup=4),
     )
-    tr = train.make_train(cfg)
+    tr = trainer.make_train(cfg)
     state = tr.init()
     for _ in range(3):  # envs spread over several modules
         state, _ = tr.call(state)
@@ -261,7 +261,7 @@ def test_far_reward_statistics_equal_a_numpy_forward_filter(far_trainer):
     ltm0, slots = a0.curiosity.ltm, np.asarray(a0.curiosity.far.slot)
     err = np.zeros(x.shape[:2], np.float64)
     for n, k in enumerate(slots):
-        params = tr.curiosity.ltm.gather(tr.curiosity.spec, ltm0, jnp.asarray([k]))[0]
+        params = ltm.gather(tr.curiosity.spec, ltm0, jnp.asarray([k]))[0]
         pred = tr.curiosity.spec.apply(_seed0(params), x[:, n])
         err[:, n] = 0.5 * np.sum(np.square(np.asarray(pred, np.float64) - np.asarray(phi[:, n], np.float64)), -1)
     filt, filtered = _np_forward_filter(a0.rew_filter, err, tr.cfg.ppo.gamma_int)
@@ -304,7 +304,7 @@ def test_rnd_predictor_loss_on_a_fixed_batch_falls(rnd_trainer):
 
 
 def _run_calls(cfg, calls):
-    tr = train.make_train(cfg)
+    tr = trainer.make_train(cfg)
     state = tr.init()
     out = []
     for _ in range(calls):

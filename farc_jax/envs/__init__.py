@@ -16,7 +16,7 @@ def check(cfg: EnvConfig) -> None:
 
         multiroom.check_env(cfg.game)
     elif cfg.suite == "minigrid":
-        from . import minigrid
+        from . import envpool_minigrid as minigrid
 
         minigrid.check_env(cfg.game)
     else:
@@ -32,7 +32,7 @@ def make_pool(cfg: EnvConfig, num_envs: int, seed: int):
 
         return multiroom.make_pool(cfg.game, num_envs, seed, cfg.num_levels)
     if cfg.suite == "minigrid":
-        from . import minigrid
+        from . import envpool_minigrid as minigrid
 
         return minigrid.make_pool(cfg.game, num_envs, seed)
     from . import atari

@@ -280,7 +280,7 @@ def make_pool(env_id: str, num_envs: int, seed: int, num_levels: int) -> MultiRo
 
 
 def level_state(bank: LevelBank, k: int):
-    """Level k as the host-side solvers of `envs.minigrid` read it (grid, agent, goal)."""
+    """Level k as the host-side solvers of `envs.envpool_minigrid` read it (grid, agent, goal)."""
     from types import SimpleNamespace
 
     cells = bank.cells[k]
@@ -292,7 +292,7 @@ def level_state(bank: LevelBank, k: int):
 
 def oracle_return(bank: LevelBank, num_levels: int = 500) -> float:
     """Mean return of a shortest-path agent over the first `num_levels` levels of the bank."""
-    from .minigrid import solve_actions
+    from .envpool_minigrid import solve_actions
 
     n = min(num_levels, len(bank))
     total = 0.0

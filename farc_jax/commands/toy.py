@@ -27,10 +27,10 @@ import numpy as np
 import optax
 import tyro
 
-from .config import ToyConfig
-from .envs import grid_toy
-from .log import save_config
-from .nets import MLPPredictor, MLPTarget, orthogonal_kernels
+from ..config import ToyConfig
+from ..envs import grid_toy
+from ..log import save_config
+from ..nets import MLPPredictor, MLPTarget, orthogonal_kernels
 
 
 def _mse(pred: jax.Array, target: jax.Array) -> jax.Array:

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import json
 import math
 import shutil
@@ -30,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import ConfigError, TrainConfig, from_dict, preset, replace, to_dict
-from .log import read_jsonl, save_config
+from ..config import ConfigError, TrainConfig, preset, replace, to_dict
+from ..log import read_jsonl, save_config
 
 FIG3_GAMMAS = ("0.999", "0.9995", "1.0", "ppo")
 """The paper's configurations, in plot order."""
@@ -76,34 +75,33 @@ def run_config(args: argparse.Namespace, gamma: str) -> TrainConfig:
 
 
 def run_one(args: argparse.Namespace, gamma: str, log=print) -> Path:
-    """Train one configuration (or reuse / resume it); returns its run directory."""
-    from . import train
+    """Train one configuration (or reuse / resume it); returns its run directory. A directory with
+    another config is refused (`run.config_change`); one that stopped before its first checkpoint
+    starts again."""
+    from .. import run
 
     cfg = run_config(args, gamma)
-    run_dir = Path(cfg.run_dir) / cfg.name
+    run_dir = run.run_path(cfg)
     if args.restart and run_dir.exists():
         shutil.rmtree(run_dir)
     if (run_dir / "config.json").exists():
-        saved = json.loads((run_dir / "config.json").read_text())
-        saved.pop("preset", None)
-        old = from_dict(TrainConfig, saved)
-        same = dataclasses.replace(old, total_frames=cfg.total_frames) == cfg
-        if not same:
+        if run.config_change(run.saved_config(run_dir)[0], cfg):
             raise ConfigError(
                 f"{run_dir} holds a run with other settings; pass --restart to replace it or --out for another folder."
             )
+        state = run.status(run_dir)
         done = run_dir / "done.json"
-        if done.exists() and json.loads(done.read_text())["frames"] >= cfg.total_frames:
+        if state == "done" and json.loads(done.read_text())["frames"] >= cfg.total_frames:
             log(f"{label(gamma)}: already done ({run_dir}).")
             return run_dir
         if (run_dir / "checkpoints").exists() and any((run_dir / "checkpoints").iterdir()):
-            (run_dir / "done.json").unlink(missing_ok=True)
+            done.unlink(missing_ok=True)
             log(f"{label(gamma)}: resuming {run_dir}.")
-            return train.train(cfg, "minigrid", resume=True, progress=args.progress, log=log, heartbeat_s=60.0)
+            return run.train(cfg, "minigrid", resume=True, progress=args.progress, log=log, heartbeat_s=60.0)
         shutil.rmtree(run_dir)
     log(f"{label(gamma)}: training {args.seeds} seeds x {args.steps:,} steps on {args.env_id} -> {run_dir}")
     t0 = time.time()
-    out = train.train(cfg, "minigrid", progress=args.progress, log=log, heartbeat_s=60.0)
+    out = run.train(cfg, "minigrid", progress=args.progress, log=log, heartbeat_s=60.0)
     log(f"{label(gamma)}: {time.time() - t0:.0f} s")
     return out
 
@@ -216,11 +214,11 @@ def ceiling(args: argparse.Namespace, num_levels: int = 500) -> float:
     """Mean shortest-path return over `num_levels` levels of the chosen backend: the best any policy
     can average (envpool's unsolvable levels count 0)."""
     if args.backend == "jax":
-        from .envs import multiroom
+        from ..envs import multiroom
 
         bank = multiroom.make_bank(args.env_id, min(num_levels, args.levels), args.seed)
         return multiroom.oracle_return(bank, num_levels)
-    from .envs import minigrid as mg
+    from ..envs import envpool_minigrid as mg
 
     return mg.oracle_return(args.env_id, num_levels=num_levels, seed=args.seed)
 
@@ -288,7 +286,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from . import envs
+    from .. import envs
 
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)

@@ -18,13 +18,12 @@ from pathlib import Path
 from typing import Literal
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import tyro
 
 from . import bench_ltm
-from .config import EnvConfig, FARConfig, PPOConfig, RNDConfig, TrainConfig
-from .envs import atari
+from ..config import EnvConfig, FARConfig, PPOConfig, RNDConfig, TrainConfig
+from ..envs import atari
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,7 +117,7 @@ def time_trainers(cfg: BenchConfig) -> dict:
     One trainer at a time, so that only one envpool pool is open at once (several open pools in
     one process have hung here). The load is printed beside the figures: run on a quiet machine.
     """
-    from .train import make_train
+    from ..trainer import make_train
 
     res = {}
     for m in cfg.methods:
@@ -135,7 +134,7 @@ def time_trainers(cfg: BenchConfig) -> dict:
             times.append(time.perf_counter() - t)
             cpu.append(time.process_time() - c)
             for k in events:
-                events[k] += float(np.nansum(metrics[f"sum_{k}"]))
+                events[k] += float(np.nansum(metrics[k]))
         trainer.close()
         per_iter = float(np.median(times))
         res[m] = {

@@ -32,11 +32,11 @@ import jax.numpy as jnp
 import numpy as np
 import tyro
 
-from . import far
-from . import ltm as ltm_lib
-from .config import ConfigError, FARConfig
-from .log import save_config
-from .nets import MLPTarget
+from .. import far
+from .. import ltm as ltm_lib
+from ..config import ConfigError, FARConfig
+from ..log import save_config
+from ..nets import MLPTarget
 
 
 @dataclass(frozen=True)
@@ -163,9 +163,7 @@ def make_run(cfg: RoomsConfig):
             # FARCuriosity: score with each env's module; as RND, merge the rollout's rewards into the
             # module's reward statistics before normalizing (the toy's intrinsic return is the raw error,
             # gamma = 0); decide; train the modules that scored the samples.
-            err = far.prediction_errors(spec, far_l, st.slot, x, y)
-            far_l = far.update_reward_stats(far_l, st.slot, err, jnp.ones_like(err, bool))
-            surprisal = err / far.reward_std(far_l, st.slot)[None]
+            far_l, _, _, surprisal = far.score(spec, far_l, st.slot, x, y, jnp.zeros((N,), jnp.float32), 0.0)
             far_l, st, dec = far.decide(cfg.far, spec, far_l, st, surprisal, y, k_dec)
             far_l = train(far_l, dec.start_slot, x, y, dec.scored, k_far_train)
 

@@ -95,14 +95,9 @@ class Run:
         checkpoints/). `restart`: the directory holds a run that stopped before its first
         checkpoint (it cannot be resumed; it is moved aside and the run starts again). `new`.
         """
-        if (self.path / "done.json").exists():
-            return "done"
-        ckpt = self.path / "checkpoints"
-        if ckpt.is_dir() and any(c.is_dir() and c.name.isdigit() for c in ckpt.iterdir()):
-            return "resume"
-        if (self.path / "metrics.jsonl").exists() or ckpt.exists():
-            return "restart"
-        return "new"
+        from .. import run
+
+        return run.status(self.path)
 
     def prepare(self) -> Path | None:
         """Before a launch: move a run directory in the `restart` state to `<run_dir>/_sweep/stale/`."""
@@ -205,6 +200,21 @@ def _as_list(value: Any, what: str) -> list:
     return value
 
 
+def _check_run(run: Run) -> None:
+    """The run's `farc train` config must exist and validate: a misspelt override or an impossible
+    value stops the expansion (and so `--dry-run`), naming the run, not when the run starts."""
+    from ..config import ConfigError, TrainConfig, override, preset, replace
+
+    try:
+        cfg: TrainConfig = replace(preset(run.preset), method=run.method, env=replace(preset(run.preset).env, game=run.game),
+                                   seed=run.seeds[0], num_seeds=len(run.seeds))
+        for key, value in run.overrides:
+            cfg = override(cfg, key, value)
+        cfg.validate()
+    except ConfigError as e:
+        raise SpecError(f"run {run.name}: {e}") from e
+
+
 def expand(data: dict, *, default_name: str = "sweep", run_dir: str | None = None) -> Spec:
     """Expand a spec dict (as parsed from TOML) into runs with stable names."""
     unknown = set(data) - _TOP_KEYS
@@ -266,6 +276,7 @@ def expand(data: dict, *, default_name: str = "sweep", run_dir: str | None = Non
                             overrides=tuple(sorted(ov.items())),
                             run_dir=root,
                         )
+                        _check_run(run)
                         key = (game, method, chunk, preset, tuple((k, _canon(v)) for k, v in run.overrides))
                         if key in seen_cfg:
                             duplicates.append((rname, seen_cfg[key]))

@@ -1,4 +1,4 @@
-"""Cost of FARCuriosity's LTM: `make bench-ltm` (python -m farc_jax.bench_ltm).
+"""Cost of FARCuriosity's LTM: `make bench-ltm` (farc bench-ltm).
 
 Measured on the machine it runs on (meant for the CPU, with small nets), for N envs x T steps and an
 LTM of `capacity` slots:
@@ -32,12 +32,12 @@ import numpy as np
 import optax
 import tyro
 
-from . import far
-from . import ltm as ltm_lib
-from .config import FARConfig
-from .log import save_config
-from .nets import MLPTarget
-from .rnd import predictor_loss, sample_indices
+from .. import far
+from .. import ltm as ltm_lib
+from ..config import FARConfig
+from ..log import save_config
+from ..nets import MLPTarget
+from ..rnd import predictor_loss, sample_indices
 
 
 @dataclass(frozen=True)
@@ -314,7 +314,7 @@ def write_markdown(path: Path, res: dict, cfg: BenchLTMConfig) -> None:
     ]
     for name, x in fid.items():
         lines.append(f"| {name} | {x['first_loss']:.4f} | {x['final_loss']:.4f} | {x['final_vs_float32']:.3f} |")
-    lines += ["", f"Command: `make bench-ltm` (`python -m farc_jax.bench_ltm`); raw numbers in `ltm.json`.", ""]
+    lines += ["", f"Command: `make bench-ltm` (`farc bench-ltm`); raw numbers in `ltm.json`.", ""]
     path.write_text("\n".join(lines))
 
 

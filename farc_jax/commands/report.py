@@ -32,7 +32,7 @@ from typing import Annotated, Any, Iterable, Sequence
 import numpy as np
 import tyro
 
-from .log import read_jsonl
+from ..log import read_jsonl
 
 METHODS = ("ppo", "rnd", "far")
 METHOD_LABEL = {"ppo": "PPO", "rnd": "RND", "far": "FARCuriosity"}

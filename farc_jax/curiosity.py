@@ -1,0 +1,351 @@
+"""The curiosity methods behind one protocol: plain PPO, RND, FARCuriosity and decaying counts.
+
+What the trainer asks of a method (`Curiosity`), in the order of one iteration:
+
+1. `init_target(key)` / `init(key, target, obs_rms, obs0)`: the method's params and state;
+2. `obs_norm_steps`: random-policy steps per env that initialize the RND input statistics (0: none),
+   then `after_warmup(state, target, obs_rms, obs0)` (FAR: its first module's key);
+3. `features(target, obs_rms, next_obs)`: the RND input x and the shared target's features phi of
+   every next observation of the rollout, computed ONCE and reused by scoring, FAR's keys and
+   predictor training;
+4. `score(...)`: intrinsic rewards (normalized), raw errors and what `learn` needs;
+5. `learn(...)`: the predictor update; `update_obs_stats(obs_rms, next_obs)` merges the rollout;
+6. `summary(state, scored)`: modules, fragmentations, recalls, table load (NaN where a method has none).
+
+`intrinsic` says whether the method gives an intrinsic reward (a second value stream and advantage);
+`loss_keys` names the losses it computes (checked for NaN by the run loop). The trainer tests no
+method name: everything a method does differently lives in its class here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple, Protocol
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from . import counts, far, nets, rnd
+from . import ltm as ltm_lib
+from .config import TrainConfig
+from .stats import RunningMeanStd, normalize_intrinsic
+
+NAN = jnp.float32(jnp.nan)
+
+
+class Context(NamedTuple):
+    """What a curiosity method may read besides the RND input and target features."""
+
+    next_obs: jax.Array
+    """[T, N, ...] uint8 the observation after each step (the policy's input format)."""
+    iteration: jax.Array
+    """int32 index of this iteration (the clock of decaying counts)."""
+
+
+class Scored(NamedTuple):
+    """What a curiosity method hands back after scoring a rollout."""
+
+    reward: jax.Array
+    """[T, N] intrinsic reward the policy gets (normalized)."""
+    error: jax.Array
+    """[T, N] raw prediction error."""
+    aux: Any
+    """Method-specific data for `learn` (FAR: the decision)."""
+
+
+class Curiosity(Protocol):
+    """What the trainer asks of a curiosity method (one seed; the trainer vmaps over seeds)."""
+
+    intrinsic: bool
+    loss_keys: tuple[str, ...]
+    obs_norm_steps: int
+
+    def init_target(self, key) -> Any: ...
+    def init(self, key, target, obs_rms: RunningMeanStd, obs0) -> Any: ...
+    def after_warmup(self, state, target, obs_rms: RunningMeanStd, obs0) -> Any: ...
+    def features(self, target, obs_rms: RunningMeanStd, next_obs) -> tuple[jax.Array, jax.Array]: ...
+    def score(self, state, x, phi, filt, key, ctx: Context) -> tuple[Any, jax.Array, Scored]: ...
+    def learn(self, state, x, phi, scored: Scored, key) -> tuple[Any, dict]: ...
+    def update_obs_stats(self, obs_rms: RunningMeanStd, next_obs) -> RunningMeanStd: ...
+    def summary(self, state, scored: Scored) -> dict: ...
+
+
+POLICY_LOSSES = ("policy_loss", "value_loss_ext", "entropy")
+
+
+class NoCuriosity:
+    """Plain PPO: no intrinsic reward, no target, no predictor."""
+
+    intrinsic = False
+    loss_keys = POLICY_LOSSES
+    obs_norm_steps = 0
+
+    def __init__(self, cfg: TrainConfig, obs_shape: tuple[int, ...]):
+        self.cfg = cfg
+
+    def init_target(self, key):
+        return {}
+
+    def init(self, key, target, obs_rms, obs0):
+        return ()
+
+    def after_warmup(self, state, target, obs_rms, obs0):
+        return state
+
+    def features(self, target, obs_rms, next_obs):
+        z = jnp.zeros(next_obs.shape[:2] + (1,), jnp.float32)
+        return z, z
+
+    def score(self, state, x, phi, filt, key, ctx):
+        z = jnp.zeros(x.shape[:2], jnp.float32)
+        return state, filt, Scored(z, z, ())
+
+    def learn(self, state, x, phi, scored, key):
+        return state, {"predictor_loss": NAN}
+
+    def update_obs_stats(self, obs_rms, next_obs):
+        return obs_rms
+
+    def summary(self, state, scored):
+        return {"n_modules": NAN, "fragmentations": NAN, "recalls": NAN, "table_load": NAN}
+
+
+def predictor_spec(cfg: TrainConfig) -> ltm_lib.ModuleSpec:
+    """RND's conv predictor as an LTM module (`ltm.atari_spec`: `nets.AtariPredictor` on
+    [B, 84, 84, 1] inputs, Adam with lr `rnd.lr` after the policy's gradient-norm clip). RND uses one
+    such module, FAR an LTM of them."""
+    return ltm_lib.atari_spec(cfg.rnd.channels, cfg.rnd.width, cfg.rnd.lr, cfg.ppo.max_grad_norm,
+                              storage_dtype=cfg.far.storage_dtype)
+
+
+def minibatch_envs(key, num_envs: int, cfg: TrainConfig) -> jax.Array:
+    """[epochs * minibatches, N / minibatches] env indices, a fresh permutation every epoch."""
+    m = cfg.ppo.num_minibatches
+    keys = jax.random.split(key, cfg.ppo.num_epochs)
+    perm = jax.vmap(lambda k: jax.random.permutation(k, num_envs).reshape(m, num_envs // m))(keys)
+    return perm.reshape(-1, num_envs // m)
+
+
+def minibatch_rows(key, t: int, n: int, ids: jax.Array, share: float) -> jax.Array:
+    """Rows of the flattened [T * N] rollout (row = step * N + env) of the samples of one minibatch
+    that train the predictor: `rnd.sample_indices` over the minibatch's T x len(ids) samples (envs
+    `ids`), mapped back to rollout rows. Static size, distinct, all from envs in `ids`."""
+    nb = ids.shape[0]
+    sel = rnd.sample_indices(key, t * nb, share)
+    return (sel // nb) * n + ids[sel % nb]
+
+
+def rnd_subset_loss(apply, params, x_flat, phi_flat, rows) -> jax.Array:
+    """RND's predictor loss on the gathered rows only: the predictor never sees the other samples."""
+    return rnd.predictor_loss(phi_flat[rows], apply(params, x_flat[rows]))
+
+
+class _TargetCuriosity(NoCuriosity):
+    """A method with the shared fixed random target on RND's input (RND and FAR)."""
+
+    intrinsic = True
+    loss_keys = POLICY_LOSSES + ("value_loss_int", "intrinsic_reward", "predictor_loss")
+
+    def __init__(self, cfg: TrainConfig, obs_shape: tuple[int, ...]):
+        super().__init__(cfg, obs_shape)
+        self.target = nets.AtariTarget(tuple(cfg.rnd.channels), cfg.rnd.width)
+        self.obs_norm_steps = cfg.rnd.init_norm_steps
+
+    def init_target(self, key):
+        return self.target.init(key, jnp.zeros((1, 84, 84, 1)))
+
+    def features(self, target, obs_rms, next_obs):
+        """x = RND's normalized input [T, N, 84, 84, 1], phi = target(x) [T, N, F]: the one call
+        of the target per iteration."""
+        x = obs_rms.normalize(nets.rnd_input(next_obs), self.cfg.rnd.obs_clip)
+        t, n = x.shape[:2]
+        phi = self.target.apply(target, x.reshape((t * n,) + x.shape[2:])).reshape(t, n, -1)
+        return x, phi
+
+    def update_obs_stats(self, obs_rms, next_obs):
+        return obs_rms.update(nets.rnd_input(next_obs))
+
+
+@struct.dataclass
+class RNDState:
+    params: Any
+    opt_state: Any
+    rew_rms: RunningMeanStd
+
+
+class RNDCuriosity(_TargetCuriosity):
+    """One RND predictor for all envs of a seed."""
+
+    def __init__(self, cfg: TrainConfig, obs_shape: tuple[int, ...]):
+        super().__init__(cfg, obs_shape)
+        self.spec = dataclasses.replace(predictor_spec(cfg), storage_dtype="float32")
+
+    def init(self, key, target, obs_rms, obs0):
+        params = self.spec.init(key)
+        return RNDState(params, self.spec.optimizer.init(params), RunningMeanStd.create(()))
+
+    def _errors(self, params, x, phi):
+        t, n = x.shape[:2]
+        pred = self.spec.apply(params, x.reshape((t * n,) + x.shape[2:]))
+        return rnd.prediction_error(phi.reshape(t * n, -1), pred).reshape(t, n)
+
+    def score(self, state, x, phi, filt, key, ctx):
+        err = self._errors(state.params, x, phi)
+        reward, rms, filt = normalize_intrinsic(state.rew_rms, filt, err, self.cfg.ppo.gamma_int)
+        return state.replace(rew_rms=rms), filt, Scored(reward, err, ())
+
+    def learn(self, state, x, phi, scored, key):
+        """Epochs x minibatches of whole envs (as PPO); in each minibatch the predictor runs forward
+        and backward only on `rnd.sample_count(T * N/m, sample_share)` of its samples, a static-size
+        gather (`minibatch_rows`), with the loss averaged over them. `phi` is the target's features
+        computed once per rollout by `features`; nothing here runs the target."""
+        cfg = self.cfg
+        t, n = x.shape[:2]
+        k_perm, k_rows = jax.random.split(key)
+        idx = minibatch_envs(k_perm, n, cfg)
+        keys = jax.random.split(k_rows, idx.shape[0])
+        x_flat = x.reshape((t * n,) + x.shape[2:])
+        phi_flat = phi.reshape(t * n, -1)
+
+        def step(carry, inp):
+            p, o = carry
+            ids, k = inp
+            rows = minibatch_rows(k, t, n, ids, cfg.rnd.sample_share)
+            loss, g = jax.value_and_grad(rnd_subset_loss, argnums=1)(self.spec.apply, p, x_flat, phi_flat, rows)
+            upd, o = self.spec.optimizer.update(g, o, p)
+            return (optax.apply_updates(p, upd), o), loss
+
+        (params, opt), losses = jax.lax.scan(step, (state.params, state.opt_state), (idx, keys))
+        return state.replace(params=params, opt_state=opt), {"predictor_loss": jnp.mean(losses)}
+
+    def summary(self, state, scored):
+        zero = jnp.float32(0.0)
+        return {"n_modules": jnp.float32(1.0), "fragmentations": zero, "recalls": zero, "table_load": NAN}
+
+
+@struct.dataclass
+class FARCurState:
+    ltm: Any
+    far: Any
+
+
+class FARCuriosity(_TargetCuriosity):
+    """FARCuriosity: an LTM of RND predictors, fragmentation and recall decided over each rollout.
+
+    Surprisal for the decision = the normalized intrinsic reward the policy gets. Each env's module at
+    the rollout start scores the env's whole rollout (the policy sees no intrinsic reward while it acts,
+    so scoring after the rollout changes nothing for the policy); `far.decide` then replays the rollout
+    step by step to fragment and recall. Samples at and after an env's first event train no module
+    (docs/far.md): the new or recalled module trains from the next rollout on.
+    """
+
+    def __init__(self, cfg: TrainConfig, obs_shape: tuple[int, ...]):
+        super().__init__(cfg, obs_shape)
+        self.spec = predictor_spec(cfg)
+
+    def _first_key(self, target, obs_rms, obs0):
+        return self.features(target, obs_rms, obs0[None, :1])[1][0, 0]
+
+    def init(self, key, target, obs_rms, obs0):
+        phi0 = self._first_key(target, obs_rms, obs0)
+        ltm_state = ltm_lib.init(self.spec, key, self.cfg.far.capacity, self.cfg.rnd.width, initial_key=phi0)
+        return FARCurState(ltm_state, far.init_state(self.cfg.env.num_envs))
+
+    def after_warmup(self, state, target, obs_rms, obs0):
+        """The first module's key: phi of the first observation under the warmed-up statistics."""
+        phi0 = self._first_key(target, obs_rms, obs0)
+        return state.replace(ltm=ltm_lib.set_key(state.ltm, 0, phi0))
+
+    def score(self, state, x, phi, filt, key, ctx):
+        cfg = self.cfg
+        ltm_state, filt, err, reward = far.score(self.spec, state.ltm, state.far.slot, x, phi, filt, cfg.ppo.gamma_int)
+        ltm_state, far_state, decision = far.decide(cfg.far, self.spec, ltm_state, state.far, reward, phi, key)
+        return FARCurState(ltm_state, far_state), filt, Scored(reward, err, decision)
+
+    def learn(self, state, x, phi, scored, key):
+        cfg = self.cfg
+        n = x.shape[1]
+        decision = scored.aux
+        k_perm, k_train = jax.random.split(key)
+        idx = minibatch_envs(k_perm, n, cfg)
+
+        def step(ltm_state, inp):
+            ids, k = inp
+            ltm_state, info = far.train_modules(
+                self.spec,
+                ltm_state,
+                decision.start_slot[ids],
+                x[:, ids],
+                phi[:, ids],
+                decision.scored[:, ids],
+                k,
+                sample_share=cfg.rnd.sample_share,
+            )
+            w = info["samples"].astype(jnp.float32)
+            return ltm_state, (jnp.sum(info["loss"] * w), jnp.sum(w))
+
+        keys = jax.random.split(k_train, idx.shape[0])
+        ltm_state, (loss_sum, count) = jax.lax.scan(step, state.ltm, (idx, keys))
+        loss = jnp.sum(loss_sum) / jnp.maximum(jnp.sum(count), 1.0)
+        return state.replace(ltm=ltm_state), {"predictor_loss": loss}
+
+    def summary(self, state, scored):
+        counted = far.summary(state.ltm, scored.aux)
+        return {k: counted[k].astype(jnp.float32) for k in ("n_modules", "fragmentations", "recalls")} | {
+            "table_load": NAN
+        }
+
+
+@struct.dataclass
+class CountState:
+    table: counts.CountTable
+
+
+class CountCuriosity(NoCuriosity):
+    """Decaying visit counts (paper Sec. 3.4): intrinsic reward 1/sqrt(N(o)) of each next observation.
+
+    One hash table per seed (`counts`). The clock is the iteration index, so the decay
+    N <- gamma N + visits applies once per iteration (rollout + update). The rollout's next
+    observations are visited after the rollout in step order, all envs of a step before the next
+    step; that equals counting online while acting (the policy sees no intrinsic reward while it
+    acts), so a second visit within a rollout already earns less. The first observation of an
+    episode is counted too (it arrives on envpool's reset step). The reward is not normalized.
+    """
+
+    intrinsic = True
+    loss_keys = POLICY_LOSSES + ("value_loss_int", "intrinsic_reward")
+
+    def __init__(self, cfg: TrainConfig, obs_shape: tuple[int, ...]):
+        super().__init__(cfg, obs_shape)
+        self.obs_bytes = int(np.prod(obs_shape))
+
+    def init(self, key, target, obs_rms, obs0):
+        c = self.cfg.count
+        return CountState(counts.init(c.table_size, self.obs_bytes, c.gamma, c.probe, seed=self.cfg.seed))
+
+    def score(self, state, x, phi, filt, key, ctx):
+        t, n = ctx.next_obs.shape[:2]
+        table, n_after, _ = counts.visit(state.table, ctx.next_obs.reshape((t * n,) + ctx.next_obs.shape[2:]), ctx.iteration)
+        n_after = n_after.reshape(t, n)
+        return CountState(table), filt, Scored(counts.reward(n_after), n_after, ())
+
+    def summary(self, state, scored):
+        load = jnp.mean((state.table.fingerprint != 0).astype(jnp.float32))
+        return {**super().summary(state, scored), "table_load": load}
+
+
+METHODS = {"ppo": NoCuriosity, "rnd": RNDCuriosity, "far": FARCuriosity, "count": CountCuriosity}
+
+
+def make(cfg: TrainConfig, obs_shape: tuple[int, ...]) -> Curiosity:
+    """The method `cfg.method` for observations of `obs_shape` (one env's, uint8)."""
+    return METHODS[cfg.method](cfg, obs_shape)
+
+
+__all__ = [
+    "Context", "CountCuriosity", "Curiosity", "FARCuriosity", "METHODS", "NoCuriosity", "RNDCuriosity", "Scored",
+    "make", "minibatch_envs", "minibatch_rows", "normalize_intrinsic", "predictor_spec", "rnd_subset_loss",
+]

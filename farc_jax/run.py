@@ -1,0 +1,345 @@
+"""A run directory and its lifecycle: `runs/<name>/` holding `config.json`, `metrics.jsonl`, `tb/`,
+`checkpoints/`, `events.log` and, once finished, `done.json`.
+
+* `status(path)`: new / resume / restart / done, the one reading of a run directory (`farc train`,
+  `farc minigrid` and `farc sweep` all use it);
+* `config_change(saved, new)`: the one config-comparison rule (a resumed run may change only
+  `RESUMABLE_CHANGES`);
+* `train(cfg, ...)`: the host loop around a `trainer.Trainer`: metric lines to its sinks (JSONL,
+  TensorBoard, a progress bar or heartbeat lines), checkpoints, resume, the non-finite guard.
+
+Library code raises (`ConfigError` for bad input, `RunStopped` for a run that stopped on a
+non-finite loss); only the commands turn errors into exit codes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import envs
+from .config import ConfigError, TrainConfig, to_dict
+from .trainer import Trainer
+
+RESUMABLE_CHANGES = ("total_frames", "log_every", "checkpoint_every")
+"""Fields a resumed run may change; any other difference from the saved config is refused."""
+
+
+class RunStopped(RuntimeError):
+    """The run stopped before its end (a non-finite loss); its last good checkpoint is kept."""
+
+
+def run_name(cfg: TrainConfig) -> str:
+    return cfg.name or f"{cfg.env.game}_{cfg.method}_s{cfg.seed}"
+
+
+def run_path(cfg: TrainConfig) -> Path:
+    return Path(cfg.run_dir) / run_name(cfg)
+
+
+def status(path: Path) -> str:
+    """The state of a run directory.
+
+    `done`: done.json present. `resume`: a complete checkpoint (a numbered folder in checkpoints/).
+    `restart`: the directory holds a run that stopped before its first checkpoint (it cannot be
+    resumed; it must be moved aside or removed before the run starts again). `new`: nothing yet.
+    """
+    path = Path(path)
+    if (path / "done.json").exists():
+        return "done"
+    ckpt = path / "checkpoints"
+    if ckpt.is_dir() and any(c.is_dir() and c.name.isdigit() for c in ckpt.iterdir()):
+        return "resume"
+    if (path / "metrics.jsonl").exists() or ckpt.exists():
+        return "restart"
+    return "new"
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict):
+            out.update(_flatten(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def config_change(saved: TrainConfig, new: TrainConfig) -> str | None:
+    """None if a run saved with `saved` may continue with `new`; else a sentence naming the first
+    field that differs (`run_dir` and `name`, where the run lives, are not compared)."""
+    a, b = _flatten(to_dict(saved)), _flatten(to_dict(new))
+    skip = RESUMABLE_CHANGES + ("run_dir", "name")
+    changed = [k for k in a if a[k] != b.get(k) and k not in skip]
+    if not changed:
+        return None
+    k = changed[0]
+    return f"{k} was {a[k]!r} and is now {b[k]!r} (only {', '.join(RESUMABLE_CHANGES)} may change)"
+
+
+def saved_config(path: Path) -> tuple[TrainConfig, str]:
+    """The config a run directory was started with, and its preset's name."""
+    from .config import from_dict
+
+    cfg_path = Path(path) / "config.json"
+    if not cfg_path.exists():
+        raise ConfigError(f"cannot resume {path}: it has no config.json.")
+    saved = json.loads(cfg_path.read_text())
+    name = saved.pop("preset", "custom")
+    return from_dict(TrainConfig, saved), name
+
+
+def check_resumable(path: Path, cfg: TrainConfig) -> None:
+    """Raise `ConfigError` unless the run in `path` may continue with `cfg` (`config_change`)."""
+    change = config_change(saved_config(path)[0], cfg)
+    if change:
+        raise ConfigError(f"cannot resume {path} with a different config: {change}.")
+
+
+# --------------------------------------------------------------------------------------------
+# Metric lines
+# --------------------------------------------------------------------------------------------
+
+LOSS_KEYS = ("policy_loss", "value_loss_ext", "value_loss_int", "predictor_loss", "entropy", "approx_kl", "clip_frac")
+
+
+def _finite(x) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _count(x) -> int | None:
+    x = float(x)
+    return int(x) if math.isfinite(x) else None
+
+
+class MetricAccumulator:
+    """Per-call metrics between two metric lines (per seed), reduced by `trainer.reduce_metrics`."""
+
+    def __init__(self):
+        self.calls: list[dict] = []
+
+    def add(self, metrics: dict) -> None:
+        self.calls.append({k: np.asarray(v, np.float64) for k, v in metrics.items()})
+
+    def rows(self, cfg: TrainConfig, iteration: int, steps_per_iter: int, sps: float, elapsed: float) -> list[dict]:
+        """One metrics.jsonl line per seed (the format is documented in docs/atari.md)."""
+        from .trainer import reduce_metrics
+
+        stacked = {k: np.stack([c[k] for c in self.calls]) for k in self.calls[0]}
+        m = reduce_metrics(stacked, axis=0, xp=np)
+        self.calls = []
+        rows = []
+        step = iteration * steps_per_iter
+        for s in range(cfg.num_seeds):
+            eps, firsts = m["episodes"][s], m["first_count"][s]
+            row = {
+                "seed": cfg.seed + s,
+                "iteration": iteration,
+                "step": step,
+                "frames": step * cfg.env.frames_per_step,
+                "sps": sps,
+                "time": elapsed,
+                "episodic_return": _finite(m["return"][s] / eps) if eps > 0 else None,
+                "episode_length": _finite(m["length"][s] / eps) if eps > 0 else None,
+                "episodes": int(eps),
+                "intrinsic_reward": _finite(m["intrinsic_reward"][s]),
+                "intrinsic_error": _finite(m["intrinsic_error"][s]),
+                "first_obs_intrinsic": _finite(m["first_int"][s] / firsts) if firsts > 0 else None,
+                "extrinsic_reward": _finite(m["extrinsic_reward"][s]),
+                "n_modules": _count(m["n_modules"][s]),
+                "fragmentations": _count(m["fragmentations"][s]),
+                "recalls": _count(m["recalls"][s]),
+            }
+            if np.all(np.isfinite(m["table_load"])):
+                row["table_load"] = _finite(m["table_load"][s])
+            for k in LOSS_KEYS:
+                row[k] = _finite(m[k][s])
+            rows.append(row)
+        return rows
+
+
+# --------------------------------------------------------------------------------------------
+# Sinks of metric lines
+# --------------------------------------------------------------------------------------------
+
+
+class TensorBoardSink:
+    """The rows' scalars for TensorBoard in `runs/<name>/tb/`, tagged `seed<k>/<field>` (tensorboardX)."""
+
+    def __init__(self, path: Path):
+        from tensorboardX import SummaryWriter
+
+        self.writer = SummaryWriter(str(path))
+
+    def write(self, rows: list[dict]) -> None:
+        for r in rows:
+            for k, v in r.items():
+                if isinstance(v, (int, float)) and k not in ("seed", "step", "iteration"):
+                    self.writer.add_scalar(f"seed{r['seed']}/{k}", v, r["step"])
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+class JsonlSink:
+    """One metrics.jsonl line per row, flushed at once (nothing lost on a crash)."""
+
+    def __init__(self, path: Path):
+        from .log import JsonlWriter
+
+        self.writer = JsonlWriter(path)
+
+    def write(self, rows: list[dict]) -> None:
+        for r in rows:
+            self.writer.write(r)
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+class Progress:
+    """A rich progress bar with ETA on a terminal; else, with `heartbeat_s`, a plain status line at
+    most every `heartbeat_s` seconds; else silent (tests)."""
+
+    def __init__(self, total: int, start: int, enabled: bool, heartbeat_s: float | None = None, log=print):
+        self.p = None
+        self.total, self.start, self.t0 = total, start, time.time()
+        self.heartbeat_s, self.log, self.last_beat = heartbeat_s, log, time.time()
+        self.done = start
+        if not enabled:
+            return
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        self.p = Progress(
+            TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TextColumn("eta"),
+            TimeRemainingColumn(), TextColumn("{task.fields[info]}"),
+        )
+        self.task = self.p.add_task("train", total=total, completed=start, info="compiling...")
+        self.p.start()
+
+    def write(self, rows: list[dict]) -> None:
+        row = rows[0]
+        ret = row["episodic_return"]
+        info = f"frames {row['frames']:,}  return {ret if ret is None else round(ret, 3)}  sps {row['sps']:.0f}"
+        if row.get("n_modules") is not None:
+            info += f"  modules {row['n_modules']}"
+        if self.p is not None:
+            self.p.update(self.task, completed=self.done, info=info)
+            return
+        now = time.time()
+        if self.heartbeat_s is not None and (now - self.last_beat >= self.heartbeat_s or self.done == self.total):
+            self.last_beat = now
+            rate = (self.done - self.start) / max(now - self.t0, 1e-9)
+            eta = (self.total - self.done) / rate if rate > 0 else float("nan")
+            self.log(f"[{time.strftime('%H:%M:%S')}] call {self.done}/{self.total}  {info}  eta {eta / 60:.1f} min")
+
+    def close(self) -> None:
+        if self.p is not None:
+            self.p.stop()
+
+
+def _tensorboard(path: Path) -> TensorBoardSink | None:
+    try:
+        return TensorBoardSink(path)
+    except ImportError:
+        return None
+
+
+# --------------------------------------------------------------------------------------------
+# The run loop
+# --------------------------------------------------------------------------------------------
+
+
+def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, stop_after_calls: int | None = None,
+          progress: bool = True, log=print, heartbeat_s: float | None = None) -> Path:
+    """Run (or continue) a training run into `cfg.run_dir/<name>`; returns the run directory.
+
+    `progress` draws a progress bar; without it, `heartbeat_s` logs a one-line status at most that
+    often (for logs and batch jobs). `stop_after_calls` ends the host loop early without writing
+    done.json (an interruption, for tests). Raises `ConfigError` before anything compiles when the
+    directory holds another run or cannot be resumed with `cfg`, and `RunStopped` when a loss
+    turned non-finite (the last good checkpoint is kept; `resume=True` continues from it).
+    """
+    from . import checkpoint
+    from .log import read_jsonl, save_config
+
+    cfg.validate()
+    envs.check(cfg.env)
+    run_dir = run_path(cfg)
+    metrics_path = run_dir / "metrics.jsonl"
+    if not resume and status(run_dir) != "new":
+        raise ConfigError(f"run directory {run_dir} already holds a run; pass --resume {run_dir} or pick --name.")
+    if resume:
+        check_resumable(run_dir, cfg)
+    ckpt = checkpoint.Checkpointer(run_dir / "checkpoints")
+    if resume and ckpt.latest() is None:
+        ckpt.close()
+        raise ConfigError(f"cannot resume {run_dir}: it has no checkpoint.")
+    save_config(run_dir, cfg, {"preset": preset_name})
+
+    trainer = Trainer(cfg)
+    steps_per_iter = trainer.T * trainer.N
+    start_call = 0
+    state = trainer.init()
+    if resume:
+        start_call, restored, meta = ckpt.restore(state)
+        state = trainer.restart_envs(restored)
+        # Lines written after the checkpoint belong to the lost interval: drop them.
+        last_iter = int(meta["iteration"])
+        rows = [r for r in read_jsonl(metrics_path) if r.get("iteration", 0) <= last_iter] if metrics_path.exists() else []
+        metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        log(f"resumed {run_dir} from the checkpoint at iteration {last_iter} (call {start_call}); "
+            "envpool state cannot be saved, so the envs restarted from fresh resets.")
+        with open(run_dir / "events.log", "a") as f:
+            f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} resumed at iteration {last_iter}: envs restarted\n")
+
+    acc = MetricAccumulator()
+    bar = Progress(trainer.num_calls, start_call, enabled=progress, heartbeat_s=None if progress else heartbeat_s, log=log)
+    sinks = [s for s in (JsonlSink(metrics_path), _tensorboard(run_dir / "tb"), bar) if s is not None]
+    t_last, steps_last, t0 = time.time(), None, time.time()
+    try:
+        for call in range(start_call, trainer.num_calls):
+            if stop_after_calls is not None and call - start_call >= stop_after_calls:
+                return run_dir
+            state, metrics = trainer.call(state)
+            bad = trainer.non_finite(metrics)
+            if bad:
+                last = ckpt.latest()
+                where = f"the last good checkpoint (call {last}) is kept" if last is not None else "no checkpoint was written yet"
+                message = f"stopped: non-finite {', '.join(bad)} at iteration {int(state.iteration)}; {where}."
+                log(message)
+                raise RunStopped(message)
+            acc.add(metrics)
+            done_calls = call + 1
+            if done_calls % cfg.log_every == 0 or done_calls == trainer.num_calls:
+                now = time.time()
+                iteration = int(state.iteration)
+                n_steps = (done_calls - (steps_last if steps_last is not None else start_call)) * cfg.iters_per_call
+                sps = n_steps * steps_per_iter * cfg.num_seeds / max(now - t_last, 1e-9)
+                rows = acc.rows(cfg, iteration, steps_per_iter, sps, now - t0)
+                bar.done = done_calls
+                for sink in sinks:
+                    sink.write(rows)
+                t_last, steps_last = now, done_calls
+            if done_calls % cfg.checkpoint_every == 0 or done_calls == trainer.num_calls:
+                ckpt.save(done_calls, state, {"iteration": int(state.iteration), "call": done_calls})
+        ckpt.wait()
+        final = {"iteration": int(state.iteration), "step": int(state.iteration) * steps_per_iter,
+                 "frames": int(state.iteration) * steps_per_iter * cfg.env.frames_per_step,
+                 "wall_s": time.time() - t0, "calls": trainer.num_calls}
+        (run_dir / "done.json").write_text(json.dumps(final, indent=2) + "\n")
+        return run_dir
+    finally:
+        for sink in sinks:
+            sink.close()
+        ckpt.close()
+        trainer.close()
+
+
+__all__ = ["RESUMABLE_CHANGES", "MetricAccumulator", "RunStopped", "check_resumable", "config_change", "run_name",
+           "run_path", "saved_config", "status", "train"]

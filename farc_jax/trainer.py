@@ -1,0 +1,395 @@
+"""The trainer: PPO with a curiosity method (`curiosity.py`) on S packed seeds, end to end under
+`jax.jit`. `make_train(cfg)` builds it; `Trainer.init()` gives the train state and `Trainer.call`
+runs `iters_per_call` iterations in one jitted call, donating the state.
+
+One iteration, top to bottom (`Trainer._iteration`):
+1. rollout: `lax.scan` over `rollout_len` steps of (policy step for every seed, one env step for the
+   whole pool of S x N envs);
+2. curiosity: the method's features of every next observation (RND/FAR: the shared target's, once)
+   and its scores (`curiosity.Curiosity.score`);
+3. two-stream GAE (`advantages`; extrinsic cut at episode ends, intrinsic episodic or not);
+4. PPO update: `lax.scan` over epochs and minibatches of whole envs (the LSTM replays each env's
+   rollout from its stored start state, reset at episode starts);
+5. the method's predictor update and observation statistics;
+6. metrics (`METRICS`: each with one reduction, reduced once over the iterations of a call).
+Seeds: the agent is vmapped over a leading seed axis; the envs of all seeds form one pool (envpool's
+XLA step cannot be vmapped).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from . import curiosity, envs, nets, ppo
+from .config import PPOConfig, TrainConfig
+from .curiosity import Context
+from .envs.common import EnvCarry
+from .stats import RunningMeanStd
+
+# --------------------------------------------------------------------------------------------
+# State
+# --------------------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class Agent:
+    """One seed's learner (under the seed vmap every leaf has a leading [S] axis)."""
+
+    policy: Any
+    """Policy params."""
+    policy_opt: Any
+    """Policy optimizer state."""
+    target: Any
+    """Fixed random target params (empty for methods without one)."""
+    curiosity: Any
+    """The method's state: () for ppo, `RNDState`, `FARCurState` or `CountState`."""
+    obs_rms: RunningMeanStd
+    """Per-pixel statistics of the RND input ([84, 84, 1])."""
+    rew_filter: jax.Array
+    """[N] RND's discounted forward filter of raw intrinsic rewards, per env, carried over rollouts."""
+    carry: Any
+    """Recurrent policy state of each env ([N, ...])."""
+    rng: jax.Array
+    """PRNG key (raw uint32[2], so checkpoints need no key dtype)."""
+
+
+@struct.dataclass
+class TrainState:
+    agent: Agent
+    """Learners, leaves [S, ...]."""
+    env: EnvCarry
+    """Env carry of the whole pool, leaves [S * N, ...]."""
+    iteration: jax.Array
+    """Iterations done (the same for every seed)."""
+
+
+class Transition(NamedTuple):
+    """One rollout step of every env of one seed (leading axis N; stacked to [T, N])."""
+
+    obs: jax.Array
+    first: jax.Array
+    action: jax.Array
+    logp: jax.Array
+    v_ext: jax.Array
+    v_int: jax.Array
+    reward: jax.Array
+    done: jax.Array
+    valid: jax.Array
+    game_over: jax.Array
+    game_score: jax.Array
+    game_length: jax.Array
+    next_game_start: jax.Array
+
+
+# --------------------------------------------------------------------------------------------
+# Metrics: one declared reduction each
+# --------------------------------------------------------------------------------------------
+
+METRICS: dict[str, str] = {
+    "episodes": "sum",  # games finished
+    "return": "sum",  # their unclipped scores, summed
+    "length": "sum",  # their agent steps, summed
+    "first_int": "sum",  # intrinsic reward of the first observations of new games, summed
+    "first_count": "sum",  # how many such first observations
+    "intrinsic_reward": "mean",
+    "intrinsic_error": "mean",
+    "extrinsic_reward": "mean",
+    "policy_loss": "mean",
+    "value_loss_ext": "mean",
+    "value_loss_int": "mean",
+    "predictor_loss": "mean",
+    "entropy": "mean",
+    "approx_kl": "mean",
+    "clip_frac": "mean",
+    "n_modules": "last",  # live curiosity modules at the end
+    "fragmentations": "sum",
+    "recalls": "sum",
+    "table_load": "last",  # share of the count table's slots in use
+}
+"""Every metric an iteration reports (per seed), with how iterations combine: sum, last or mean.
+Metrics a method does not have are NaN."""
+
+
+def reduce_metrics(metrics: dict, axis: int = 0, xp=jnp) -> dict:
+    """Combine metrics over `axis` (iterations) by their declared reduction; `xp` is jnp or np."""
+    ops = {"sum": lambda v: xp.sum(v, axis=axis), "mean": lambda v: xp.mean(v, axis=axis),
+           "last": lambda v: xp.take(v, -1, axis=axis)}
+    return {k: ops[METRICS[k]](v) for k, v in metrics.items()}
+
+
+# --------------------------------------------------------------------------------------------
+# Pieces
+# --------------------------------------------------------------------------------------------
+
+
+def advantages(p: PPOConfig, traj: Transition, reward_int: jax.Array, last_v_ext: jax.Array, last_v_int: jax.Array,
+               use_int: bool) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Two-stream GAE of one seed's [T, N] rollout: (combined advantage, extrinsic return, intrinsic
+    return). The extrinsic stream is cut at every `done`; the intrinsic stream too when
+    `p.int_episodic`, else it runs on through episode ends (RND's non-episodic intrinsic return).
+    The advantage PPO sees is `ext_adv_coef * A_ext + int_adv_coef * A_int` (A_int only when the
+    method has an intrinsic reward)."""
+    adv_ext, ret_ext = ppo.gae(traj.reward, traj.v_ext, last_v_ext, traj.done, p.gamma_ext, p.gae_lambda)
+    int_dones = traj.done if p.int_episodic else jnp.zeros_like(traj.done)
+    adv_int, ret_int = ppo.gae(reward_int, traj.v_int, last_v_int, int_dones, p.gamma_int, p.gae_lambda)
+    adv = p.ext_adv_coef * adv_ext + (p.int_adv_coef * adv_int if use_int else 0.0)
+    return adv, ret_ext, ret_int
+
+
+def episode_metrics(traj: Transition, scored: curiosity.Scored, intrinsic: bool) -> dict:
+    """Game counts, scores and lengths, and the intrinsic reward of each new game's first observation."""
+    first_mask = traj.next_game_start.astype(jnp.float32)
+    nan = jnp.float32(jnp.nan)
+    return {
+        "episodes": jnp.sum(traj.game_over).astype(jnp.float32),
+        "return": jnp.sum(traj.game_score),
+        "length": jnp.sum(traj.game_length).astype(jnp.float32),
+        "first_int": jnp.sum(scored.reward * first_mask) if intrinsic else nan,
+        "first_count": jnp.sum(first_mask),
+        "intrinsic_reward": jnp.mean(scored.reward) if intrinsic else nan,
+        "intrinsic_error": jnp.mean(scored.error) if intrinsic else nan,
+        "extrinsic_reward": jnp.mean(traj.reward),
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# The trainer
+# --------------------------------------------------------------------------------------------
+
+
+class Trainer:
+    """Everything built from one config: the env pool, the nets, the curiosity method and the jitted
+    functions."""
+
+    def __init__(self, cfg: TrainConfig):
+        self.cfg = cfg
+        self.S, self.N, self.T = cfg.num_seeds, cfg.env.num_envs, cfg.rollout_len
+        self.pool = envs.make_pool(cfg.env, self.S * self.N, cfg.seed)
+        self.policy = nets.make_policy(cfg.ppo.policy, self.pool.num_actions, cfg.ppo.hidden)
+        self.policy_opt = ppo.make_optimizer(cfg.ppo.lr, cfg.ppo.max_grad_norm)
+        self.curiosity = curiosity.make(cfg, self.pool.obs_shape)
+        self.frames_per_iter = self.T * self.N * cfg.env.frames_per_step
+        self.num_iterations = max(1, math.ceil(cfg.total_frames / self.frames_per_iter))
+        self.num_calls = math.ceil(self.num_iterations / cfg.iters_per_call)
+        self._init_norm = jax.jit(self._init_obs_norm)
+        self._call = jax.jit(self._train_call, donate_argnums=(0,))
+
+    # ---- shapes -------------------------------------------------------------------------------
+
+    def _over_seeds(self, f):
+        """`jax.vmap(f)` over the leading seed axis; with one seed, a plain call (XLA:CPU runs the
+        vmapped convolutions of a size-1 batch markedly slower)."""
+        if self.S > 1:
+            return jax.vmap(f)
+
+        def one(*args):
+            out = f(*jax.tree.map(lambda x: x[0], args))
+            return jax.tree.map(lambda x: x[None], out)
+
+        return one
+
+    def _per_seed(self, x):
+        return x.reshape((self.S, self.N) + x.shape[1:])
+
+    def _pooled(self, x):
+        return x.reshape((self.S * self.N,) + x.shape[2:])
+
+    # ---- init ---------------------------------------------------------------------------------
+
+    def init(self) -> TrainState:
+        """Fresh learners; observation statistics from random-policy steps (methods that have them);
+        envs reset afterwards."""
+        cfg, cur = self.cfg, self.curiosity
+        env = self.pool.reset()
+        keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(self.S) + cfg.seed)
+        agent = jax.jit(self._over_seeds(self._init_agent))(keys, self._per_seed(env.obs))
+        if cur.obs_norm_steps > 0:
+            handle, rms = self._init_norm(self.pool.handle, env, agent.obs_rms, keys)
+            self.pool.handle = handle
+            agent = agent.replace(obs_rms=rms)
+            # Donated: FAR's LTM is the bulk of the agent, and a second copy would double peak memory.
+            warmed = jax.jit(self._over_seeds(self._after_warmup), donate_argnums=(0,))
+            agent = warmed(agent, self._per_seed(env.obs))
+            env = self.pool.reset()
+        return TrainState(agent=agent, env=env, iteration=jnp.zeros((), jnp.int32))
+
+    def _init_agent(self, key, obs0):
+        k_pol, k_tgt, k_cur, k_rng = jax.random.split(key, 4)
+        carry = self.policy.initial_carry(self.N)
+        first = jnp.ones((1, self.N), bool)
+        params = self.policy.init(k_pol, carry, obs0[None], first)
+        rms = RunningMeanStd.create((84, 84, 1))
+        target = self.curiosity.init_target(k_tgt)
+        return Agent(
+            policy=params,
+            policy_opt=self.policy_opt.init(params),
+            target=target,
+            curiosity=self.curiosity.init(k_cur, target, rms, obs0),
+            obs_rms=rms,
+            rew_filter=jnp.zeros(self.N, jnp.float32),
+            carry=carry,
+            rng=k_rng,
+        )
+
+    def _after_warmup(self, agent: Agent, obs0):
+        cstate = self.curiosity.after_warmup(agent.curiosity, agent.target, agent.obs_rms, obs0)
+        return agent.replace(curiosity=cstate)
+
+    def _init_obs_norm(self, handle, env, rms, keys):
+        """`obs_norm_steps` random-policy steps per env; their last frames initialize the statistics."""
+
+        def step(c, k):
+            handle, env, rms = c
+            actions = jax.vmap(lambda ki: jax.random.randint(ki, (self.N,), 0, self.pool.num_actions))(k).reshape(-1)
+            handle, env, _ = self.pool.step(handle, env, actions)
+            x = self._per_seed(nets.rnd_input(env.obs))
+            rms = self._over_seeds(lambda r, xi: r.update(xi))(rms, x)
+            return (handle, env, rms), None
+
+        # Each seed draws its own actions from its own key, so packed seed s warms up exactly as a
+        # single-seed run with seed `cfg.seed + s` does.
+        ks = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, 1), self.curiosity.obs_norm_steps))(keys)
+        (handle, _, rms), _ = jax.lax.scan(step, (handle, env, rms), jnp.swapaxes(ks, 0, 1))
+        return handle, rms
+
+    # ---- one iteration ------------------------------------------------------------------------
+
+    def _act(self, agent: Agent, obs, first, key):
+        carry, logits, v_ext, v_int = self.policy.apply(agent.policy, agent.carry, obs[None], first[None])
+        action = jax.random.categorical(key, logits[0])
+        logp = jax.nn.log_softmax(logits[0])[jnp.arange(self.N), action]
+        return carry, action, logp, v_ext[0], v_int[0]
+
+    def _rollout(self, state: TrainState, handle):
+        def step(c, _):
+            agent, env, handle = c
+            rngs = jax.vmap(jax.random.split)(agent.rng)
+            obs, first = self._per_seed(env.obs), self._per_seed(env.first)
+            carry, action, logp, v_ext, v_int = self._over_seeds(self._act)(agent, obs, first, rngs[:, 1])
+            handle, env, out = self.pool.step(handle, env, self._pooled(action))
+            ps = self._per_seed
+            tr = Transition(
+                obs=obs,
+                first=first,
+                action=action,
+                logp=logp,
+                v_ext=v_ext,
+                v_int=v_int,
+                reward=ps(out.reward),
+                done=ps(out.done),
+                valid=ps(out.valid),
+                game_over=ps(out.game_over),
+                game_score=ps(out.game_score),
+                game_length=ps(out.game_length),
+                next_game_start=ps(out.next_game_start),
+            )
+            agent = agent.replace(carry=carry, rng=rngs[:, 0])
+            return (agent, env, handle), tr
+
+        start_carry = state.agent.carry
+        (agent, env, handle), traj = jax.lax.scan(step, (state.agent, state.env, handle), None, length=self.T)
+        # [T, S, N, ...] -> [S, T, N, ...]
+        traj = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj)
+        return agent, env, handle, traj, start_carry
+
+    def _learn(self, agent: Agent, traj: Transition, start_carry, last_obs, last_first, iteration):
+        """Everything after the rollout for one seed: curiosity, GAE, PPO and predictor updates."""
+        cur, p = self.curiosity, self.cfg.ppo
+        rng, k_score, k_ppo, k_learn = jax.random.split(agent.rng, 4)
+        # Value of the observation after the rollout.
+        _, _, last_v_ext, last_v_int = self.policy.apply(agent.policy, agent.carry, last_obs[None], last_first[None])
+        next_obs = jnp.concatenate([traj.obs[1:], last_obs[None]], axis=0)  # [T, N, *obs_shape]
+
+        x, phi = cur.features(agent.target, agent.obs_rms, next_obs)
+        ctx = Context(next_obs=next_obs, iteration=iteration)
+        cstate, rew_filter, scored = cur.score(agent.curiosity, x, phi, agent.rew_filter, k_score, ctx)
+
+        adv, ret_ext, ret_int = advantages(p, traj, scored.reward, last_v_ext[0], last_v_int[0], cur.intrinsic)
+        batch = ppo.Batch(
+            obs=traj.obs,
+            first=traj.first,
+            actions=traj.action,
+            logp=traj.logp,
+            advantages=adv,
+            ret_ext=ret_ext,
+            ret_int=ret_int,
+            valid=traj.valid,
+            carry=start_carry,
+        )
+        params, opt, aux = ppo.update(
+            agent.policy, agent.policy_opt, batch, k_ppo, self.policy.apply, self.policy_opt, p, cur.intrinsic
+        )
+        cstate, cmetrics = cur.learn(cstate, x, phi, scored, k_learn)
+        obs_rms = cur.update_obs_stats(agent.obs_rms, next_obs)
+
+        metrics = {
+            **episode_metrics(traj, scored, cur.intrinsic),
+            "policy_loss": aux.policy_loss,
+            "value_loss_ext": aux.value_loss_ext,
+            "value_loss_int": aux.value_loss_int if cur.intrinsic else jnp.float32(jnp.nan),
+            "entropy": aux.entropy,
+            "approx_kl": aux.approx_kl,
+            "clip_frac": aux.clip_frac,
+            **cmetrics,
+            **cur.summary(cstate, scored),
+        }
+        agent = agent.replace(
+            policy=params, policy_opt=opt, curiosity=cstate, obs_rms=obs_rms, rew_filter=rew_filter, rng=rng
+        )
+        return agent, metrics
+
+    def _iteration(self, state: TrainState, handle):
+        agent, env, handle, traj, start_carry = self._rollout(state, handle)
+        last_obs, last_first = self._per_seed(env.obs), self._per_seed(env.first)
+        it = jnp.broadcast_to(state.iteration, (self.S,))
+        agent, metrics = self._over_seeds(self._learn)(agent, traj, start_carry, last_obs, last_first, it)
+        return TrainState(agent=agent, env=env, iteration=state.iteration + 1), handle, metrics
+
+    def _train_call(self, state: TrainState, handle):
+        def body(c, _):
+            state, handle = c
+            state, handle, metrics = self._iteration(state, handle)
+            return (state, handle), metrics
+
+        (state, handle), metrics = jax.lax.scan(body, (state, handle), None, length=self.cfg.iters_per_call)
+        return state, handle, reduce_metrics(metrics, axis=0)
+
+    # ---- host API -----------------------------------------------------------------------------
+
+    def call(self, state: TrainState) -> tuple[TrainState, dict]:
+        """Run `iters_per_call` iterations; returns the new state and per-seed metrics ([S] numpy)."""
+        state, handle, metrics = self._call(state, self.pool.handle)
+        self.pool.handle = handle
+        return state, jax.device_get(metrics)
+
+    def restart_envs(self, state: TrainState) -> TrainState:
+        """Fresh envs (envpool's state cannot be saved): reset the pool and the policy's carry."""
+        env = self.pool.reset()
+        agent = state.agent.replace(carry=jax.tree.map(jnp.zeros_like, state.agent.carry))
+        return state.replace(env=env, agent=agent)
+
+    def non_finite(self, metrics: dict) -> list[str]:
+        """Names of the method's losses that are NaN or infinite for some seed."""
+        return [k for k in self.curiosity.loss_keys if not np.all(np.isfinite(metrics[k]))]
+
+    def close(self) -> None:
+        try:
+            self.pool.close()
+        except Exception:  # noqa: BLE001 - closing is best effort
+            pass
+
+
+def make_train(cfg: TrainConfig) -> Trainer:
+    """Validate `cfg` (before anything compiles) and build its trainer."""
+    cfg.validate()
+    envs.check(cfg.env)
+    return Trainer(cfg)
+
+
+__all__ = ["METRICS", "Agent", "TrainState", "Trainer", "Transition", "advantages", "make_train", "reduce_metrics"]

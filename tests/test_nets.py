@@ -1,0 +1,82 @@
+"""Nets: the patch convolution and the RND nets built on it equal flax's convolution."""
+
+import flax.linen as nn
+import jax
+import numpy as np
+import pytest
+
+from farc_jax import nets
+
+
+# ----------------------------------------------------------------------------------------------
+# Nets: PatchConv is a convolution
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("h, c, o, k, s", [(84, 4, 16, 8, 4), (20, 16, 32, 4, 2), (9, 8, 8, 3, 1)])
+def test_patch_conv_equals_flax_conv(h, c, o, k, s):
+    import flax.linen as nn
+
+    from farc_jax.nets import PatchConv
+
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 3, h, h, c))
+    conv = nn.Conv(o, (k, k), (s, s), padding="VALID")
+    params = conv.init(jax.random.PRNGKey(0), x)
+    params = {"params": {"kernel": params["params"]["kernel"], "bias": jax.random.normal(jax.random.PRNGKey(2), (o,))}}
+    np.testing.assert_allclose(PatchConv(o, k, s).apply(params, x), conv.apply(params, x), rtol=1e-4, atol=1e-4)
+
+
+def test_patch_conv_accelerator_path_gives_the_same_result(monkeypatch):
+    from farc_jax.nets import PatchConv
+
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 5, 84, 84, 4))
+    conv = PatchConv(16, 8, 4)
+    params = conv.init(jax.random.PRNGKey(0), x)
+    y_cpu = conv.apply(params, x)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    np.testing.assert_allclose(conv.apply(params, x), y_cpu, rtol=1e-4, atol=1e-4)
+
+
+class _ConvTorso(nn.Module):
+    """RND's conv stack written with flax's own convolution: the reference for `nets.AtariTorso`."""
+
+    channels: tuple = (32, 64, 64)
+
+    @nn.compact
+    def __call__(self, x):
+        for c, (k, s) in zip(self.channels, ((8, 4), (4, 2), (3, 1))):
+            x = nn.leaky_relu(nn.Conv(c, (k, k), (s, s), padding="VALID")(x))
+        return x.reshape(x.shape[:-3] + (-1,))
+
+
+class _ConvPredictor(nn.Module):
+    channels: tuple = (4, 8, 8)
+    width: int = 16
+
+    @nn.compact
+    def __call__(self, x):
+        x = _ConvTorso(self.channels)(x)
+        x = nn.relu(nn.Dense(self.width)(x))
+        x = nn.relu(nn.Dense(self.width)(x))
+        return nn.Dense(self.width)(x)
+
+
+class _ConvTarget(nn.Module):
+    channels: tuple = (4, 8, 8)
+    width: int = 16
+
+    @nn.compact
+    def __call__(self, x):
+        return nn.Dense(self.width)(_ConvTorso(self.channels)(x))
+
+
+def test_rnd_nets_equal_the_same_nets_with_flax_convolutions():
+    """AtariPredictor and AtariTarget (PatchConv on the CPU) compute what the same architecture built
+    from `nn.Conv` computes with the same parameters."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (3, 84, 84, 1))
+    for ours, ref, seed in ((nets.AtariPredictor((4, 8, 8), 16), _ConvPredictor(), 1),
+                            (nets.AtariTarget((4, 8, 8), 16), _ConvTarget(), 2)):
+        p = ref.init(jax.random.PRNGKey(seed), x)["params"]
+        torso = {f"PatchConv_{i}": p["_ConvTorso_0"][f"Conv_{i}"] for i in range(3)}
+        q = {"PatchAtariTorso_0": torso, **{k: v for k, v in p.items() if k != "_ConvTorso_0"}}
+        np.testing.assert_allclose(ours.apply({"params": q}, x), ref.apply({"params": p}, x), rtol=1e-4, atol=1e-4)

@@ -1,0 +1,105 @@
+"""The run directory's lifecycle and `farc train`'s command line: bad input stops before compile,
+resume refuses another config, a crash keeps the last good checkpoint and resume finishes the run."""
+
+import json
+
+import numpy as np
+import pytest
+
+from farc_jax import run, trainer
+from farc_jax.commands import train as train_cmd
+from farc_jax.config import ConfigError, preset, replace, to_dict
+from farc_jax.log import read_jsonl
+
+
+def _cfg(method, **kw):
+    return replace(preset("test"), method=method, **kw)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--env.game", "Riverrad"], "unknown Atari game"),
+        (["--env.num-envs", "5"], "not divisible by num_minibatches"),
+        (["--far.capacity", "2"], "smaller than num_envs"),
+        (["--rollout-len", "0"], "rollout_len must be positive"),
+        (["--preset", "nope"], "unknown preset"),
+    ],
+)
+def test_bad_input_stops_before_compile(args, message, capsys, tmp_path):
+    rc = train_cmd.main(["--preset", "test", "--run-dir", str(tmp_path)] + args)
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert message in err
+    assert err.count("\n") == 1
+    assert not any(tmp_path.iterdir())
+
+
+def test_resume_with_an_incompatible_config_is_refused(tmp_path):
+    run = tmp_path / "r"
+    run.mkdir()
+    cfg = preset("test")
+    (run / "config.json").write_text(json.dumps({**to_dict(cfg), "preset": "test"}))
+    with pytest.raises(ConfigError, match="cannot resume .* env.num_envs was 4 and is now 8"):
+        train_cmd.parse_args(["--resume", str(run), "--env.num-envs", "8"])
+    cfg2, name, resume = train_cmd.parse_args(["--resume", str(run), "--total-frames", "999"])
+    assert cfg2.total_frames == 999 and name == "test" and resume == run
+    assert cfg2.env == cfg.env
+
+
+def _rows(path):
+    rows = read_jsonl(path)
+    for r in rows:
+        r.pop("sps")
+        r.pop("time")
+    return rows
+
+
+def test_resume_after_a_crash_continues_the_run(tmp_path, monkeypatch, capsys):
+    """Run A goes through uninterrupted; run B's third call returns a non-finite loss, which stops
+    it with its last good checkpoint (call 2) kept; resuming B finishes it. B's lines up to the
+    crash equal A's, the resumed lines continue where the checkpoint left off."""
+    cfg = _cfg("ppo", checkpoint_every=1, total_frames=4 * 8 * 4 * 4, run_dir=str(tmp_path))
+    a = run.train(replace(cfg, name="a"), "test", progress=False)
+    assert (a / "done.json").exists()
+    rows_a = _rows(a / "metrics.jsonl")
+    assert [r["iteration"] for r in rows_a] == [1, 2, 3, 4]
+    assert json.loads((a / "config.json").read_text())["preset"] == "test"
+    assert any((a / "tb").iterdir())  # TensorBoard event file
+
+    real_call = trainer.Trainer.call
+    calls = {"n": 0}
+
+    def crashing_call(self, state):
+        state, m = real_call(self, state)
+        calls["n"] += 1
+        if calls["n"] == 3:
+            m = dict(m, policy_loss=np.full_like(m["policy_loss"], np.nan))
+        return state, m
+
+    monkeypatch.setattr(trainer.Trainer, "call", crashing_call)
+    cfg_b = replace(cfg, name="b")
+    with pytest.raises(run.RunStopped, match="non-finite policy_loss"):
+        run.train(cfg_b, "test", progress=False)
+    assert "non-finite policy_loss" in capsys.readouterr().out
+    b = tmp_path / "b"
+    assert not (b / "done.json").exists()
+    from farc_jax.checkpoint import Checkpointer
+
+    ck = Checkpointer(b / "checkpoints")
+    assert ck.latest() == 2
+    ck.close()
+    monkeypatch.setattr(trainer.Trainer, "call", real_call)
+
+    messages = []
+    run.train(cfg_b, "test", resume=True, progress=False, log=messages.append)
+    assert any("envs restarted" in m for m in messages)
+    assert "envs restarted" in (b / "events.log").read_text()
+    rows_b = _rows(b / "metrics.jsonl")
+    assert [r["iteration"] for r in rows_b] == [1, 2, 3, 4]
+    assert rows_b[:2] == rows_a[:2]
+    for r in rows_b[2:]:
+        assert all(r[k] is not None for k in ("policy_loss", "value_loss_ext", "entropy"))
+    assert json.loads((b / "done.json").read_text())["iteration"] == 4
+
+

@@ -1,0 +1,185 @@
+"""The trainer end to end on CPU through the real envpool XLA path (preset `test`: 4 envs, 8-step
+rollouts, tiny nets). Compiled trainers are shared per module to keep the suite short."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from farc_jax import curiosity, trainer
+from farc_jax.config import preset, replace
+from farc_jax.stats import RunningMeanStd
+
+
+def _finite_losses(m, method):
+    keys = ["policy_loss", "value_loss_ext", "entropy", "approx_kl", "clip_frac"]
+    if method != "ppo":
+        keys += ["value_loss_int", "predictor_loss", "intrinsic_reward"]
+    for k in keys:
+        assert np.all(np.isfinite(m[k])), k
+
+
+
+# ----------------------------------------------------------------------------------------------
+# Shared trainers
+# ----------------------------------------------------------------------------------------------
+
+
+def _cfg(method, **kw):
+    cfg = preset("test")
+    return replace(cfg, method=method, **kw)
+
+
+def _trained(cfg, calls):
+    """A trainer of `cfg` after `calls` jitted calls: yields (trainer, state, per-call metrics)."""
+    tr = trainer.make_train(cfg)
+    state = tr.init()
+    out = []
+    for _ in range(calls):
+        state, m = tr.call(state)
+        out.append(m)
+    yield tr, state, out
+    tr.close()
+
+
+@pytest.fixture(scope="module")
+def ppo_run():
+    yield from _trained(_cfg("ppo"), 2)
+
+
+@pytest.fixture(scope="module")
+def rnd_run():
+    yield from _trained(_cfg("rnd"), 3)
+
+
+def _far_cfg():
+    cfg = _cfg("far")
+    # Low thresholds: fragment at any surprisal above the module mean after 4 samples, never skip
+    # on key similarity, recall at any similarity above 0.5. Short episodes exercise the LSTM resets.
+    return replace(
+        cfg,
+        env=replace(cfg.env, max_episode_steps=10),
+        ppo=replace(cfg.ppo, policy="lstm"),
+        far=replace(cfg.far, rho=1.0, psi=0.5, cos_skip=1.5, warmup=4),
+    )
+
+
+@pytest.fixture(scope="module")
+def far_run():
+    yield from _trained(_far_cfg(), 4)
+
+
+def test_ppo_metrics_finite(ppo_run):
+    tr, state, out = ppo_run
+    for m in out:
+        _finite_losses(m, "ppo")
+    assert int(state.iteration) == 2
+    assert np.all(np.isnan(out[0]["intrinsic_reward"]))
+
+
+def test_rnd_metrics_finite_and_predictor_learns(rnd_run):
+    tr, state, out = rnd_run
+    for m in out:
+        _finite_losses(m, "rnd")
+        assert m["n_modules"][0] == 1
+    # Observation statistics were initialized from random steps and keep merging rollouts.
+    assert float(state.agent.obs_rms.count[0]) > tr.cfg.rnd.init_norm_steps * tr.N
+    assert float(state.agent.curiosity.rew_rms.count[0]) > 0
+
+
+def test_far_metrics_finite_with_fragmentations_and_recalls(far_run):
+    tr, state, out = far_run
+    for m in out:
+        _finite_losses(m, "far")
+    frags = sum(float(m["fragmentations"][0]) for m in out)
+    recalls = sum(float(m["recalls"][0]) for m in out)
+    assert frags > 0
+    assert recalls > 0
+    assert out[-1]["n_modules"][0] > 1
+    assert out[-1]["n_modules"][0] <= tr.cfg.far.capacity
+
+
+def test_lstm_state_resets_at_episode_starts(far_run):
+    """Replaying a rollout from another start state changes nothing after each env's first episode
+    start, and replaying it with the episode starts ignored does; the update's replay from the
+    stored start state reproduces the rollout's log-probabilities."""
+    tr, state, _ = far_run
+    ones = jax.tree.map(jnp.ones_like, state.agent.carry)
+    state = state.replace(agent=state.agent.replace(carry=ones))
+    agent, env, handle, traj, start_carry = jax.jit(tr._rollout)(state, tr.pool.handle)
+    tr.pool.handle = handle
+    params = jax.tree.map(lambda x: x[0], agent.policy)
+    obs, first = traj.obs[0], traj.first[0]
+    actions = traj.action[0]
+    start = jax.tree.map(lambda x: x[0], start_carry)
+    apply = jax.jit(tr.policy.apply)
+
+    def logp(carry, f):
+        _, logits, _, _ = apply(params, carry, obs, f)
+        lp = jax.nn.log_softmax(logits)
+        return np.asarray(jnp.take_along_axis(lp, actions[..., None], -1)[..., 0])
+
+    replay = logp(start, first)
+    np.testing.assert_allclose(replay, np.asarray(traj.logp[0]), rtol=1e-4, atol=1e-5)
+    zeros = jax.tree.map(jnp.zeros_like, start)
+    from_zero = logp(zeros, first)
+    no_reset = logp(start, jnp.zeros_like(first))
+    f = np.asarray(first)
+    checked = 0
+    for n in range(f.shape[1]):
+        starts = np.flatnonzero(f[:, n])
+        if len(starts) == 0 or starts[0] == 0:
+            continue
+        s = starts[0]
+        np.testing.assert_allclose(from_zero[s:, n], replay[s:, n], rtol=1e-4, atol=1e-5)
+        assert not np.allclose(from_zero[:s, n], replay[:s, n])
+        assert not np.allclose(no_reset[s:, n], replay[s:, n])
+        checked += 1
+    assert checked > 0, "no episode started inside the rollout"
+
+
+@pytest.mark.parametrize("run", ["rnd_run", "far_run"])
+def test_target_features_are_computed_once_per_iteration(run, request, monkeypatch):
+    """The fixed target runs once per iteration, on the whole rollout (Trainer._learn); scoring, FAR's
+    decisions and every epoch and minibatch of the predictor update reuse those features."""
+    tr, state, _ = request.getfixturevalue(run)
+    real, calls = tr.curiosity.target, []
+
+    class Counting:
+        def apply(self, params, x):
+            calls.append(x.shape)
+            return real.apply(params, x)
+
+    monkeypatch.setattr(tr.curiosity, "target", Counting())
+    # A fresh function, so the trace is not taken from the cache of the fixture's jitted call.
+    jax.make_jaxpr(lambda s, h: tr._train_call(s, h))(state, tr.pool.handle)  # compiles nothing
+    assert calls == [(tr.T * tr.N, 84, 84, 1)]
+
+
+def test_far_storage_dtype_selects_the_ltm_storage():
+    for dtype in ("float32", "bfloat16"):
+        cfg = _cfg("far", far=replace(preset("test").far, storage_dtype=dtype))
+        cur = curiosity.FARCuriosity(cfg, (4, 84, 84))
+
+        def init(k):
+            return cur.init(k, cur.init_target(k), RunningMeanStd.create((84, 84, 1)), jnp.zeros((4, 4, 84, 84), jnp.uint8))
+
+        shapes = jax.eval_shape(init, jax.random.PRNGKey(0))  # allocates nothing
+        stored = [x.dtype for x in jax.tree.leaves((shapes.ltm.params, shapes.ltm.opt_state)) if x.dtype != jnp.int32]
+        assert cur.spec.dtype == jnp.dtype(dtype)
+        assert stored and all(d == cur.spec.array_dtype for d in stored)  # bfloat16 as uint16 bit patterns
+        assert all(d.itemsize == jnp.dtype(dtype).itemsize for d in stored)
+
+
+def test_checkpoint_round_trip_restores_the_train_state(ppo_run, tmp_path):
+    from farc_jax.checkpoint import Checkpointer
+
+    tr, state, _ = ppo_run
+    ck = Checkpointer(tmp_path / "ck")
+    ck.save(7, state, {"iteration": int(state.iteration)})
+    ck.wait()
+    call, restored, meta = ck.restore(state)
+    ck.close()
+    assert call == 7 and meta["iteration"] == 2
+    for x, y in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
