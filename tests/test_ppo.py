@@ -8,21 +8,7 @@ import pytest
 
 from farc_jax import ppo
 from farc_jax.config import PPOConfig
-
-
-def gae_loop(rewards, values, last_value, dones, gamma, lam):
-    """Plain-Python GAE, step by step backwards."""
-    T, N = rewards.shape
-    adv = np.zeros((T, N))
-    for n in range(N):
-        running = 0.0
-        for t in reversed(range(T)):
-            next_v = last_value[n] if t == T - 1 else values[t + 1, n]
-            nd = 1.0 - float(dones[t, n])
-            delta = rewards[t, n] + gamma * next_v * nd - values[t, n]
-            running = delta + gamma * lam * nd * running
-            adv[t, n] = running
-    return adv, adv + values
+from np_reference import gae_loop
 
 
 @pytest.mark.parametrize("gamma, lam", [(0.99, 0.95), (0.9, 1.0), (0.5, 0.0)])

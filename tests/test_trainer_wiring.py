@@ -12,6 +12,9 @@ import pytest
 
 from farc_jax import ltm, nets, ppo, rnd, trainer
 from farc_jax.config import PPOConfig, preset, replace
+from np_reference import forward_filter as _np_forward_filter
+from np_reference import gae_loop
+from np_reference import merge as _np_merge
 
 
 def _cfg(method, **kw):
@@ -41,41 +44,9 @@ def _rnd_inputs(tr, agent, next_obs):
     return x, phi
 
 
-def _np_forward_filter(state, values, gamma):
-    state = np.asarray(state, np.float64).copy()
-    out = np.zeros(values.shape, np.float64)
-    for t in range(values.shape[0]):
-        state = gamma * state + values[t]
-        out[t] = state
-    return state, out
-
-
-def _np_merge(mean, var, count, batch):
-    """Chan et al.'s merge of a batch of scalars into (mean, var, count), in float64."""
-    batch = np.asarray(batch, np.float64).reshape(-1)
-    bm, bv, bn = batch.mean(), batch.var(), batch.size
-    delta, tot = bm - mean, count + bn
-    m2 = var * count + bv * bn + delta**2 * count * bn / tot
-    return mean + delta * bn / tot, m2 / tot, tot
-
-
 # ----------------------------------------------------------------------------------------------
 # GAE: the extrinsic stream is cut at every done, the intrinsic one only when episodic
 # ----------------------------------------------------------------------------------------------
-
-
-def _np_gae(rewards, values, last_value, dones, gamma, lam):
-    T, N = rewards.shape
-    adv = np.zeros((T, N))
-    for n in range(N):
-        a = 0.0
-        for t in reversed(range(T)):
-            nv = last_value[n] if t == T - 1 else values[t + 1, n]
-            nd = 0.0 if dones[t, n] else 1.0
-            delta = rewards[t, n] + gamma * nv * nd - values[t, n]
-            a = delta + gamma * lam * nd * a
-            adv[t, n] = a
-    return adv
 
 
 def _hand_trajectory(rng, T=7, N=3):
@@ -101,8 +72,8 @@ def test_advantages_cut_the_extrinsic_stream_at_done(int_episodic):
                   int_episodic=int_episodic)
     adv, ret_ext, ret_int = trainer.advantages(p, traj, r_int, last_ext, last_int, use_int=True)
     d = np.asarray(traj.done)
-    a_ext = _np_gae(np.asarray(traj.reward), np.asarray(traj.v_ext), np.asarray(last_ext), d, 0.97, 0.8)
-    a_int = _np_gae(np.asarray(r_int), np.asarray(traj.v_int), np.asarray(last_int), d if int_episodic else 0 * d,
+    a_ext, _ = gae_loop(np.asarray(traj.reward), np.asarray(traj.v_ext), np.asarray(last_ext), d, 0.97, 0.8)
+    a_int, _ = gae_loop(np.asarray(r_int), np.asarray(traj.v_int), np.asarray(last_int), d if int_episodic else 0 * d,
                     0.9, 0.8)
     np.testing.assert_allclose(np.asarray(ret_ext), a_ext + np.asarray(traj.v_ext), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(ret_int), a_int + np.asarray(traj.v_int), rtol=1e-5, atol=1e-5)

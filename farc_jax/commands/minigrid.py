@@ -17,17 +17,20 @@ the results of all runs found under `<out>/runs/` are gathered into
 
 from __future__ import annotations
 
-import argparse
 import csv
+import dataclasses
 import json
 import math
 import shutil
 import sys
 import time
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
+import tyro
 
 from ..config import ConfigError, TrainConfig, preset, replace, to_dict
 from ..log import read_jsonl, save_config
@@ -56,7 +59,7 @@ def parse_gamma(text: str) -> str:
     return repr(g)
 
 
-def run_config(args: argparse.Namespace, gamma: str) -> TrainConfig:
+def run_config(args: MinigridArgs, gamma: str) -> TrainConfig:
     """The trainer config of one configuration."""
     cfg = preset("minigrid")
     cfg = replace(
@@ -74,7 +77,7 @@ def run_config(args: argparse.Namespace, gamma: str) -> TrainConfig:
     return cfg.validate()
 
 
-def run_one(args: argparse.Namespace, gamma: str, log=print) -> Path:
+def run_one(args: MinigridArgs, gamma: str, log=print) -> Path:
     """Train one configuration (or reuse / resume it); returns its run directory. A directory with
     another config is refused (`run.config_change`); one that stopped before its first checkpoint
     starts again."""
@@ -210,7 +213,7 @@ def plot_fig3(path: Path, rows: list[dict], ceiling: float | None, env_id: str, 
     plt.close(fig)
 
 
-def ceiling(args: argparse.Namespace, num_levels: int = 500) -> float:
+def ceiling(args: MinigridArgs, num_levels: int = 500) -> float:
     """Mean shortest-path return over `num_levels` levels of the chosen backend: the best any policy
     can average (envpool's unsolvable levels count 0)."""
     if args.backend == "jax":
@@ -223,7 +226,7 @@ def ceiling(args: argparse.Namespace, num_levels: int = 500) -> float:
     return mg.oracle_return(args.env_id, num_levels=num_levels, seed=args.seed)
 
 
-def gather(args: argparse.Namespace, log=print) -> None:
+def gather(args: MinigridArgs, log=print) -> None:
     """Write curves.csv, fig3.png and config.json from every run under `args.out`."""
     out = Path(args.out)
     rows, runs = collect(out)
@@ -266,31 +269,45 @@ def _last_quarter(rows: list[dict], gamma: str) -> dict:
 # ----------------------------------------------------------------------------------------------
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="farc minigrid", description=__doc__.split("\n\n")[0])
-    p.add_argument("--gamma", default="0.9995", help="count decay per iteration in (0, 1], or 'ppo' (default 0.9995)")
-    p.add_argument("--fig3", action="store_true", help="run gamma 0.999, 0.9995, 1.0 and plain PPO")
-    p.add_argument("--steps", type=int, default=10_000_000, help="env steps per seed (default 10M)")
-    p.add_argument("--seeds", type=int, default=3, help="seeds packed in one process (default 3)")
-    p.add_argument("--seed", type=int, default=0, help="base seed (default 0)")
-    p.add_argument("--num-envs", type=int, default=16, help="envs per seed (default 16)")
-    p.add_argument("--env-id", default="MiniGrid-MultiRoom-N6-v0", help="MiniGrid MultiRoom id")
-    p.add_argument("--backend", choices=("jax", "envpool"), default="jax",
-                   help="jax: MultiRoom in JAX on MiniGrid's own levels (default); envpool: envpool's MultiRoom")
-    p.add_argument("--levels", type=int, default=20_000, help="jax backend: levels in the bank (default 20000)")
-    p.add_argument("--out", default="results/minigrid", help="output folder (default results/minigrid)")
-    p.add_argument("--restart", action="store_true", help="discard existing runs of the chosen configurations")
-    p.add_argument("--gather-only", action="store_true", help="only rewrite curves.csv, fig3.png, config.json")
-    p.add_argument("--no-ceiling", dest="ceiling", action="store_false", help="skip the shortest-path ceiling")
-    return p
+@dataclass(frozen=True)
+class MinigridArgs:
+    gamma: str = "0.9995"
+    """Count decay per iteration in (0, 1], or 'ppo' for plain PPO."""
+    fig3: bool = False
+    """Run gamma 1.0, 0.999, 0.9995 and plain PPO (the paper's Fig. 3)."""
+    steps: int = 10_000_000
+    """Env steps per seed."""
+    seeds: int = 3
+    """Seeds packed in one process."""
+    seed: int = 0
+    """Base seed."""
+    num_envs: int = 16
+    """Envs per seed."""
+    env_id: str = "MiniGrid-MultiRoom-N6-v0"
+    """MiniGrid MultiRoom id."""
+    backend: Literal["jax", "envpool"] = "jax"
+    """jax: MultiRoom in JAX on MiniGrid's own levels; envpool: envpool's MultiRoom."""
+    levels: int = 20_000
+    """jax backend: levels in the bank."""
+    out: str = "results/minigrid"
+    """Output folder."""
+    restart: bool = False
+    """Discard existing runs of the chosen configurations."""
+    gather_only: bool = False
+    """Only rewrite curves.csv, fig3.png and config.json."""
+    ceiling: bool = True
+    """Compute and draw the shortest-path return of the backend's levels."""
+    progress: bool = False
+    """Draw a progress bar (set on a terminal)."""
 
 
 def main(argv: list[str] | None = None) -> int:
     from .. import envs
 
     argv = sys.argv[1:] if argv is None else list(argv)
-    args = build_parser().parse_args(argv)
-    args.progress = sys.stdout.isatty()
+    args = tyro.cli(MinigridArgs, args=argv, prog="farc minigrid", description=__doc__.split("\n\n")[0])
+    if sys.stdout.isatty():
+        args = dataclasses.replace(args, progress=True)
     try:
         envs.check(run_config(args, "ppo").env)
         gammas = list(RUN_ORDER) if args.fig3 else [parse_gamma(args.gamma)]
@@ -306,4 +323,4 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["FIG3_GAMMAS", "collect", "gather", "label", "main", "parse_gamma", "plot_fig3", "run_config", "run_one"]
+__all__ = ["FIG3_GAMMAS", "MinigridArgs", "collect", "gather", "label", "main", "parse_gamma", "plot_fig3", "run_config", "run_one"]

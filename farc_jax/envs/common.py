@@ -1,7 +1,8 @@
 """What every env suite hands the trainer: the carry of the jitted rollout and one step's output.
 
-`envs.atari`, `envs.envpool_minigrid` and `envs.multiroom` all build a pool of S x N envs around envpool's XLA step and return
-these two structures, so the rollout, the curiosity methods and the metrics run on either suite.
+`envs.atari` and `envs.envpool_minigrid` (envpool's XLA step) and `envs.multiroom` (a step written in
+JAX) all build a pool of S x N envs whose step runs inside jit and return these two structures, so
+the rollout, the curiosity methods and the metrics run on any suite.
 A "game" is what the score is reported over: an Atari game spans all its lives (with episodic life
 every life loss ends the agent's episode but not the game); a MiniGrid episode is one game.
 """
