@@ -37,8 +37,14 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"farc: unknown command {name!r}.\n\n{_usage()}", file=sys.stderr)
         return 2
+    from .config import ConfigError
+
     module = importlib.import_module(COMMANDS[name][0])
-    return int(module.main(rest) or 0)
+    try:
+        return int(module.main(rest) or 0)
+    except ConfigError as e:  # bad input that a command did not catch itself: one sentence, exit 2
+        print(f"farc {name}: {e}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -168,8 +168,9 @@ class RNDConfig:
     """Share of samples that train the predictor in each minibatch: a fixed count max(1, round(share * n))."""
     obs_clip: float = 5.0
     """Clip of the per-pixel normalized RND input."""
-    init_norm_steps: int = 50
-    """Random-policy steps per env used to initialize the observation statistics."""
+    init_norm_rollouts: int = 50
+    """Rollouts of random actions (each `rollout_len` steps per env) whose frames initialize the
+    observation statistics before training: RND's 50 (50 x 128 steps per env); 0 = none."""
     channels: tuple[int, int, int] = (32, 64, 64)
     """Conv channels of target and predictor."""
     width: int = 512
@@ -249,6 +250,7 @@ class TrainConfig:
     def validate(self) -> "TrainConfig":
         _check(self.rollout_len > 0, f"rollout_len must be positive, got {self.rollout_len}.")
         _check(self.env.num_envs > 0, f"num_envs must be positive, got {self.env.num_envs}.")
+        _check(self.ppo.num_minibatches > 0, f"ppo.num_minibatches must be positive, got {self.ppo.num_minibatches}.")
         _check(
             self.env.num_envs % self.ppo.num_minibatches == 0,
             f"num_envs={self.env.num_envs} is not divisible by num_minibatches={self.ppo.num_minibatches}.",
@@ -282,7 +284,65 @@ class TrainConfig:
             _check(0 < self.count.probe <= self.count.table_size,
                    f"count.probe must be in [1, table_size], got {self.count.probe}.")
         _check(self.total_frames > 0, f"total_frames must be positive, got {self.total_frames}.")
+        for name, value, lo, hi, lo_open, hi_open in self._ranges():
+            check_range(name, value, lo, hi, lo_open, hi_open)
         return self
+
+
+    def _ranges(self) -> list[tuple]:
+        """(field, value, low, high, low excluded, high excluded) for every numeric field that
+        `validate` does not check with a message of its own; None = unbounded."""
+        inf = None
+        e, p, r, f, c = self.env, self.ppo, self.rnd, self.far, self.count
+        at_least_1 = [
+            ("env.num_levels", e.num_levels), ("env.max_episode_steps", e.max_episode_steps),
+            ("env.frame_skip", e.frame_skip), ("env.stack", e.stack), ("ppo.num_epochs", p.num_epochs),
+            ("ppo.hidden", p.hidden),
+            ("rnd.width", r.width), ("far.capacity", f.capacity), ("count.probe", c.probe),
+            ("iters_per_call", self.iters_per_call), ("log_every", self.log_every),
+            ("checkpoint_every", self.checkpoint_every),
+        ] + [(f"rnd.channels[{i}]", ch) for i, ch in enumerate(r.channels)]
+        out = [(name, v, 1, inf, False, False) for name, v in at_least_1]
+        out += [
+            ("ppo.lr", p.lr, 0.0, inf, True, False),
+            ("ppo.max_grad_norm", p.max_grad_norm, 0.0, inf, False, False),
+            ("ppo.gamma_ext", p.gamma_ext, 0.0, 1.0, True, False),
+            ("ppo.gamma_int", p.gamma_int, 0.0, 1.0, True, False),
+            ("ppo.gae_lambda", p.gae_lambda, 0.0, 1.0, False, False),
+            ("ppo.ext_adv_coef", p.ext_adv_coef, 0.0, inf, False, False),
+            ("ppo.int_adv_coef", p.int_adv_coef, 0.0, inf, False, False),
+            ("ppo.vf_coef", p.vf_coef, 0.0, inf, False, False),
+            ("ppo.ent_coef", p.ent_coef, 0.0, inf, False, False),
+            ("ppo.clip_eps", p.clip_eps, 0.0, inf, True, False),
+            ("rnd.obs_clip", r.obs_clip, 0.0, inf, True, False),
+            ("rnd.init_norm_rollouts", r.init_norm_rollouts, 0, inf, False, False),
+            ("rnd.lr", r.lr, 0.0, inf, True, False),
+            ("far.psi", f.psi, 0.0, 1.0, True, False),
+            ("far.cos_skip", f.cos_skip, -1.0, 1.0, False, False),
+            ("far.warmup", f.warmup, 0, inf, False, False),
+            ("far.min_std", f.min_std, 0.0, inf, False, False),
+            ("far.events_per_rollout", f.events_per_rollout, 0, inf, False, False),
+            ("count.gamma", c.gamma, 0.0, 1.0, True, False),
+            ("seed", self.seed, 0, inf, False, False),
+        ]
+        if f.test == "ratio":  # s >= rho * mean: rho <= 0 fires at every step
+            out.append(("far.rho", f.rho, 0.0, inf, True, False))
+        return out
+
+
+def check_range(name: str, value, lo, hi=None, lo_open: bool = False, hi_open: bool = False) -> None:
+    """Stop with one sentence unless `value` lies in the interval (None = unbounded)."""
+    import math
+
+    ok = isinstance(value, (int, float)) and math.isfinite(value)
+    ok = ok and (lo is None or (value > lo if lo_open else value >= lo))
+    ok = ok and (hi is None or (value < hi if hi_open else value <= hi))
+    if not ok:
+        if hi is None:
+            want = f"> {lo}" if lo_open else f"at least {lo}"
+        else:
+            want = f"in {'(' if lo_open else '['}{lo}, {hi}{')' if hi_open else ']'}"
+        raise ConfigError(f"{name} must be {want}, got {value}.")
 
 
 def _paper() -> TrainConfig:
@@ -308,7 +368,9 @@ def _small() -> TrainConfig:
     return TrainConfig(
         env=EnvConfig(num_envs=8),
         ppo=PPOConfig(policy="lstm", hidden=256, lr=2.5e-4),
-        rnd=RNDConfig(channels=(16, 32, 32), width=256),
+        # One rollout of warm-up (8 x 128 random steps) instead of RND's 50: the warm-up of a
+        # 200k-frame run would otherwise be a quarter of it.
+        rnd=RNDConfig(channels=(16, 32, 32), width=256, init_norm_rollouts=1),
         far=FARConfig(capacity=32, rho=5.0),
         total_frames=200_000,
         iters_per_call=2,
@@ -321,7 +383,7 @@ def _test() -> TrainConfig:
     return TrainConfig(
         env=EnvConfig(num_envs=4, max_episode_steps=200),
         ppo=PPOConfig(policy="cnn", hidden=32, num_minibatches=2, num_epochs=1),
-        rnd=RNDConfig(channels=(4, 8, 8), width=16, init_norm_steps=4),
+        rnd=RNDConfig(channels=(4, 8, 8), width=16, init_norm_rollouts=1),
         far=FARConfig(capacity=8),
         rollout_len=8,
         total_frames=4 * 8 * 4 * 2,
@@ -435,6 +497,7 @@ __all__ = [
     "RNDConfig",
     "ToyConfig",
     "TrainConfig",
+    "check_range",
     "from_dict",
     "override",
     "preset",

@@ -3,7 +3,8 @@
 What the trainer asks of a method (`Curiosity`), in the order of one iteration:
 
 1. `init_target(key)` / `init(key, target, obs_rms, obs0)`: the method's params and state;
-2. `obs_norm_steps`: random-policy steps per env that initialize the RND input statistics (0: none),
+2. `obs_norm_steps`: random-policy steps per env that initialize the RND input statistics (0: none;
+   RND and FAR: `rnd.init_norm_rollouts` x `rollout_len`),
    then `after_warmup(state, target, obs_rms, obs0)` (FAR: its first module's key);
 3. `features(target, obs_rms, next_obs)`: the RND input x and the shared target's features phi of
    every next observation of the rollout, computed ONCE and reused by scoring, FAR's keys and
@@ -152,7 +153,7 @@ class _TargetCuriosity(NoCuriosity):
     def __init__(self, cfg: TrainConfig, obs_shape: tuple[int, ...]):
         super().__init__(cfg, obs_shape)
         self.target = nets.AtariTarget(tuple(cfg.rnd.channels), cfg.rnd.width)
-        self.obs_norm_steps = cfg.rnd.init_norm_steps
+        self.obs_norm_steps = cfg.rnd.init_norm_rollouts * cfg.rollout_len
 
     def init_target(self, key):
         return self.target.init(key, jnp.zeros((1, 84, 84, 1)))

@@ -334,8 +334,8 @@ def score(
 
 
 def reward_std(ltm: LTM, slots: jax.Array) -> jax.Array:
-    """[N] std of each env's module's reward-normalization statistics."""
-    return jnp.sqrt(ltm.rew.var[slots])
+    """[N] std of each env's module's reward-normalization statistics, sqrt(var + 1e-8) as RND's."""
+    return jnp.sqrt(ltm.rew.var[slots] + 1e-8)
 
 
 def update_reward_stats(ltm: LTM, slots: jax.Array, values: jax.Array, mask: jax.Array) -> LTM:

@@ -377,7 +377,7 @@ def test_update_reward_stats_pools_envs_of_a_slot():
         np.testing.assert_allclose(float(new.rew.var[k]), var, rtol=1e-4)
         np.testing.assert_allclose(float(new.rew.count[k]), tot, rtol=1e-6)
     assert float(new.rew.count[1]) == pytest.approx(1e-4)
-    np.testing.assert_allclose(np.asarray(far.reward_std(new, slots)), np.sqrt(np.asarray(new.rew.var)[[2, 0, 2]]))
+    np.testing.assert_allclose(np.asarray(far.reward_std(new, slots)), np.sqrt(np.asarray(new.rew.var)[[2, 0, 2]] + 1e-8))
 
 
 def test_prediction_errors_use_each_envs_module():

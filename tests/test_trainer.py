@@ -54,13 +54,13 @@ def rnd_run():
 
 def _far_cfg():
     cfg = _cfg("far")
-    # Low thresholds: fragment at any surprisal above the module mean after 4 samples, never skip
-    # on key similarity, recall at any similarity above 0.5. Short episodes exercise the LSTM resets.
+    # Low thresholds: fragment at any surprisal above the module mean after 4 samples, skip only on
+    # an identical key (cos_skip 1, the top of its range), recall at any similarity above 0.5. Short episodes exercise the LSTM resets.
     return replace(
         cfg,
         env=replace(cfg.env, max_episode_steps=10),
         ppo=replace(cfg.ppo, policy="lstm"),
-        far=replace(cfg.far, rho=1.0, psi=0.5, cos_skip=1.5, warmup=4),
+        far=replace(cfg.far, rho=1.0, psi=0.5, cos_skip=1.0, warmup=4),
     )
 
 
@@ -83,7 +83,8 @@ def test_rnd_metrics_finite_and_predictor_learns(rnd_run):
         _finite_losses(m, "rnd")
         assert m["n_modules"][0] == 1
     # Observation statistics were initialized from random steps and keep merging rollouts.
-    assert float(state.agent.obs_rms.count[0]) > tr.cfg.rnd.init_norm_steps * tr.N
+    assert tr.curiosity.obs_norm_steps == tr.cfg.rnd.init_norm_rollouts * tr.T
+    assert float(state.agent.obs_rms.count[0]) > tr.curiosity.obs_norm_steps * tr.N
     assert float(state.agent.curiosity.rew_rms.count[0]) > 0
 
 

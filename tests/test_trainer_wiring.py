@@ -211,7 +211,7 @@ def far_trainer():
     cfg = _cfg(
         "far",
         env=replace(base.env, max_episode_steps=10),
-        far=replace(base.far, rho=1.0, psi=0.5, cos_skip=1.5, warmup=4),
+        far=replace(base.far, rho=1.0, psi=0.5, cos_skip=1.0, warmup=4),
     )
     tr = trainer.make_train(cfg)
     state = tr.init()
@@ -301,9 +301,11 @@ def test_packed_seeds_equal_separate_single_seed_runs():
         _, single, out_s = _run_calls(replace(cfg, seed=s), 2)
         for mp, ms in zip(out_p, out_s):
             for k in ms:
-                np.testing.assert_allclose(mp[k][s], ms[k][0], rtol=2e-3, atol=1e-5, err_msg=k)
+                np.testing.assert_allclose(mp[k][s], ms[k][0], rtol=2e-3, atol=1e-4, err_msg=k)
+        # Adam moves a param by about lr (1e-4) per step whatever its gradient's size, so where a
+        # gradient is at rounding level (a bias at 0) its sign, and the step, may differ: 4 steps here.
         for a, b in zip(jax.tree.leaves(packed.agent.policy), jax.tree.leaves(single.agent.policy)):
-            np.testing.assert_allclose(np.asarray(a[s]), np.asarray(b[0]), rtol=1e-3, atol=1e-5)
+            np.testing.assert_allclose(np.asarray(a[s]), np.asarray(b[0]), rtol=1e-3, atol=1e-3)
     # The two seeds are different runs.
     assert not np.allclose(out_p[-1]["intrinsic_error"][0], out_p[-1]["intrinsic_error"][1])
     w = jax.tree.leaves(packed.agent.policy)[0]

@@ -22,7 +22,7 @@ import numpy as np
 import tyro
 
 from . import bench_ltm
-from ..config import EnvConfig, FARConfig, PPOConfig, RNDConfig, TrainConfig
+from ..config import ConfigError, EnvConfig, FARConfig, PPOConfig, RNDConfig, TrainConfig, check_range
 from ..envs import atari
 
 
@@ -57,6 +57,20 @@ class BenchConfig:
     out_dir: str = "results/bench"
     """Where bench.json and bench.md are written."""
 
+    def validate(self) -> "BenchConfig":
+        for name in ("num_envs", "rollout_len", "capacity", "iterations", "env_steps"):
+            check_range(name, getattr(self, name), 1)
+        for name in ("ltm_capacities", "ltm_envs"):
+            for v in getattr(self, name):
+                check_range(name, v, 1)
+        if self.policy not in ("cnn", "lstm"):
+            raise ConfigError(f"policy must be cnn or lstm, got {self.policy!r}.")
+        for m in self.methods:
+            if m not in ("ppo", "rnd", "far"):
+                raise ConfigError(f"methods must be among ppo, rnd and far, got {m!r}.")
+            train_config(self, m)
+        return self
+
 
 def train_config(cfg: BenchConfig, method: str) -> TrainConfig:
     width = 512 if cfg.full_nets else 256
@@ -65,7 +79,7 @@ def train_config(cfg: BenchConfig, method: str) -> TrainConfig:
         method=method,
         env=EnvConfig(game=cfg.game, num_envs=cfg.num_envs),
         ppo=PPOConfig(policy=cfg.policy, hidden=width),
-        rnd=RNDConfig(channels=channels, width=width),
+        rnd=RNDConfig(channels=channels, width=width, init_norm_rollouts=1),  # the warm-up is not timed
         far=FARConfig(capacity=cfg.capacity, storage_dtype=cfg.far_storage_dtype),
         rollout_len=cfg.rollout_len,
         total_frames=10**9,
@@ -207,7 +221,7 @@ def write_markdown(path: Path, res: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = tyro.cli(BenchConfig, args=argv, description=__doc__.split("\n")[0])
+    cfg = tyro.cli(BenchConfig, args=argv, description=__doc__.split("\n")[0]).validate()
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     res: dict = {

@@ -34,7 +34,7 @@ import tyro
 
 from .. import far
 from .. import ltm as ltm_lib
-from ..config import FARConfig
+from ..config import ConfigError, FARConfig, check_range
 from ..log import save_config
 from ..nets import MLPTarget
 from ..rnd import predictor_loss, sample_indices
@@ -66,6 +66,18 @@ class BenchLTMConfig:
     """Memory budget the full LTM is compared with."""
     out_dir: str = "results/bench"
     """Where ltm.json and ltm.md are written."""
+
+    def validate(self) -> "BenchLTMConfig":
+        for name in ("num_envs", "rollout_len", "capacity", "shared_slots", "key_dim", "repeats", "fidelity_steps",
+                     "atari_width"):
+            check_range(name, getattr(self, name), 1)
+        for c in self.atari_channels:
+            check_range("atari_channels", c, 1)
+        check_range("budget_gb", self.budget_gb, 0.0, lo_open=True)
+        for net in self.nets:
+            if net not in ("conv-small", "mlp"):
+                raise ConfigError(f"nets must be among conv-small and mlp, got {net!r}.")
+        return self
 
 
 def _ltm_with_modules(spec, capacity: int, key_dim: int, n: int):
@@ -319,7 +331,7 @@ def write_markdown(path: Path, res: dict, cfg: BenchLTMConfig) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = tyro.cli(BenchLTMConfig, args=argv, description=__doc__.split("\n")[0])
+    cfg = tyro.cli(BenchLTMConfig, args=argv, description=__doc__.split("\n")[0]).validate()
     out = Path(cfg.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
