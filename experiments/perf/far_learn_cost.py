@@ -6,19 +6,23 @@ LTM donated) for one capacity and storage dtype; prints JSON with the process's 
 import json, os, sys, time
 import numpy as np
 import jax, jax.numpy as jnp
-from farc_jax import train, bench, far
+from farc_jax import curiosity, far, ltm
+from farc_jax.commands import bench
 cap, dtype = int(sys.argv[1]), sys.argv[2]
 cfg = bench.train_config(bench.BenchConfig(full_nets="--small" not in sys.argv, capacity=cap, far_storage_dtype=dtype), "far")
-cur = train.FARCuriosity(cfg)
+cur = curiosity.FARCuriosity(cfg, (4, 84, 84))
 T, N = cfg.rollout_len, cfg.env.num_envs
 rng = np.random.default_rng(0)
 x = jnp.asarray(rng.normal(size=(T, N, 84, 84, 1)), jnp.float32)
 phi = jnp.asarray(rng.normal(size=(T, N, cfg.rnd.width)), jnp.float32)
-state = jax.jit(cur.init)(jax.random.PRNGKey(0), phi[0, 0])
+state = curiosity.FARCurState(
+    jax.jit(lambda k: ltm.init(cur.spec, k, cfg.far.capacity, cfg.rnd.width, initial_key=phi[0, 0]))(jax.random.PRNGKey(0)),
+    far.init_state(N),
+)
 slots = jnp.arange(N, dtype=jnp.int32) % 4
 dec = far.Decision(event=jnp.zeros((T, N), jnp.int8), src=jnp.zeros((T, N), jnp.int32), dst=jnp.zeros((T, N), jnp.int32),
                    scored=jnp.ones((T, N), bool), start_slot=slots)
-scored = train.Scored(jnp.zeros((T, N)), jnp.zeros((T, N)), dec)
+scored = curiosity.Scored(jnp.zeros((T, N)), jnp.zeros((T, N)), dec)
 learn = jax.jit(cur.learn, donate_argnums=(0,))
 t = time.perf_counter(); state, m = learn(state, x, phi, scored, jax.random.PRNGKey(1)); jax.block_until_ready(m)
 comp = time.perf_counter() - t

@@ -8,7 +8,7 @@ import resource
 
 import jax
 
-from farc_jax import train
+from farc_jax import trainer
 from farc_jax.config import preset, replace
 
 p = argparse.ArgumentParser()
@@ -17,7 +17,7 @@ p.add_argument("--capacity", type=int, default=800)
 args = p.parse_args()
 cfg = preset(args.preset)
 cfg = replace(cfg, method="far", far=replace(cfg.far, capacity=args.capacity))
-tr = train.make_train(cfg)
+tr = trainer.make_train(cfg)
 jax.block_until_ready(tr.init())
 tr.close()
 print(f"{args.preset} far, LTM {args.capacity}: peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6:.1f} GB")

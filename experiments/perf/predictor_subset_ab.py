@@ -18,7 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from farc_jax import bench, rnd, train
+from farc_jax import curiosity, rnd
+from farc_jax.commands import bench
 
 
 def masked_learn(cur, state, x, phi, key):
@@ -27,7 +28,7 @@ def masked_learn(cur, state, x, phi, key):
     t, n = x.shape[:2]
     k_perm, k_mask = jax.random.split(key)
     mask = rnd.sample_mask(k_mask, (t, n), cfg.rnd.sample_share)
-    idx = train._minibatch_envs(k_perm, n, cfg).reshape(-1, n // cfg.ppo.num_minibatches)
+    idx = curiosity.minibatch_envs(k_perm, n, cfg)
 
     def loss_fn(p, xb, fb, mb):
         tb, nb = xb.shape[:2]
@@ -47,12 +48,12 @@ def masked_learn(cur, state, x, phi, key):
 def main() -> None:
     full = "--small" not in sys.argv
     cfg = bench.train_config(bench.BenchConfig(full_nets=full), "rnd")
-    cur = train.RNDCuriosity(cfg)
+    cur = curiosity.RNDCuriosity(cfg, (4, 84, 84))
     T, N = cfg.rollout_len, cfg.env.num_envs
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.normal(size=(T, N, 84, 84, 1)), jnp.float32)
     phi = jnp.asarray(rng.normal(size=(T, N, cfg.rnd.width)), jnp.float32)
-    state = jax.jit(cur.init)(jax.random.PRNGKey(0), None)
+    state = jax.jit(lambda k: cur.init(k, None, None, None))(jax.random.PRNGKey(0))
     before = jax.jit(lambda s, k: masked_learn(cur, s, x, phi, k))
     after = jax.jit(lambda s, k: cur.learn(s, x, phi, None, k))
     fns = {"before": before, "after": after}

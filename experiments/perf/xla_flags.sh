@@ -15,14 +15,15 @@ for rep in 1 2; do
     XLA_FLAGS="$f" $PY - <<'PYEOF'
 import json, os, time
 import jax, jax.numpy as jnp, numpy as np
-from farc_jax import bench, train
+from farc_jax import curiosity
+from farc_jax.commands import bench
 cfg = bench.train_config(bench.BenchConfig(full_nets=True), "rnd")
-cur = train.RNDCuriosity(cfg)
+cur = curiosity.RNDCuriosity(cfg, (4, 84, 84))
 T, N = cfg.rollout_len, cfg.env.num_envs
 rng = np.random.default_rng(0)
 x = jnp.asarray(rng.normal(size=(T, N, 84, 84, 1)), jnp.float32)
 phi = jnp.asarray(rng.normal(size=(T, N, 512)), jnp.float32)
-state = jax.jit(cur.init)(jax.random.PRNGKey(0), None)
+state = jax.jit(lambda k: cur.init(k, None, None, None))(jax.random.PRNGKey(0))
 learn = jax.jit(cur.learn)
 score = jax.jit(lambda s, x: cur._errors(s.params, x, phi))
 def best(f, n=8):
