@@ -23,7 +23,7 @@ import numpy as np
 
 from . import envs
 from .config import ConfigError, TrainConfig, to_dict
-from .trainer import Trainer
+from .trainer import Trainer, reduce_metrics
 
 RESUMABLE_CHANGES = ("total_frames", "log_every", "checkpoint_every")
 """Fields a resumed run may change; any other difference from the saved config is refused."""
@@ -128,8 +128,6 @@ class MetricAccumulator:
 
     def rows(self, cfg: TrainConfig, iteration: int, steps_per_iter: int, sps: float, elapsed: float) -> list[dict]:
         """One metrics.jsonl line per seed (the format is documented in docs/atari.md)."""
-        from .trainer import reduce_metrics
-
         stacked = {k: np.stack([c[k] for c in self.calls]) for k in self.calls[0]}
         m = reduce_metrics(stacked, axis=0, xp=np)
         self.calls = []

@@ -6,9 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from farc_jax import curiosity, trainer
+from farc_jax import curiosity
 from farc_jax.config import preset, replace
 from farc_jax.stats import RunningMeanStd
+from trainer_runs import run_calls
 
 
 def _finite_losses(m, method):
@@ -32,12 +33,7 @@ def _cfg(method, **kw):
 
 def _trained(cfg, calls):
     """A trainer of `cfg` after `calls` jitted calls: yields (trainer, state, per-call metrics)."""
-    tr = trainer.make_train(cfg)
-    state = tr.init()
-    out = []
-    for _ in range(calls):
-        state, m = tr.call(state)
-        out.append(m)
+    tr, state, out = run_calls(cfg, calls)
     yield tr, state, out
     tr.close()
 

@@ -15,6 +15,7 @@ from farc_jax.config import PPOConfig, preset, replace
 from np_reference import forward_filter as _np_forward_filter
 from np_reference import gae_loop
 from np_reference import merge as _np_merge
+from trainer_runs import run_calls
 
 
 def _cfg(method, **kw):
@@ -133,12 +134,7 @@ def lstm_one_minibatch():
     ratio clip of 1e-5 turns `clip_frac` into a count of samples whose ratio is not 1 to 1e-5."""
     base = preset("test")
     cfg = _cfg("ppo", ppo=replace(base.ppo, policy="lstm", num_epochs=1, num_minibatches=1, clip_eps=1e-5))
-    tr = trainer.make_train(cfg)
-    state = tr.init()
-    out = []
-    for _ in range(3):
-        state, m = tr.call(state)
-        out.append(m)
+    tr, state, out = run_calls(cfg, 3)
     yield tr, state, out
     tr.close()
 
@@ -213,10 +209,7 @@ def far_trainer():
         env=replace(base.env, max_episode_steps=10),
         far=replace(base.far, rho=1.0, psi=0.5, cos_skip=1.0, warmup=4),
     )
-    tr = trainer.make_train(cfg)
-    state = tr.init()
-    for _ in range(3):  # envs spread over several modules
-        state, _ = tr.call(state)
+    tr, state, _ = run_calls(cfg, 3)  # envs spread over several modules
     yield tr, state
     tr.close()
 
@@ -275,12 +268,7 @@ def test_rnd_predictor_loss_on_a_fixed_batch_falls(rnd_trainer):
 
 
 def _run_calls(cfg, calls):
-    tr = trainer.make_train(cfg)
-    state = tr.init()
-    out = []
-    for _ in range(calls):
-        state, m = tr.call(state)
-        out.append(m)
+    tr, state, out = run_calls(cfg, calls)
     tr.close()
     return tr, state, out
 

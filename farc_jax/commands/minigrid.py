@@ -92,13 +92,12 @@ def run_one(args: MinigridArgs, gamma: str, log=print) -> Path:
             raise ConfigError(
                 f"{run_dir} holds a run with other settings; pass --restart to replace it or --out for another folder."
             )
-        state = run.status(run_dir)
         done = run_dir / "done.json"
-        if state == "done" and json.loads(done.read_text())["frames"] >= cfg.total_frames:
+        if done.exists() and json.loads(done.read_text())["frames"] >= cfg.total_frames:
             log(f"{label(gamma)}: already done ({run_dir}).")
             return run_dir
-        if (run_dir / "checkpoints").exists() and any((run_dir / "checkpoints").iterdir()):
-            done.unlink(missing_ok=True)
+        done.unlink(missing_ok=True)  # a finished run asked for more steps continues from its last checkpoint
+        if run.status(run_dir) == "resume":
             log(f"{label(gamma)}: resuming {run_dir}.")
             return run.train(cfg, "minigrid", resume=True, progress=args.progress, log=log, heartbeat_s=60.0)
         shutil.rmtree(run_dir)

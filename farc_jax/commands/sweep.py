@@ -206,8 +206,9 @@ def _check_run(run: Run) -> None:
     from ..config import ConfigError, TrainConfig, override, preset, replace
 
     try:
-        cfg: TrainConfig = replace(preset(run.preset), method=run.method, env=replace(preset(run.preset).env, game=run.game),
-                                   seed=run.seeds[0], num_seeds=len(run.seeds))
+        base: TrainConfig = preset(run.preset)
+        cfg = replace(base, method=run.method, env=replace(base.env, game=run.game), seed=run.seeds[0],
+                      num_seeds=len(run.seeds))
         for key, value in run.overrides:
             cfg = override(cfg, key, value)
         cfg.validate()

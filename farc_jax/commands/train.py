@@ -7,7 +7,7 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from .. import envs, run
+from .. import run
 from ..config import ConfigError, TrainConfig, preset
 
 
@@ -45,7 +45,9 @@ def parse_args(argv: list[str]) -> tuple[TrainConfig, str, Path | None]:
     )
     if resume is not None:
         cfg = dataclasses.replace(cfg, run_dir=str(resume.parent), name=resume.name)
-        run.check_resumable(resume, cfg)
+        change = run.config_change(default, cfg)
+        if change:
+            raise ConfigError(f"cannot resume {resume} with a different config: {change}.")
     return cfg, name, resume
 
 
@@ -53,8 +55,6 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
         cfg, name, resume = parse_args(argv)
-        cfg.validate()
-        envs.check(cfg.env)
         run_dir = run.train(cfg, name, resume=resume is not None, progress=sys.stdout.isatty(), heartbeat_s=30.0)
     except ConfigError as e:
         print(f"farc train: {e}", file=sys.stderr)
