@@ -34,7 +34,6 @@ from . import ltm as ltm_lib
 from .config import TrainConfig
 from .stats import RunningMeanStd, normalize_intrinsic
 
-NAN = jnp.float32(jnp.nan)
 
 
 class Context(NamedTuple):
@@ -70,8 +69,10 @@ class Curiosity(Protocol):
     def features(self, target, obs_rms: RunningMeanStd, next_obs) -> tuple[jax.Array, jax.Array]: ...
     def score(self, state, x, phi, filt, key, ctx: Context) -> tuple[Any, jax.Array, Scored]: ...
     def learn(self, state, x, phi, scored: Scored, key) -> tuple[Any, dict]: ...
+    """(new state, the `trainer.Metrics` fields it reports, e.g. predictor_loss)."""
     def update_obs_stats(self, obs_rms: RunningMeanStd, next_obs) -> RunningMeanStd: ...
     def summary(self, state, scored: Scored) -> dict: ...
+    """`trainer.Metrics` fields of the method's state (n_modules, ...); the ones left out are NaN."""
 
 
 POLICY_LOSSES = ("policy_loss", "value_loss_ext", "entropy")
@@ -105,13 +106,13 @@ class NoCuriosity:
         return state, filt, Scored(z, z, ())
 
     def learn(self, state, x, phi, scored, key):
-        return state, {"predictor_loss": NAN}
+        return state, {}
 
     def update_obs_stats(self, obs_rms, next_obs):
         return obs_rms
 
     def summary(self, state, scored):
-        return {"n_modules": NAN, "fragmentations": NAN, "recalls": NAN, "table_load": NAN}
+        return {}
 
 
 def predictor_spec(cfg: TrainConfig) -> ltm_lib.ModuleSpec:
@@ -224,7 +225,7 @@ class RNDCuriosity(_TargetCuriosity):
 
     def summary(self, state, scored):
         zero = jnp.float32(0.0)
-        return {"n_modules": jnp.float32(1.0), "fragmentations": zero, "recalls": zero, "table_load": NAN}
+        return {"n_modules": jnp.float32(1.0), "fragmentations": zero, "recalls": zero}
 
 
 @struct.dataclass
@@ -295,9 +296,7 @@ class FARCuriosity(_TargetCuriosity):
 
     def summary(self, state, scored):
         counted = far.summary(state.ltm, scored.aux)
-        return {k: counted[k].astype(jnp.float32) for k in ("n_modules", "fragmentations", "recalls")} | {
-            "table_load": NAN
-        }
+        return {k: counted[k] for k in ("n_modules", "fragmentations", "recalls")}
 
 
 @struct.dataclass
@@ -335,7 +334,7 @@ class CountCuriosity(NoCuriosity):
 
     def summary(self, state, scored):
         load = jnp.mean((state.table.fingerprint != 0).astype(jnp.float32))
-        return {**super().summary(state, scored), "table_load": load}
+        return {"table_load": load}
 
 
 METHODS = {"ppo": NoCuriosity, "rnd": RNDCuriosity, "far": FARCuriosity, "count": CountCuriosity}

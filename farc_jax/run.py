@@ -19,11 +19,12 @@ import math
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from . import envs
 from .config import ConfigError, TrainConfig, to_dict
-from .trainer import Trainer, reduce_metrics
+from .trainer import Metrics, Trainer, checkpoint_tree
 
 RESUMABLE_CHANGES = ("total_frames", "log_every", "checkpoint_every")
 """Fields a resumed run may change; any other difference from the saved config is refused."""
@@ -118,18 +119,17 @@ def _count(x) -> int | None:
 
 
 class MetricAccumulator:
-    """Per-call metrics between two metric lines (per seed), reduced by `trainer.reduce_metrics`."""
+    """Per-call metrics between two metric lines (per seed), reduced by `Metrics.reduce`."""
 
     def __init__(self):
-        self.calls: list[dict] = []
+        self.calls: list[Metrics] = []
 
-    def add(self, metrics: dict) -> None:
-        self.calls.append({k: np.asarray(v, np.float64) for k, v in metrics.items()})
+    def add(self, metrics: Metrics) -> None:
+        self.calls.append(jax.tree.map(lambda v: np.asarray(v, np.float64), metrics))
 
     def rows(self, cfg: TrainConfig, iteration: int, steps_per_iter: int, sps: float, elapsed: float) -> list[dict]:
         """One metrics.jsonl line per seed (the format is documented in docs/atari.md)."""
-        stacked = {k: np.stack([c[k] for c in self.calls]) for k in self.calls[0]}
-        m = reduce_metrics(stacked, axis=0, xp=np)
+        m = jax.tree.map(lambda *v: np.stack(v), *self.calls).reduce(axis=0, xp=np)
         self.calls = []
         rows = []
         step = iteration * steps_per_iter
@@ -142,7 +142,7 @@ class MetricAccumulator:
                 "frames": step * cfg.env.frames_per_step,
                 "sps": sps,
                 "time": elapsed,
-                "episodic_return": _finite(m["return"][s] / eps) if eps > 0 else None,
+                "episodic_return": _finite(m["score_sum"][s] / eps) if eps > 0 else None,
                 "episode_length": _finite(m["length"][s] / eps) if eps > 0 else None,
                 "episodes": int(eps),
                 "intrinsic_reward": _finite(m["intrinsic_reward"][s]),
@@ -285,8 +285,8 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
     start_call = 0
     state = trainer.init()
     if resume:
-        start_call, restored, meta = ckpt.restore(state)
-        state = trainer.restart_envs(restored)
+        start_call, saved, meta = ckpt.restore(checkpoint_tree(state))
+        state = trainer.restore(state, saved)
         # Lines written after the checkpoint belong to the lost interval: drop them.
         last_iter = int(meta["iteration"])
         rows = [r for r in read_jsonl(metrics_path) if r.get("iteration", 0) <= last_iter] if metrics_path.exists() else []
@@ -304,7 +304,7 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
         for call in range(start_call, trainer.num_calls):
             if stop_after_calls is not None and call - start_call >= stop_after_calls:
                 return run_dir
-            state, metrics = trainer.call(state)
+            state, metrics = trainer.step(state)
             bad = trainer.non_finite(metrics)
             if bad:
                 last = ckpt.latest()
@@ -325,7 +325,7 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
                     sink.write(rows)
                 t_last, steps_last = now, done_calls
             if done_calls % cfg.checkpoint_every == 0 or done_calls == trainer.num_calls:
-                ckpt.save(done_calls, state, {"iteration": int(state.iteration), "call": done_calls})
+                ckpt.save(done_calls, checkpoint_tree(state), {"iteration": int(state.iteration), "call": done_calls})
         ckpt.wait()
         final = {"iteration": int(state.iteration), "step": int(state.iteration) * steps_per_iter,
                  "frames": int(state.iteration) * steps_per_iter * cfg.env.frames_per_step,

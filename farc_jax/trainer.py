@@ -1,6 +1,8 @@
 """The trainer: PPO with a curiosity method (`curiosity.py`) on S packed seeds, end to end under
-`jax.jit`. `make_train(cfg)` builds it; `Trainer.init()` gives the train state and `Trainer.call`
-runs `iters_per_call` iterations in one jitted call, donating the state.
+`jax.jit`. `make_train(cfg)` builds it; `Trainer.init(keys)` gives the train state (a function of
+the seeds' keys, after a host reset of the envs) and `Trainer.step(state) -> (state, metrics)` runs
+`iters_per_call` iterations in one jitted call that donates the state. The state holds everything
+that changes (env handle included); the trainer holds only what the config fixes.
 
 One iteration, top to bottom (`Trainer._iteration`):
 1. rollout: `lax.scan` over `rollout_len` steps of (policy step for every seed, one env step for the
@@ -11,13 +13,15 @@ One iteration, top to bottom (`Trainer._iteration`):
 4. PPO update: `lax.scan` over epochs and minibatches of whole envs (the LSTM replays each env's
    rollout from its stored start state, reset at episode starts);
 5. the method's predictor update and observation statistics;
-6. metrics (`METRICS`: each with one reduction, reduced once over the iterations of a call).
+6. metrics (`Metrics`: typed fields, each with one declared reduction, reduced once over the
+   iterations of a call).
 Seeds: the agent is vmapped over a leading seed axis; the envs of all seeds form one pool (envpool's
 XLA step cannot be vmapped).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any, NamedTuple
 
@@ -65,8 +69,16 @@ class TrainState:
     """Learners, leaves [S, ...]."""
     env: EnvCarry
     """Env carry of the whole pool, leaves [S * N, ...]."""
+    handle: Any
+    """The pool's handle (envpool's XLA handle, or the JAX env's state); not checkpointed."""
     iteration: jax.Array
     """Iterations done (the same for every seed)."""
+
+
+def checkpoint_tree(state: TrainState) -> dict:
+    """What a checkpoint holds: the state without the env handle (envpool's cannot be saved; the envs
+    restart on resume). Its tree (agent, env, iteration) is the one checkpoints always had."""
+    return {"agent": state.agent, "env": state.env, "iteration": state.iteration}
 
 
 class Transition(NamedTuple):
@@ -91,36 +103,64 @@ class Transition(NamedTuple):
 # Metrics: one declared reduction each
 # --------------------------------------------------------------------------------------------
 
-METRICS: dict[str, str] = {
-    "episodes": "sum",  # games finished
-    "return": "sum",  # their unclipped scores, summed
-    "length": "sum",  # their agent steps, summed
-    "first_int": "sum",  # intrinsic reward of the first observations of new games, summed
-    "first_count": "sum",  # how many such first observations
-    "intrinsic_reward": "mean",
-    "intrinsic_error": "mean",
-    "extrinsic_reward": "mean",
-    "policy_loss": "mean",
-    "value_loss_ext": "mean",
-    "value_loss_int": "mean",
-    "predictor_loss": "mean",
-    "entropy": "mean",
-    "approx_kl": "mean",
-    "clip_frac": "mean",
-    "n_modules": "last",  # live curiosity modules at the end
-    "fragmentations": "sum",
-    "recalls": "sum",
-    "table_load": "last",  # share of the count table's slots in use
-}
-"""Every metric an iteration reports (per seed), with how iterations combine: sum, last or mean.
-Metrics a method does not have are NaN."""
+def _metric(reduce: str, doc: str):
+    return struct.field(metadata={"reduce": reduce, "doc": doc})
 
 
-def reduce_metrics(metrics: dict, axis: int = 0, xp=jnp) -> dict:
-    """Combine metrics over `axis` (iterations) by their declared reduction; `xp` is jnp or np."""
-    ops = {"sum": lambda v: xp.sum(v, axis=axis), "mean": lambda v: xp.mean(v, axis=axis),
-           "last": lambda v: xp.take(v, -1, axis=axis)}
-    return {k: ops[METRICS[k]](v) for k, v in metrics.items()}
+@struct.dataclass
+class Metrics:
+    """What an iteration reports, per seed (leaves [S], or [iterations, S] before the reduction).
+    Each field declares how iterations combine: sum, mean or last. Metrics a method does not have
+    are NaN (`Metrics.make` fills them)."""
+
+    episodes: jax.Array = _metric("sum", "games finished")
+    score_sum: jax.Array = _metric("sum", "their unclipped scores, summed")
+    length: jax.Array = _metric("sum", "their agent steps, summed")
+    first_int: jax.Array = _metric("sum", "intrinsic reward of the first observations of new games, summed")
+    first_count: jax.Array = _metric("sum", "how many such first observations")
+    intrinsic_reward: jax.Array = _metric("mean", "normalized intrinsic reward")
+    intrinsic_error: jax.Array = _metric("mean", "raw prediction error (or count bonus)")
+    extrinsic_reward: jax.Array = _metric("mean", "reward used for learning")
+    policy_loss: jax.Array = _metric("mean", "PPO clipped surrogate")
+    value_loss_ext: jax.Array = _metric("mean", "extrinsic value loss")
+    value_loss_int: jax.Array = _metric("mean", "intrinsic value loss")
+    predictor_loss: jax.Array = _metric("mean", "curiosity predictor loss")
+    entropy: jax.Array = _metric("mean", "policy entropy")
+    approx_kl: jax.Array = _metric("mean", "approximate KL of the update")
+    clip_frac: jax.Array = _metric("mean", "share of samples whose ratio was clipped")
+    n_modules: jax.Array = _metric("last", "live curiosity modules at the end")
+    fragmentations: jax.Array = _metric("sum", "FAR fragmentations")
+    recalls: jax.Array = _metric("sum", "FAR recalls")
+    table_load: jax.Array = _metric("last", "share of the count table's slots in use")
+
+    @classmethod
+    def make(cls, **values) -> "Metrics":
+        """The metrics named in `values`; every other one NaN. An unknown name is a TypeError."""
+        unknown = set(values) - set(cls.names())
+        if unknown:
+            raise TypeError(f"unknown metrics: {sorted(unknown)}")
+        nan = jnp.float32(jnp.nan)
+        return cls(**{k: jnp.asarray(values.get(k, nan), jnp.float32) for k in cls.names()})
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+    @classmethod
+    def reduction(cls, name: str) -> str:
+        return next(f.metadata["reduce"] for f in dataclasses.fields(cls) if f.name == name)
+
+    def reduce(self, axis: int = 0, xp=jnp) -> "Metrics":
+        """Combine over `axis` (iterations) by each field's reduction; `xp` is jnp or np."""
+        ops = {"sum": lambda v: xp.sum(v, axis=axis), "mean": lambda v: xp.mean(v, axis=axis),
+               "last": lambda v: xp.take(v, -1, axis=axis)}
+        return type(self)(**{f.name: ops[f.metadata["reduce"]](getattr(self, f.name)) for f in dataclasses.fields(self)})
+
+    def __getitem__(self, name: str):
+        return getattr(self, name)
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.names()}
 
 
 # --------------------------------------------------------------------------------------------
@@ -143,19 +183,20 @@ def advantages(p: PPOConfig, traj: Transition, reward_int: jax.Array, last_v_ext
 
 
 def episode_metrics(traj: Transition, scored: curiosity.Scored, intrinsic: bool) -> dict:
-    """Game counts, scores and lengths, and the intrinsic reward of each new game's first observation."""
+    """Game counts, scores and lengths, and the intrinsic reward of each new game's first observation
+    (`Metrics` fields)."""
     first_mask = traj.next_game_start.astype(jnp.float32)
-    nan = jnp.float32(jnp.nan)
-    return {
-        "episodes": jnp.sum(traj.game_over).astype(jnp.float32),
-        "return": jnp.sum(traj.game_score),
-        "length": jnp.sum(traj.game_length).astype(jnp.float32),
-        "first_int": jnp.sum(scored.reward * first_mask) if intrinsic else nan,
+    out = {
+        "episodes": jnp.sum(traj.game_over),
+        "score_sum": jnp.sum(traj.game_score),
+        "length": jnp.sum(traj.game_length),
         "first_count": jnp.sum(first_mask),
-        "intrinsic_reward": jnp.mean(scored.reward) if intrinsic else nan,
-        "intrinsic_error": jnp.mean(scored.error) if intrinsic else nan,
         "extrinsic_reward": jnp.mean(traj.reward),
     }
+    if intrinsic:
+        out |= {"first_int": jnp.sum(scored.reward * first_mask), "intrinsic_reward": jnp.mean(scored.reward),
+                "intrinsic_error": jnp.mean(scored.error)}
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -165,7 +206,7 @@ def episode_metrics(traj: Transition, scored: curiosity.Scored, intrinsic: bool)
 
 class Trainer:
     """Everything built from one config: the env pool, the nets, the curiosity method and the jitted
-    functions."""
+    functions. It holds no state that training changes: that is all in `TrainState`."""
 
     def __init__(self, cfg: TrainConfig):
         self.cfg = cfg
@@ -178,7 +219,7 @@ class Trainer:
         self.num_iterations = max(1, math.ceil(cfg.total_frames / self.frames_per_iter))
         self.num_calls = math.ceil(self.num_iterations / cfg.iters_per_call)
         self._init_norm = jax.jit(self._init_obs_norm)
-        self._call = jax.jit(self._train_call, donate_argnums=(0,))
+        self._step = jax.jit(self._train_call, donate_argnums=(0,))
 
     # ---- shapes -------------------------------------------------------------------------------
 
@@ -202,22 +243,29 @@ class Trainer:
 
     # ---- init ---------------------------------------------------------------------------------
 
-    def init(self) -> TrainState:
-        """Fresh learners; observation statistics from random-policy steps (methods that have them);
-        envs reset afterwards."""
-        cfg, cur = self.cfg, self.curiosity
-        env = self.pool.reset()
-        keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(self.S) + cfg.seed)
+    def seed_keys(self) -> jax.Array:
+        """The default keys of `init`: `PRNGKey(cfg.seed + s)` for packed seed s, so packed seed s
+        starts as a single-seed run with seed `cfg.seed + s` does."""
+        return jax.vmap(jax.random.PRNGKey)(jnp.arange(self.S) + self.cfg.seed)
+
+    def init(self, keys: jax.Array | None = None) -> TrainState:
+        """Fresh learners from `keys` ([S] raw keys; default `seed_keys()`); observation statistics
+        from random-policy steps (methods that have them); envs reset afterwards. The env resets are
+        host calls (envpool's reset cannot run under jit); everything else is jitted."""
+        cur = self.curiosity
+        keys = self.seed_keys() if keys is None else jnp.asarray(keys)
+        if keys.shape != (self.S, 2):
+            raise ValueError(f"init needs one raw key per packed seed, shape ({self.S}, 2); got {keys.shape}.")
+        handle, env = self.pool.reset()
         agent = jax.jit(self._over_seeds(self._init_agent))(keys, self._per_seed(env.obs))
         if cur.obs_norm_steps > 0:
-            handle, rms = self._init_norm(self.pool.handle, env, agent.obs_rms, keys)
-            self.pool.handle = handle
+            handle, rms = self._init_norm(handle, env, agent.obs_rms, keys)
             agent = agent.replace(obs_rms=rms)
             # Donated: FAR's LTM is the bulk of the agent, and a second copy would double peak memory.
             warmed = jax.jit(self._over_seeds(self._after_warmup), donate_argnums=(0,))
             agent = warmed(agent, self._per_seed(env.obs))
-            env = self.pool.reset()
-        return TrainState(agent=agent, env=env, iteration=jnp.zeros((), jnp.int32))
+            handle, env = self.pool.reset()
+        return TrainState(agent=agent, env=env, handle=handle, iteration=jnp.zeros((), jnp.int32))
 
     def _init_agent(self, key, obs0):
         k_pol, k_tgt, k_cur, k_rng = jax.random.split(key, 4)
@@ -266,7 +314,7 @@ class Trainer:
         logp = jax.nn.log_softmax(logits[0])[jnp.arange(self.N), action]
         return carry, action, logp, v_ext[0], v_int[0]
 
-    def _rollout(self, state: TrainState, handle):
+    def _rollout(self, state: TrainState):
         def step(c, _):
             agent, env, handle = c
             rngs = jax.vmap(jax.random.split)(agent.rng)
@@ -293,7 +341,7 @@ class Trainer:
             return (agent, env, handle), tr
 
         start_carry = state.agent.carry
-        (agent, env, handle), traj = jax.lax.scan(step, (state.agent, state.env, handle), None, length=self.T)
+        (agent, env, handle), traj = jax.lax.scan(step, (state.agent, state.env, state.handle), None, length=self.T)
         # [T, S, N, ...] -> [S, T, N, ...]
         traj = jax.tree.map(lambda x: jnp.swapaxes(x, 0, 1), traj)
         return agent, env, handle, traj, start_carry
@@ -328,53 +376,55 @@ class Trainer:
         cstate, cmetrics = cur.learn(cstate, x, phi, scored, k_learn)
         obs_rms = cur.update_obs_stats(agent.obs_rms, next_obs)
 
-        metrics = {
+        metrics = Metrics.make(
             **episode_metrics(traj, scored, cur.intrinsic),
-            "policy_loss": aux.policy_loss,
-            "value_loss_ext": aux.value_loss_ext,
-            "value_loss_int": aux.value_loss_int if cur.intrinsic else jnp.float32(jnp.nan),
-            "entropy": aux.entropy,
-            "approx_kl": aux.approx_kl,
-            "clip_frac": aux.clip_frac,
+            policy_loss=aux.policy_loss,
+            value_loss_ext=aux.value_loss_ext,
+            entropy=aux.entropy,
+            approx_kl=aux.approx_kl,
+            clip_frac=aux.clip_frac,
+            **({"value_loss_int": aux.value_loss_int} if cur.intrinsic else {}),
             **cmetrics,
             **cur.summary(cstate, scored),
-        }
+        )
         agent = agent.replace(
             policy=params, policy_opt=opt, curiosity=cstate, obs_rms=obs_rms, rew_filter=rew_filter, rng=rng
         )
         return agent, metrics
 
-    def _iteration(self, state: TrainState, handle):
-        agent, env, handle, traj, start_carry = self._rollout(state, handle)
+    def _iteration(self, state: TrainState) -> tuple[TrainState, Metrics]:
+        agent, env, handle, traj, start_carry = self._rollout(state)
         last_obs, last_first = self._per_seed(env.obs), self._per_seed(env.first)
         it = jnp.broadcast_to(state.iteration, (self.S,))
         agent, metrics = self._over_seeds(self._learn)(agent, traj, start_carry, last_obs, last_first, it)
-        return TrainState(agent=agent, env=env, iteration=state.iteration + 1), handle, metrics
+        return TrainState(agent=agent, env=env, handle=handle, iteration=state.iteration + 1), metrics
 
-    def _train_call(self, state: TrainState, handle):
-        def body(c, _):
-            state, handle = c
-            state, handle, metrics = self._iteration(state, handle)
-            return (state, handle), metrics
+    def _train_call(self, state: TrainState) -> tuple[TrainState, Metrics]:
+        def body(state, _):
+            return self._iteration(state)
 
-        (state, handle), metrics = jax.lax.scan(body, (state, handle), None, length=self.cfg.iters_per_call)
-        return state, handle, reduce_metrics(metrics, axis=0)
+        state, metrics = jax.lax.scan(body, state, None, length=self.cfg.iters_per_call)
+        return state, metrics.reduce(axis=0)
 
     # ---- host API -----------------------------------------------------------------------------
 
-    def call(self, state: TrainState) -> tuple[TrainState, dict]:
-        """Run `iters_per_call` iterations; returns the new state and per-seed metrics ([S] numpy)."""
-        state, handle, metrics = self._call(state, self.pool.handle)
-        self.pool.handle = handle
+    def step(self, state: TrainState) -> tuple[TrainState, Metrics]:
+        """Run `iters_per_call` iterations in one jitted call (the state is donated: do not reuse
+        the argument); returns the new state and the call's per-seed metrics ([S] numpy)."""
+        state, metrics = self._step(state)
         return state, jax.device_get(metrics)
 
     def restart_envs(self, state: TrainState) -> TrainState:
         """Fresh envs (envpool's state cannot be saved): reset the pool and the policy's carry."""
-        env = self.pool.reset()
+        handle, env = self.pool.reset()
         agent = state.agent.replace(carry=jax.tree.map(jnp.zeros_like, state.agent.carry))
-        return state.replace(env=env, agent=agent)
+        return state.replace(env=env, handle=handle, agent=agent)
 
-    def non_finite(self, metrics: dict) -> list[str]:
+    def restore(self, state: TrainState, saved: dict) -> TrainState:
+        """`state` with a checkpoint's tree (`checkpoint_tree`) in it, on fresh envs."""
+        return self.restart_envs(state.replace(agent=saved["agent"], iteration=saved["iteration"]))
+
+    def non_finite(self, metrics: Metrics) -> list[str]:
         """Names of the method's losses that are NaN or infinite for some seed."""
         return [k for k in self.curiosity.loss_keys if not np.all(np.isfinite(metrics[k]))]
 
@@ -392,4 +442,5 @@ def make_train(cfg: TrainConfig) -> Trainer:
     return Trainer(cfg)
 
 
-__all__ = ["METRICS", "Agent", "TrainState", "Trainer", "Transition", "advantages", "make_train", "reduce_metrics"]
+__all__ = ["Agent", "Metrics", "TrainState", "Trainer", "Transition", "advantages", "checkpoint_tree", "episode_metrics",
+           "make_train"]

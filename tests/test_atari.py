@@ -21,7 +21,7 @@ def episodes():
     """Two envs, episodes truncated after 12 steps, no episodic life; 40 random steps in one jit."""
     cfg = EnvConfig(num_envs=2, max_episode_steps=12, episodic_life=False)
     pool = atari.make_pool(cfg, 2, seed=3)
-    carry = pool.reset()
+    handle, carry = pool.reset()
 
     def run(handle, carry, key):
         def step(c, k):
@@ -33,8 +33,7 @@ def episodes():
         (handle, carry), (first, outs) = jax.lax.scan(step, (handle, carry), jax.random.split(key, 40))
         return handle, first, outs
 
-    handle, first, outs = jax.jit(run)(pool.handle, carry, jax.random.PRNGKey(0))
-    pool.handle = handle
+    _, first, outs = jax.jit(run)(handle, carry, jax.random.PRNGKey(0))
     out = jax.tree.map(np.asarray, outs)
     yield np.asarray(first), out
     pool.env.close()
@@ -67,7 +66,7 @@ def lives():
     reward, game over, elapsed steps) is the reference."""
     cfg = EnvConfig(num_envs=2, episodic_life=True, max_episode_steps=4500)
     pool, host = atari.make_pool(cfg, 2, seed=3), atari.make_pool(cfg, 2, seed=3)
-    carry = pool.reset()
+    handle, carry = pool.reset()
     steps = 1000
 
     def run(handle, carry, key):
@@ -80,8 +79,7 @@ def lives():
         (handle, _), (actions, outs) = jax.lax.scan(step, (handle, carry), jax.random.split(key, steps))
         return handle, actions, outs
 
-    handle, actions, outs = jax.jit(run)(pool.handle, carry, jax.random.PRNGKey(1))
-    pool.handle = handle
+    _, actions, outs = jax.jit(run)(handle, carry, jax.random.PRNGKey(1))
     _, info0 = host.env.reset()
     ref = {k: [] for k in ("lives", "reward", "terminated", "truncated", "elapsed_step", "clipped")}
     for a in np.asarray(actions):

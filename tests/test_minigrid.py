@@ -26,11 +26,10 @@ def play(env_id, seed, episodes, pads):
     reached by the limit). Unsolvable levels: no-ops until truncation. Returns one record per episode.
     """
     pool = mg.make_pool(env_id, 1, seed)
-    carry = pool.reset()
+    handle, carry = pool.reset()
     assert carry.obs.shape == (1, 7, 7, 3) and carry.obs.dtype == jnp.uint8
     assert pool.num_actions == 7
     step = jax.jit(pool.step)
-    handle = pool.handle
     records = []
     solved = 0
     for _ in range(episodes):
@@ -150,7 +149,7 @@ def test_a_dead_end_door_really_blocks_the_agent():
 
 def test_episode_statistics_inside_jit():
     pool = mg.make_pool("MiniGrid-MultiRoom-N2-S4-v0", 4, seed=1)
-    carry = pool.reset()
+    handle, carry = pool.reset()
 
     def run(handle, carry, key):
         def body(c, k):
@@ -161,7 +160,7 @@ def test_episode_statistics_inside_jit():
         (handle, carry), outs = jax.lax.scan(body, (handle, carry), jax.random.split(key, 200))
         return handle, outs
 
-    pool.handle, outs = jax.jit(run)(pool.handle, carry, jax.random.PRNGKey(0))
+    _, outs = jax.jit(run)(handle, carry, jax.random.PRNGKey(0))
     out = jax.tree.map(np.asarray, outs)
     pool.env.close()
     assert out.obs.shape == (200, 4, 7, 7, 3)

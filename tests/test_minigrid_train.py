@@ -61,7 +61,7 @@ def _first_obs_intrinsic(gamma, iterations=24):
     state = tr.init()
     vals = []
     for _ in range(iterations):
-        state, m = tr.call(state)
+        state, m = tr.step(state)
         if m["first_count"][0] > 0:
             vals.append(m["first_int"][0] / m["first_count"][0])
         for k in ("policy_loss", "value_loss_ext", "value_loss_int", "intrinsic_reward"):
@@ -138,8 +138,8 @@ def _goal_return(method, steps=800_000):
     state = tr.init()
     total = np.zeros(cfg.num_seeds)
     for _ in range(tr.num_calls):
-        state, m = tr.call(state)
-        total += np.asarray(m["return"])
+        state, m = tr.step(state)
+        total += np.asarray(m["score_sum"])
     tr.close()
     return total
 

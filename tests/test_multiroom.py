@@ -83,10 +83,9 @@ def test_visibility_equals_process_vis_on_random_views():
 
 def test_pool_follows_envpools_reset_step():
     pool = mr.make_pool("MiniGrid-MultiRoom-N2-S4-v0", 2, seed=0, num_levels=8)
-    carry = pool.reset()
+    handle, carry = pool.reset()
     assert carry.obs.shape == (2, 7, 7, 3) and carry.obs.dtype == jnp.uint8 and bool(carry.first.all())
     step = jax.jit(pool.step)
-    handle = pool.handle
     done = np.zeros(2, bool)
     for _ in range(pool.max_steps):  # "done" no-ops until the limit
         handle, carry, out = step(handle, carry, jnp.full(2, 6))

@@ -67,17 +67,17 @@ def test_resume_after_a_crash_continues_the_run(tmp_path, monkeypatch, capsys):
     assert json.loads((a / "config.json").read_text())["preset"] == "test"
     assert any((a / "tb").iterdir())  # TensorBoard event file
 
-    real_call = trainer.Trainer.call
+    real_call = trainer.Trainer.step
     calls = {"n": 0}
 
     def crashing_call(self, state):
         state, m = real_call(self, state)
         calls["n"] += 1
         if calls["n"] == 3:
-            m = dict(m, policy_loss=np.full_like(m["policy_loss"], np.nan))
+            m = m.replace(policy_loss=np.full_like(m["policy_loss"], np.nan))
         return state, m
 
-    monkeypatch.setattr(trainer.Trainer, "call", crashing_call)
+    monkeypatch.setattr(trainer.Trainer, "step", crashing_call)
     cfg_b = replace(cfg, name="b")
     with pytest.raises(run.RunStopped, match="non-finite policy_loss"):
         run.train(cfg_b, "test", progress=False)
@@ -89,7 +89,7 @@ def test_resume_after_a_crash_continues_the_run(tmp_path, monkeypatch, capsys):
     ck = Checkpointer(b / "checkpoints")
     assert ck.latest() == 2
     ck.close()
-    monkeypatch.setattr(trainer.Trainer, "call", real_call)
+    monkeypatch.setattr(trainer.Trainer, "step", real_call)
 
     messages = []
     run.train(cfg_b, "test", resume=True, progress=False, log=messages.append)

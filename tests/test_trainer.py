@@ -5,8 +5,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from flax import struct
 
-from farc_jax import curiosity
+from farc_jax import curiosity, trainer
 from farc_jax.config import preset, replace
 from farc_jax.stats import RunningMeanStd
 from trainer_runs import run_calls
@@ -103,8 +104,7 @@ def test_lstm_state_resets_at_episode_starts(far_run):
     tr, state, _ = far_run
     ones = jax.tree.map(jnp.ones_like, state.agent.carry)
     state = state.replace(agent=state.agent.replace(carry=ones))
-    agent, env, handle, traj, start_carry = jax.jit(tr._rollout)(state, tr.pool.handle)
-    tr.pool.handle = handle
+    agent, env, handle, traj, start_carry = jax.jit(tr._rollout)(state)
     params = jax.tree.map(lambda x: x[0], agent.policy)
     obs, first = traj.obs[0], traj.first[0]
     actions = traj.action[0]
@@ -149,7 +149,7 @@ def test_target_features_are_computed_once_per_iteration(run, request, monkeypat
 
     monkeypatch.setattr(tr.curiosity, "target", Counting())
     # A fresh function, so the trace is not taken from the cache of the fixture's jitted call.
-    jax.make_jaxpr(lambda s, h: tr._train_call(s, h))(state, tr.pool.handle)  # compiles nothing
+    jax.make_jaxpr(lambda s: tr._train_call(s))(state)  # compiles nothing
     assert calls == [(tr.T * tr.N, 84, 84, 1)]
 
 
@@ -173,10 +173,71 @@ def test_checkpoint_round_trip_restores_the_train_state(ppo_run, tmp_path):
 
     tr, state, _ = ppo_run
     ck = Checkpointer(tmp_path / "ck")
-    ck.save(7, state, {"iteration": int(state.iteration)})
+    ck.save(7, trainer.checkpoint_tree(state), {"iteration": int(state.iteration)})
     ck.wait()
-    call, restored, meta = ck.restore(state)
+    call, saved, meta = ck.restore(trainer.checkpoint_tree(state))
     ck.close()
     assert call == 7 and meta["iteration"] == 2
-    for x, y in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
+    restored = tr.restore(state, saved)
+    for x, y in zip(jax.tree.leaves(state.agent.policy), jax.tree.leaves(restored.agent.policy)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert int(restored.iteration) == 2 and bool(restored.env.first.all())
+
+
+@struct.dataclass
+class _OldTrainState:
+    """The train state as checkpoints were written before the env handle joined it."""
+
+    agent: object
+    env: object
+    iteration: object
+
+
+def test_a_checkpoint_of_the_old_layout_restores(rnd_run, tmp_path):
+    """Run directories written before the handle moved into the state still resume: their tree
+    (agent, env, iteration as a dataclass) restores into `checkpoint_tree`."""
+    from farc_jax.checkpoint import Checkpointer
+
+    tr, state, _ = rnd_run
+    ck = Checkpointer(tmp_path / "ck")
+    ck.save(3, _OldTrainState(agent=state.agent, env=state.env, iteration=state.iteration), {"iteration": 3})
+    ck.wait()
+    _, saved, _ = ck.restore(trainer.checkpoint_tree(state))
+    ck.close()
+    for x, y in zip(jax.tree.leaves(state.agent), jax.tree.leaves(saved["agent"])):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    state, m = tr.step(tr.restore(state, saved))  # and it trains on
+    assert int(state.iteration) == 4 and np.all(np.isfinite(m["predictor_loss"]))
+
+
+def test_init_is_a_function_of_the_keys():
+    tr = trainer.make_train(_cfg("ppo", num_seeds=2))
+    try:
+        keys = tr.seed_keys()
+        np.testing.assert_array_equal(np.asarray(keys), np.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(1)]))
+        a, b = tr.init(keys), tr.init(keys)
+        c = tr.init(keys[::-1])
+        for x, y, z in zip(jax.tree.leaves(a.agent.policy), jax.tree.leaves(b.agent.policy), jax.tree.leaves(c.agent.policy)):
+            np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+            np.testing.assert_array_equal(np.asarray(x)[::-1], np.asarray(z))  # seed s's params follow its key
+        with pytest.raises(ValueError, match="one raw key per packed seed"):
+            tr.init(jax.random.PRNGKey(0))
+    finally:
+        tr.close()
+
+
+def test_metrics_reduce_by_their_declared_reduction():
+    rng = np.random.default_rng(0)
+    values = {k: rng.normal(size=(5, 2)).astype(np.float32) for k in ("episodes", "policy_loss", "n_modules")}
+    m = trainer.Metrics.make(**values)
+    assert np.isnan(np.asarray(m.recalls)) and np.isnan(np.asarray(m["table_load"]))  # not given: NaN
+    m = jax.tree.map(lambda v: np.broadcast_to(v, (5, 2)), m)  # as the trainer's vmap and scan give them
+    r = jax.tree.map(lambda *v: np.stack(v), *[m, m]).reduce(axis=0, xp=np)  # host path: two calls
+    np.testing.assert_allclose(r.episodes, 2 * values["episodes"], rtol=1e-6)
+    r = m.reduce(axis=0)  # device path: the iterations of one call
+    np.testing.assert_allclose(r.episodes, values["episodes"].sum(0), rtol=1e-6)
+    np.testing.assert_allclose(r.policy_loss, values["policy_loss"].mean(0), rtol=1e-6)
+    np.testing.assert_array_equal(r.n_modules, values["n_modules"][-1])
+    assert {trainer.Metrics.reduction(k) for k in trainer.Metrics.names()} == {"sum", "mean", "last"}
+    with pytest.raises(TypeError, match="unknown metrics"):
+        trainer.Metrics.make(retrun=1.0)

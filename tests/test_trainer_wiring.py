@@ -25,8 +25,7 @@ def _cfg(method, **kw):
 def _split_iteration(tr, state):
     """One iteration through the trainer's own pieces, split at the rollout: returns (agent after
     the rollout, its trajectory, the rollout's start carry, the agent after `_learn`, the metrics)."""
-    agent, env, handle, traj, start_carry = jax.jit(tr._rollout)(state, tr.pool.handle)
-    tr.pool.handle = handle
+    agent, env, handle, traj, start_carry = jax.jit(tr._rollout)(state)
     last_obs, last_first = tr._per_seed(env.obs), tr._per_seed(env.first)
     it = jnp.broadcast_to(state.iteration, (tr.S,))
     learned, metrics = jax.jit(tr._over_seeds(tr._learn))(agent, traj, start_carry, last_obs, last_first, it)
@@ -153,8 +152,7 @@ def test_first_minibatch_ratio_is_one_with_an_lstm_policy(lstm_one_minibatch):
 def test_lstm_carry_matters_for_the_replay(lstm_one_minibatch):
     """The test above can fail: replaying from the rollout's final carry gives other log-probs."""
     tr, state, _ = lstm_one_minibatch
-    agent, env, handle, traj, start_carry = jax.jit(tr._rollout)(state, tr.pool.handle)
-    tr.pool.handle = handle
+    agent, env, handle, traj, start_carry = jax.jit(tr._rollout)(state)
     params, t0 = _seed0(agent.policy), _seed0(traj)
     apply = jax.jit(tr.policy.apply)
 
@@ -182,7 +180,7 @@ def rnd_trainer():
 
 def test_rnd_reward_statistics_equal_a_numpy_forward_filter(rnd_trainer):
     tr = rnd_trainer
-    state, _ = tr.call(tr.init())  # a filter and statistics that are not at their start values
+    state, _ = tr.step(tr.init())  # a filter and statistics that are not at their start values
     agent, traj, last_obs, learned, _ = _split_iteration(tr, state)
     a0, t0 = _seed0(agent), _seed0(traj)
     next_obs = jnp.concatenate([t0.obs[1:], last_obs[0][None]], axis=0)
@@ -247,15 +245,14 @@ def test_far_reward_statistics_equal_a_numpy_forward_filter(far_trainer):
 def test_rnd_predictor_loss_on_a_fixed_batch_falls(rnd_trainer):
     tr = rnd_trainer
     state = tr.init()
-    agent, env, handle, traj, _ = jax.jit(tr._rollout)(state, tr.pool.handle)
-    tr.pool.handle = handle
+    agent, env, handle, traj, _ = jax.jit(tr._rollout)(state)
     x, phi = _rnd_inputs(tr, _seed0(state.agent), _seed0(traj).obs)  # a fixed batch, fixed statistics
     t, n = x.shape[:2]
     x, phi = x.reshape((t * n,) + x.shape[2:]), phi.reshape(t * n, -1)
     loss = jax.jit(lambda p: rnd.predictor_loss(phi, tr.curiosity.spec.apply(p, x)))
     losses = [float(loss(_seed0(state.agent.curiosity.params)))]
     for _ in range(4):
-        state, _ = tr.call(state)
+        state, _ = tr.step(state)
         losses.append(float(loss(_seed0(state.agent.curiosity.params))))
     assert all(b < a for a, b in zip(losses, losses[1:])), losses
     # Measured: 7.07 -> 6.66 and 4.24 -> 4.08 over 4 calls (two pool states); without learning, flat.
@@ -288,7 +285,7 @@ def test_packed_seeds_equal_separate_single_seed_runs():
     for s in range(2):
         _, single, out_s = _run_calls(replace(cfg, seed=s), 2)
         for mp, ms in zip(out_p, out_s):
-            for k in ms:
+            for k in ms.names():
                 np.testing.assert_allclose(mp[k][s], ms[k][0], rtol=2e-3, atol=1e-4, err_msg=k)
         # Adam moves a param by about lr (1e-4) per step whatever its gradient's size, so where a
         # gradient is at rounding level (a bias at 0) its sign, and the step, may differ: 4 steps here.

@@ -9,6 +9,6 @@ def run_calls(cfg, calls: int):
     state = tr.init()
     out = []
     for _ in range(calls):
-        state, m = tr.call(state)
+        state, m = tr.step(state)
         out.append(m)
     return tr, state, out

@@ -101,7 +101,7 @@ def device_peak_gb() -> float | None:
 def env_ceiling(cfg: BenchConfig) -> dict:
     """envpool XLA random-action steps/s for the run's num_envs (no policy, no learning)."""
     pool = atari.make_pool(EnvConfig(game=cfg.game, num_envs=cfg.num_envs), cfg.num_envs, seed=0)
-    carry = pool.reset()
+    handle, carry = pool.reset()
     n_actions = pool.num_actions
 
     @jax.jit
@@ -115,7 +115,7 @@ def env_ceiling(cfg: BenchConfig) -> dict:
         (handle, carry), _ = jax.lax.scan(body, (handle, carry), jax.random.split(key, cfg.env_steps))
         return handle, carry
 
-    handle, carry = run(pool.handle, carry, jax.random.PRNGKey(0))
+    handle, carry = run(handle, carry, jax.random.PRNGKey(0))
     jax.block_until_ready(carry)
     t0 = time.perf_counter()
     handle, carry = run(handle, carry, jax.random.PRNGKey(1))
@@ -139,12 +139,12 @@ def time_trainers(cfg: BenchConfig) -> dict:
         trainer = make_train(train_config(cfg, m))
         state = trainer.init()
         t0 = time.perf_counter()
-        state, _ = trainer.call(state)  # compiles
+        state, _ = trainer.step(state)  # compiles
         first = time.perf_counter() - t0
         times, cpu, events = [], [], {"fragmentations": 0.0, "recalls": 0.0}
         for _ in range(cfg.iterations):
             t, c = time.perf_counter(), time.process_time()
-            state, metrics = trainer.call(state)
+            state, metrics = trainer.step(state)
             times.append(time.perf_counter() - t)
             cpu.append(time.process_time() - c)
             for k in events:

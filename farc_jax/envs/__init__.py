@@ -1,7 +1,10 @@
 """Env suites behind one interface: `make_pool(env_cfg, num_envs, seed)` and `check(env_cfg)`.
 
-Each pool has `reset() -> EnvCarry`, `step(handle, carry, actions) -> (handle, carry, StepOut)` (inside
-jit), `handle` (envpool's, or the JAX env's state), `num_envs`, `num_actions` and `obs_shape`; the structures are `envs.common`'s.
+Each pool has `reset() -> (handle, EnvCarry)` (a host call), `step(handle, carry, actions) -> (handle,
+carry, StepOut)` (inside jit), `num_envs`, `num_actions` and `obs_shape`; the structures are
+`envs.common`'s. The handle is envpool's XLA handle, or the JAX env's state: the caller threads it
+through jit with the carry (the trainer keeps it in its train state), and a pool holds no state that
+changes under jit.
 """
 
 from __future__ import annotations

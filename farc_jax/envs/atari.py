@@ -51,13 +51,14 @@ class AtariPool:
     num_actions: int
     xla_step: Callable
     handle: Any
+    """envpool's XLA handle (it names the pool; the step returns it unchanged)."""
     obs_shape: tuple[int, ...] = (4, 84, 84)
     """Shape of one observation: (stack, 84, 84) uint8."""
 
-    def reset(self) -> EnvCarry:
-        """Reset every env (host call) and return the carry for the first rollout."""
+    def reset(self) -> tuple[Any, EnvCarry]:
+        """Reset every env (host call); returns the XLA handle and the carry for the first rollout."""
         obs, _ = self.env.reset()
-        return EnvCarry.fresh(obs)
+        return self.handle, EnvCarry.fresh(obs)
 
     def close(self) -> None:
         self.env.close()

@@ -66,13 +66,14 @@ class MiniGridPool:
     max_steps: int
     xla_step: Callable
     handle: Any
+    """envpool's XLA handle (it names the pool; the step returns it unchanged)."""
     obs_shape: tuple[int, ...] = OBS_SHAPE
     """Shape of one observation: the 7x7x3 uint8 view."""
 
-    def reset(self) -> EnvCarry:
-        """Reset every env (host call) and return the carry for the first rollout."""
+    def reset(self) -> tuple[Any, EnvCarry]:
+        """Reset every env (host call); returns the XLA handle and the carry for the first rollout."""
         obs, _ = self.env.reset()
-        return EnvCarry.fresh(obs["image"])
+        return self.handle, EnvCarry.fresh(obs["image"])
 
     def close(self) -> None:
         self.env.close()

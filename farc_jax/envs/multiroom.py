@@ -209,13 +209,12 @@ def move(cells, pos, d, t, actions, max_steps):
 
 @dataclass
 class MultiRoomPool:
-    """A pool of `num_envs` JAX MultiRoom envs; `handle` is their `GridState` (threaded through jit)."""
+    """A pool of `num_envs` JAX MultiRoom envs; the handle is their `GridState` (threaded through jit)."""
 
     env_id: str
     num_envs: int
     bank: LevelBank
     seed: int
-    handle: GridState = None
     num_actions: int = NUM_ACTIONS
     obs_shape: tuple[int, ...] = OBS_SHAPE
 
@@ -229,12 +228,14 @@ class MultiRoomPool:
         self._bank = (jnp.asarray(self.bank.cells), jnp.asarray(self.bank.pos), jnp.asarray(self.bank.dir))
         self._resets = 0
 
-    def reset(self) -> EnvCarry:
-        """Start every env on a freshly drawn level; returns the carry for the first rollout."""
+    def reset(self) -> tuple[GridState, EnvCarry]:
+        """Start every env on a freshly drawn level; returns the envs' state (the handle) and the
+        carry for the first rollout. Each reset draws other levels (the n-th reset's key is
+        `fold_in(PRNGKey(seed), n)`)."""
         key = jax.random.fold_in(jax.random.PRNGKey(self.seed), self._resets)
         self._resets += 1
-        self.handle, obs = self._reset(key, *self._bank)
-        return EnvCarry.fresh(obs)
+        handle, obs = self._reset(key, *self._bank)
+        return handle, EnvCarry.fresh(obs)
 
     def step(self, handle: GridState, carry: EnvCarry, actions: jax.Array):
         """One env step inside jit, with envpool's reset step after an episode ends."""
