@@ -12,8 +12,9 @@ ARGS   ?=
 SPEC   ?= experiments/sweeps/smoke.toml
 RUNS   ?= runs/smoke
 GAMMA  ?= 0.9995
+RUN    ?=
 
-.PHONY: install test toy toy-bench rooms bench bench-ltm sweep report atari minigrid minigrid-fig3 clean
+.PHONY: install test toy toy-bench rooms bench bench-ltm sweep report atari minigrid minigrid-fig3 heterogeneity probe clean
 
 install: $(STAMP)
 
@@ -45,7 +46,7 @@ sweep: $(STAMP)
 	$(PY) -m farc_jax.cli sweep $(SPEC) $(ARGS)
 
 report: $(STAMP)
-	$(PY) -m farc_jax.cli report $(RUNS) $(ARGS)
+	$(PY) -m farc_jax.cli report $(RUNS) $(if $(wildcard results/heterogeneity/heterogeneity.csv),--heterogeneity results/heterogeneity/heterogeneity.csv) $(ARGS)
 
 atari: $(STAMP)
 	$(PY) -m farc_jax.cli train --preset $(PRESET) --env.game $(GAME) --method $(METHOD) $(ARGS)
@@ -55,6 +56,12 @@ minigrid: $(STAMP)
 
 minigrid-fig3: $(STAMP)
 	$(PY) -m farc_jax.cli minigrid --fig3 $(ARGS)
+
+heterogeneity: $(STAMP)
+	$(PY) -m farc_jax.cli heterogeneity $(ARGS)
+
+probe: $(STAMP)
+	$(PY) -m farc_jax.cli probe $(RUN) $(ARGS)
 
 clean:
 	rm -rf $(VENV) *.egg-info .pytest_cache .hypothesis

@@ -18,12 +18,17 @@ import orbax.checkpoint as ocp
 
 
 class Checkpointer:
-    def __init__(self, directory: str | os.PathLike, max_to_keep: int = 2):
+    def __init__(self, directory: str | os.PathLike, max_to_keep: int | None = 2):
+        """`max_to_keep` None keeps every checkpoint."""
         self.directory = Path(directory).absolute()
         self.manager = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
         )
+
+    def steps(self) -> list[int]:
+        """Numbers of the complete checkpoints, oldest first."""
+        return sorted(self.manager.all_steps())
 
     def latest(self) -> int | None:
         """Number of the newest complete checkpoint, or None."""

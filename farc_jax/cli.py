@@ -19,6 +19,8 @@ COMMANDS = {
     "bench": ("farc_jax.commands.bench", "throughput, FAR overhead and LTM cost benchmarks"),
     "bench-ltm": ("farc_jax.commands.bench_ltm", "the LTM's memory and time against capacity and envs"),
     "count-collisions": ("farc_jax.commands.count_collisions", "collision rate of the count table's keys on MiniGrid views"),
+    "heterogeneity": ("farc_jax.commands.heterogeneity", "the paper's heterogeneity of Atari games, beside its values"),
+    "probe": ("farc_jax.commands.probe", "checkpoint probe: a fixed trajectory scored by each kept checkpoint's curiosity"),
 }
 
 

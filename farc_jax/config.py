@@ -147,6 +147,9 @@ class PPOConfig:
     """Weight of the intrinsic advantage."""
     int_episodic: bool = True
     """Cut the intrinsic stream at episode ends (False = RND's non-episodic intrinsic return)."""
+    bootstrap_truncation: bool = True
+    """At a time limit (truncated, not terminated) bootstrap both streams from the value of the final
+    observation; False treats the limit as terminal (the trainer's behaviour before this option)."""
     vf_coef: float = 1.0
     """Weight of the value loss."""
     ent_coef: float = 0.001
@@ -197,6 +200,10 @@ class FARConfig:
     """Skip fragmentation when the module's surprisal std is below this."""
     events_per_rollout: int = 1
     """Fragmentation-or-recall events allowed per env per rollout (0 = unlimited)."""
+    rescore_after_event: bool = True
+    """From an env's event on, its samples in that rollout are scored by, normalized by and train the
+    module it switched to (the paper's rule, `far.score_and_decide`). False: the start module scores
+    the whole rollout and samples from an event on train no module (the trainer before this option)."""
     storage_dtype: Literal["float32", "bfloat16"] = "float32"
     """LTM storage of the modules' params and Adam moments. bfloat16 halves the LTM (800 full-size
     modules: 10.6 GB instead of 21.2 GB); modules are trained in float32 and written back with
@@ -242,6 +249,17 @@ class TrainConfig:
     """Jitted calls between metric lines."""
     checkpoint_every: int = 50
     """Jitted calls between checkpoints."""
+    checkpoint_keep_at: tuple[int, ...] = ()
+    """Frames (per seed) at which a checkpoint is kept for good in `kept/<frames>/` (the first call
+    that reaches each; `farc probe` reads them). The rolling checkpoints/ keep only the newest two."""
+    hang_factor: float = 20.0
+    """Hang watchdog: a jitted call that runs longer than this many times the median of the calls
+    before it (and longer than `hang_floor_s`) ends the run with exit status 75, its last checkpoint
+    kept, to be resumed; 0 disables the watchdog."""
+    hang_floor_s: float = 300.0
+    """The watchdog never fires before a call has run this long."""
+    hang_first_s: float = 3600.0
+    """The limit of the first call of a process (it compiles, so there is no median yet)."""
     run_dir: str = "runs"
     """Parent folder of run directories."""
     name: str = ""
@@ -324,7 +342,10 @@ class TrainConfig:
             ("far.events_per_rollout", f.events_per_rollout, 0, inf, False, False),
             ("count.gamma", c.gamma, 0.0, 1.0, True, False),
             ("seed", self.seed, 0, inf, False, False),
-        ]
+            ("hang_factor", self.hang_factor, 0.0, inf, False, False),
+            ("hang_floor_s", self.hang_floor_s, 0.0, inf, True, False),
+            ("hang_first_s", self.hang_first_s, 0.0, inf, True, False),
+        ] + [(f"checkpoint_keep_at[{i}]", v, 1, inf, False, False) for i, v in enumerate(self.checkpoint_keep_at)]
         if f.test == "ratio":  # s >= rho * mean: rho <= 0 fires at every step
             out.append(("far.rho", f.rho, 0.0, inf, True, False))
         return out

@@ -237,11 +237,12 @@ class FARCurState:
 class FARCuriosity(_TargetCuriosity):
     """FARCuriosity: an LTM of RND predictors, fragmentation and recall decided over each rollout.
 
-    Surprisal for the decision = the normalized intrinsic reward the policy gets. Each env's module at
-    the rollout start scores the env's whole rollout (the policy sees no intrinsic reward while it acts,
-    so scoring after the rollout changes nothing for the policy); `far.decide` then replays the rollout
-    step by step to fragment and recall. Samples at and after an env's first event train no module
-    (docs/far.md): the new or recalled module trains from the next rollout on.
+    Scored after the rollout (the policy sees no intrinsic reward while it acts, so this changes
+    nothing for the policy): `far.score_and_decide` scores each env's rollout with its start module,
+    replays it step by step to fragment and recall, and, from each env's event on, scores its samples
+    again with the module it switched to, under that module's reward statistics; every sample then
+    trains the module that scored it (`far.train_segments`). `far.rescore_after_event` False keeps
+    the start module's scores for the whole rollout (docs/far.md).
     """
 
     def __init__(self, cfg: TrainConfig, obs_shape: tuple[int, ...]):
@@ -263,8 +264,9 @@ class FARCuriosity(_TargetCuriosity):
 
     def score(self, state, x, phi, filt, key, ctx):
         cfg = self.cfg
-        ltm_state, filt, err, reward = far.score(self.spec, state.ltm, state.far.slot, x, phi, filt, cfg.ppo.gamma_int)
-        ltm_state, far_state, decision = far.decide(cfg.far, self.spec, ltm_state, state.far, reward, phi, key)
+        ltm_state, far_state, filt, err, reward, decision = far.score_and_decide(
+            cfg.far, self.spec, state.ltm, state.far, x, phi, filt, cfg.ppo.gamma_int, key, cfg.far.rescore_after_event
+        )
         return FARCurState(ltm_state, far_state), filt, Scored(reward, err, decision)
 
     def learn(self, state, x, phi, scored, key):
@@ -276,18 +278,12 @@ class FARCuriosity(_TargetCuriosity):
 
         def step(ltm_state, inp):
             ids, k = inp
-            ltm_state, info = far.train_modules(
-                self.spec,
-                ltm_state,
-                decision.start_slot[ids],
-                x[:, ids],
-                phi[:, ids],
-                decision.scored[:, ids],
-                k,
-                sample_share=cfg.rnd.sample_share,
+            envs = jax.tree.map(lambda a: a[ids] if a.ndim == 1 else a[:, ids], decision)  # this minibatch's envs
+            ltm_state, loss_sum, count = far.train_segments(
+                self.spec, ltm_state, envs, x[:, ids], phi[:, ids], k, cfg.rnd.sample_share, cfg.far.rescore_after_event,
+                cfg.far.events_per_rollout,
             )
-            w = info["samples"].astype(jnp.float32)
-            return ltm_state, (jnp.sum(info["loss"] * w), jnp.sum(w))
+            return ltm_state, (loss_sum, count)
 
         keys = jax.random.split(k_train, idx.shape[0])
         ltm_state, (loss_sum, count) = jax.lax.scan(step, state.ltm, (idx, keys))

@@ -279,12 +279,21 @@ def train_modules(
     "samples": [N]}).
     """
     k_rows, k_round = jax.random.split(rng)
+    params, opt_state = ltm_lib.gather(spec, ltm, slots)
+    new_params, new_opt, loss, n_samples = _train_step(spec, params, opt_state, slots, inputs, targets, scored, k_rows,
+                                                        sample_share)
+    ltm = ltm_lib.scatter(spec, ltm, slots, new_params, new_opt, k_round)
+    return ltm, {"loss": loss, "samples": n_samples}
+
+
+def _train_step(spec: ModuleSpec, params, opt_state, slots, inputs, targets, scored, k_rows, sample_share: float):
+    """`train_modules` on gathered copies [N, ...] of the modules at `slots`: (new params, new
+    optimizer state, loss [N], samples [N]); copies of one slot come out identical."""
     B, N = scored.shape
     rows = training_rows(k_rows, B, N, sample_share)  # [k, N]
     envs = jnp.arange(N)[None, :]
     inputs, targets = inputs[rows, envs], targets[rows, envs]  # [k, N, ...]
     mask = scored[rows, envs].astype(jnp.float32)
-    params, opt_state = ltm_lib.gather(spec, ltm, slots)
 
     def masked_sum(p, x, y, m):
         pred = spec.apply(p, x)
@@ -313,24 +322,143 @@ def train_modules(
 
     new_params = jax.tree.map(keep_unstepped, new_params, params)
     new_opt = jax.tree.map(keep_unstepped, new_opt, opt_state)
-    ltm = ltm_lib.scatter(spec, ltm, slots, new_params, new_opt, k_round)
     loss = (jnp.dot(samef, sums, precision=_HIGHEST) / denom)[rep]
-    return ltm, {"loss": loss, "samples": n_samples}
+    return new_params, new_opt, loss, n_samples
 
 
-def score(
-    spec: ModuleSpec, ltm: LTM, slots: jax.Array, inputs: jax.Array, targets: jax.Array, filter_state: jax.Array,
-    gamma: float,
-) -> tuple[LTM, jax.Array, jax.Array, jax.Array]:
-    """Each env's module scores its rollout: the raw errors [B, N] (`prediction_errors`), their
-    discounted return filtered over time per env (`stats.forward_filter`, carried in `filter_state`
-    [N]) merged into each module's reward statistics (pooled over the envs on it), and the errors
-    divided by the updated std. Returns (ltm, filter_state, errors, rewards [B, N]); the rewards are
-    the surprisal `decide` tests. (The rooms toy uses gamma = 0: the statistics of the errors.)"""
-    err = prediction_errors(spec, ltm, slots, inputs, targets)
+# --------------------------------------------------------------------------------------------
+# A rollout's samples after an event: scored by, normalized by and training the env's new module
+# --------------------------------------------------------------------------------------------
+
+
+def event_segments(decision: Decision) -> jax.Array:
+    """[T, N] int32: the events env n had at steps <= t. Segment k of env n (the samples with value k)
+    belongs to the module the env switched to at its k-th event (segment 0: its start module), which
+    is `decision.dst[t, n]` at every sample of the segment."""
+    return jnp.cumsum((decision.event != NONE).astype(jnp.int32), axis=0)
+
+
+def segment_slots(decision: Decision, seg: jax.Array, k) -> jax.Array:
+    """[N] the module of each env's segment k: its start slot for k = 0, else its slot after its k-th
+    event. An env with fewer than k events has an empty segment k; its entry is then meaningless."""
+    t = jnp.argmax(seg == k, axis=0)
+    after = decision.dst[t, jnp.arange(seg.shape[1])]
+    return jnp.where(k == 0, decision.start_slot, after).astype(jnp.int32)
+
+
+def _over_later_segments(body, init, seg, cap: int):
+    """`body(k, value, active)` for the later segments k = 1 .. `cap` (`active`: some env had k
+    events, so pass k has samples), or, without a cap (`cap` 0), a `lax.while_loop` over k = 1 ..
+    the most events of any env (its carry holds what `body` closes over). `body` must leave `value`
+    unchanged when `active` is False; it keeps the LTM out of any conditional (a module-sized
+    `lax.cond` inside), so XLA never copies the LTM to skip a pass."""
+    last = jnp.max(seg)
+    if cap > 0:
+        value = init
+        for k in range(1, cap + 1):
+            value = body(k, value, last >= k)
+        return value
+
+    def step(c):
+        k, value = c
+        return k + 1, body(k, value, jnp.bool_(True))
+
+    return jax.lax.while_loop(lambda c: c[0] <= last, step, (jnp.int32(1), init))[1]
+
+
+def score_and_decide(
+    cfg: FARConfig, spec: ModuleSpec, ltm: LTM, state: FARState, inputs: jax.Array, targets: jax.Array,
+    filter_state: jax.Array, gamma: float, rng: jax.Array, rescore: bool = True,
+) -> tuple[LTM, FARState, jax.Array, jax.Array, jax.Array, Decision]:
+    """Score a rollout, decide its fragmentations and recalls, and score it again from each event on.
+
+    1. Decision pass: each env's start module scores the env's whole rollout; the discounted returns
+       of those errors, filtered per env, are merged into a copy of the start modules' reward
+       statistics, and errors / std are the surprisals `decide` tests (RND's order: merge, then
+       divide). The copy is not kept.
+    2. `decide` replays the rollout: events, new modules (fresh params and statistics).
+    3. Final pass (`rescore`): sample (t, n) is scored by `decision.dst[t, n]`, the module env n has
+       after step t (the start module before its first event; from an event at step t on, the module
+       it switched to, the event's own sample included). The env's filter runs over these errors; the
+       filtered values are merged into the reward statistics of the module that scored them, pooled
+       over all envs and segments on it; rewards = errors / that module's std after the merge.
+       Without events this equals the decision pass.
+    With `rescore` False, the decision pass's errors, statistics and rewards are final (the start
+    module scores the whole rollout). Returns (ltm, state, filter_state, errors, rewards, decision).
+    """
+    start = state.slot
+    err0 = prediction_errors(spec, ltm, start, inputs, targets)
+    filt_after0, filtered0 = forward_filter(filter_state, err0, gamma)
+    provisional = update_reward_stats(ltm, start, filtered0, jnp.ones_like(err0, bool))
+    surprisal = err0 / reward_std(provisional, start)[None]
+    if not rescore:
+        ltm, state, decision = decide(cfg, spec, provisional, state, surprisal, targets, rng)
+        return ltm, state, filt_after0, err0, surprisal, decision
+    ltm, state, decision = decide(cfg, spec, ltm, state, surprisal, targets, rng)
+    seg = event_segments(decision)
+
+    def rescore_segment(k, err, active):
+        params, _ = ltm_lib.gather(spec, ltm, segment_slots(decision, seg, k))
+
+        def predict(err):
+            pred = jax.vmap(spec.apply, in_axes=(0, 1), out_axes=1)(params, inputs)
+            return jnp.where(seg == k, prediction_error(targets, pred), err)
+
+        return jax.lax.cond(active, predict, lambda e: e, err)
+
+    err = _over_later_segments(rescore_segment, err0, seg, cfg.events_per_rollout)
     filter_state, filtered = forward_filter(filter_state, err, gamma)
-    ltm = update_reward_stats(ltm, slots, filtered, jnp.ones_like(err, bool))
-    return ltm, filter_state, err, err / reward_std(ltm, slots)[None]
+    ltm = update_reward_stats(ltm, start, filtered, seg == 0)
+    # The loop carries only the reward statistics, not the LTM's params.
+    rew = _over_later_segments(  # an empty segment merges nothing: no cond needed
+        lambda k, r, _: update_reward_stats(ltm.replace(rew=r), segment_slots(decision, seg, k), filtered, seg == k).rew,
+        ltm.rew, seg, cfg.events_per_rollout,
+    )
+    ltm = ltm.replace(rew=rew)
+    return ltm, state, filter_state, err, err / reward_std(ltm, decision.dst), decision
+
+
+def train_segments(
+    spec: ModuleSpec, ltm: LTM, decision: Decision, inputs: jax.Array, targets: jax.Array, rng: jax.Array,
+    sample_share: float = 0.25, rescore: bool = True, max_events: int = 0,
+) -> tuple[LTM, jax.Array, jax.Array]:
+    """Every sample trains the module that scored it (`score_and_decide`): one `train_modules` pass
+    per segment index k, on the samples of each env's segment k (pass 0: the start modules on the
+    samples before each env's first event, with `rng`; pass k >= 1 with `fold_in(rng, k)`, only when
+    some env had k events). A module takes one step per pass that has samples for it. With `rescore`
+    False only pass 0 runs: samples from an event on train no module. `max_events`: the decision's
+    `events_per_rollout` (0: unlimited), which bounds the passes. Returns (ltm, sum over envs of the
+    pooled loss x samples, sum of samples): their ratio is the mean predictor loss."""
+    seg = event_segments(decision)
+
+    def one_pass(l, slots, mask, key):
+        l, info = train_modules(spec, l, slots, inputs, targets, mask, key, sample_share)
+        w = info["samples"].astype(jnp.float32)
+        return l, jnp.sum(info["loss"] * w), jnp.sum(w)
+
+    ltm, loss_sum, count = one_pass(ltm, decision.start_slot, seg == 0, rng)
+    if not rescore:
+        return ltm, loss_sum, count
+
+    def later(k, c, active):
+        l, ls, n = c
+        slots = segment_slots(decision, seg, k)
+        k_rows, k_round = jax.random.split(jax.random.fold_in(rng, k))
+        params, opt_state = ltm_lib.gather(spec, l, slots)
+
+        def step(_):
+            return _train_step(spec, params, opt_state, slots, inputs, targets, seg == k, k_rows, sample_share)
+
+        def skip(_):
+            z = jnp.zeros(slots.shape, jnp.float32)
+            return params, opt_state, z, z
+
+        new_params, new_opt, loss, samples = jax.lax.cond(active, step, skip, None)
+        l = ltm_lib.scatter(spec, l, slots, new_params, new_opt, k_round)  # a skipped pass writes the copies back
+        w = samples.astype(jnp.float32)
+        return l, ls + jnp.sum(loss * w), n + jnp.sum(w)
+
+    return _over_later_segments(later, (ltm, loss_sum, count), seg, max_events)
 
 
 def reward_std(ltm: LTM, slots: jax.Array) -> jax.Array:
@@ -381,9 +509,12 @@ __all__ = [
     "init_state",
     "prediction_errors",
     "reward_std",
-    "score",
+    "event_segments",
+    "score_and_decide",
+    "segment_slots",
     "summary",
     "train_modules",
+    "train_segments",
     "training_rows",
     "update_reward_stats",
 ]

@@ -14,16 +14,22 @@ from .config import PPOConfig
 
 
 def gae(
-    rewards: jax.Array, values: jax.Array, last_value: jax.Array, dones: jax.Array, gamma: float, lam: float
+    rewards: jax.Array, values: jax.Array, last_value: jax.Array, dones: jax.Array, gamma: float, lam: float,
+    terminals: jax.Array | None = None,
 ) -> tuple[jax.Array, jax.Array]:
     """Generalized advantage estimation over the time axis of [T, N] arrays.
 
-    `dones[t]` cuts the return after step t (no bootstrap from step t + 1). `last_value` [N] is the
-    value of the observation after the rollout. Returns (advantages, returns = advantages + values).
+    `dones[t]` ends the episode after step t: the advantage of step t takes nothing from step t + 1
+    on. `terminals[t]` (default: `dones`) says whether the value of the next observation is 0: at a
+    time limit (done, not terminal) step t bootstraps from `values[t + 1]`, the value of the final
+    observation (envpool returns it at the done step; the step after is the reset step). `last_value`
+    [N] is the value of the observation after the rollout. Returns (advantages, returns =
+    advantages + values).
     """
     next_values = jnp.concatenate([values[1:], last_value[None]], axis=0)
     not_done = 1.0 - dones.astype(jnp.float32)
-    deltas = rewards + gamma * next_values * not_done - values
+    not_terminal = not_done if terminals is None else 1.0 - terminals.astype(jnp.float32)
+    deltas = rewards + gamma * next_values * not_terminal - values
 
     def step(carry, x):
         delta, nd = x
@@ -78,8 +84,11 @@ def loss_terms(
 
     Advantages are normalized over the valid samples of the minibatch when `cfg.norm_adv`. Policy
     loss, entropy, KL and clip fraction average over `valid` samples (envpool's reset steps, whose
-    action had no effect, are left out); the value losses average over all samples. Value losses are
-    0.5 * squared error, unclipped (as RND).
+    action had no effect, are left out). With `cfg.bootstrap_truncation` the extrinsic value loss
+    leaves them out too (a reset step's observation is the final one of an episode, whose value a
+    time limit bootstraps from; its target would be the next episode's start), and so does the
+    intrinsic one when `cfg.int_episodic`; otherwise the value losses average over all samples (the
+    behaviour before the option). Value losses are 0.5 * squared error, unclipped (as RND).
     """
     w = valid.astype(jnp.float32)
     if cfg.norm_adv:
@@ -93,8 +102,10 @@ def loss_terms(
     pg = jnp.maximum(-advantages * ratio, -advantages * jnp.clip(ratio, 1.0 - cfg.clip_eps, 1.0 + cfg.clip_eps))
     policy_loss = _wmean(pg, w)
     entropy = _wmean(-jnp.sum(jnp.exp(logp_all) * logp_all, axis=-1), w)
-    v_loss_ext = 0.5 * jnp.mean(jnp.square(v_ext - ret_ext))
-    v_loss_int = 0.5 * jnp.mean(jnp.square(v_int - ret_int)) if use_int else jnp.zeros(())
+    w_ext = w if cfg.bootstrap_truncation else jnp.ones_like(w)
+    w_int = w_ext if cfg.int_episodic else jnp.ones_like(w)
+    v_loss_ext = 0.5 * _wmean(jnp.square(v_ext - ret_ext), w_ext)
+    v_loss_int = 0.5 * _wmean(jnp.square(v_int - ret_int), w_int) if use_int else jnp.zeros(())
     loss = policy_loss + cfg.vf_coef * (v_loss_ext + v_loss_int) - cfg.ent_coef * entropy
     approx_kl = _wmean((ratio - 1.0) - log_ratio, w)
     clip_frac = _wmean((jnp.abs(ratio - 1.0) > cfg.clip_eps).astype(jnp.float32), w)

@@ -16,6 +16,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import sys
+import threading
 import time
 from pathlib import Path
 
@@ -26,7 +29,11 @@ from . import envs
 from .config import ConfigError, TrainConfig, to_dict
 from .trainer import Metrics, Trainer, checkpoint_tree
 
-RESUMABLE_CHANGES = ("total_frames", "log_every", "checkpoint_every")
+RESUMABLE_CHANGES = ("total_frames", "log_every", "checkpoint_every", "checkpoint_keep_at", "hang_factor", "hang_floor_s",
+                     "hang_first_s")
+
+HANG_EXIT = 75
+"""Exit status of a run the hang watchdog ended (EX_TEMPFAIL): resume it (`farc sweep` does)."""
 """Fields a resumed run may change; any other difference from the saved config is refused."""
 
 
@@ -82,6 +89,11 @@ def config_change(saved: TrainConfig, new: TrainConfig) -> str | None:
     return f"{k} was {a[k]!r} and is now {b[k]!r} (only {', '.join(RESUMABLE_CHANGES)} may change)"
 
 
+ABSENT_MEANS = {"ppo.bootstrap_truncation": False, "far.rescore_after_event": False}
+"""Fields added after run directories were written: the value a config.json without the field
+trained with (a run resumes with the behaviour it started with)."""
+
+
 def saved_config(path: Path) -> tuple[TrainConfig, str]:
     """The config a run directory was started with, and its preset's name."""
     from .config import from_dict
@@ -91,6 +103,12 @@ def saved_config(path: Path) -> tuple[TrainConfig, str]:
         raise ConfigError(f"cannot resume {path}: it has no config.json.")
     saved = json.loads(cfg_path.read_text())
     name = saved.pop("preset", "custom")
+    for key, value in ABSENT_MEANS.items():
+        *parents, leaf = key.split(".")
+        node = saved
+        for part in parents:
+            node = node.setdefault(part, {})
+        node.setdefault(leaf, value)
     return from_dict(TrainConfig, saved), name
 
 
@@ -159,6 +177,62 @@ class MetricAccumulator:
                 row[k] = _finite(m[k][s])
             rows.append(row)
         return rows
+
+
+# --------------------------------------------------------------------------------------------
+# The hang watchdog
+# --------------------------------------------------------------------------------------------
+
+
+class Watchdog:
+    """Times every jitted call from a thread of its own. A call that has run longer than
+    `max(floor_s, factor x median of the calls before it)` (the first call: `first_s`, it compiles)
+    is a hang: `on_hang(message)` runs on the watchdog's thread. A wedged XLA call cannot be
+    interrupted from Python, so the default `on_hang` (in `train`) ends the process."""
+
+    def __init__(self, factor: float, floor_s: float, first_s: float, on_hang, poll_s: float = 0.5):
+        self.factor, self.floor_s, self.first_s, self.on_hang, self.poll_s = factor, floor_s, first_s, on_hang, poll_s
+        self.durations: list[float] = []
+        self.started: float | None = None
+        self.call = 0
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._thread = None
+        if factor > 0:
+            self._thread = threading.Thread(target=self._watch, name="farc-hang-watchdog", daemon=True)
+            self._thread.start()
+
+    def limit(self) -> float:
+        """Seconds the current call may run."""
+        if not self.durations:
+            return self.first_s
+        return max(self.floor_s, self.factor * float(np.median(self.durations)))
+
+    def begin(self, call: int) -> None:
+        with self._lock:
+            self.call, self.started = call, time.monotonic()
+
+    def end(self) -> None:
+        with self._lock:
+            if self.started is not None:
+                self.durations.append(time.monotonic() - self.started)
+            self.started = None
+
+    def _watch(self) -> None:
+        while not self._stop.wait(self.poll_s):
+            with self._lock:
+                if self.started is None:
+                    continue
+                elapsed, limit = time.monotonic() - self.started, self.limit()
+                median = float(np.median(self.durations)) if self.durations else None
+            if elapsed > limit:
+                base = (f"{self.factor:g} x the median call ({median:.2f} s), floor {self.floor_s:g} s"
+                        if median is not None else "the first call's limit")
+                self.on_hang(f"hang: jitted call {self.call + 1} has run {elapsed:.0f} s, over {limit:.0f} s ({base})")
+                return
+
+    def close(self) -> None:
+        self._stop.set()
 
 
 # --------------------------------------------------------------------------------------------
@@ -278,6 +352,7 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
     if resume and ckpt.latest() is None:
         ckpt.close()
         raise ConfigError(f"cannot resume {run_dir}: it has no checkpoint.")
+    kept = checkpoint.Checkpointer(run_dir / "kept", max_to_keep=None) if cfg.checkpoint_keep_at else None
     save_config(run_dir, cfg, {"preset": preset_name})
 
     trainer = Trainer(cfg)
@@ -296,6 +371,24 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
         with open(run_dir / "events.log", "a") as f:
             f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} resumed at iteration {last_iter}: envs restarted\n")
 
+    def on_hang(message: str) -> None:
+        """The watchdog's end of a wedged run: keep the last checkpoint, say so, exit 75."""
+        try:
+            ckpt.wait()
+            if kept is not None:
+                kept.wait()
+            last = ckpt.latest()
+        except Exception:  # noqa: BLE001 - the message and the exit matter more
+            last = None
+        note = f"the last checkpoint (call {last}) is kept" if last is not None else "no checkpoint was written yet"
+        text = f"{message}; {note}. Continue with --resume {run_dir}."
+        with open(run_dir / "events.log", "a") as f:
+            f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {text}\n")
+        log(text)
+        print(f"farc train: {text}", file=sys.stderr, flush=True)
+        os._exit(HANG_EXIT)
+
+    watchdog = Watchdog(cfg.hang_factor, cfg.hang_floor_s, cfg.hang_first_s, on_hang)
     acc = MetricAccumulator()
     bar = Progress(trainer.num_calls, start_call, enabled=progress, heartbeat_s=None if progress else heartbeat_s, log=log)
     sinks = [s for s in (JsonlSink(metrics_path), _tensorboard(run_dir / "tb"), bar) if s is not None]
@@ -304,7 +397,9 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
         for call in range(start_call, trainer.num_calls):
             if stop_after_calls is not None and call - start_call >= stop_after_calls:
                 return run_dir
+            watchdog.begin(call)
             state, metrics = trainer.step(state)
+            watchdog.end()
             bad = trainer.non_finite(metrics)
             if bad:
                 last = ckpt.latest()
@@ -324,6 +419,12 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
                 for sink in sinks:
                     sink.write(rows)
                 t_last, steps_last = now, done_calls
+            if kept is not None:
+                frames = int(state.iteration) * steps_per_iter * cfg.env.frames_per_step
+                before = frames - cfg.iters_per_call * steps_per_iter * cfg.env.frames_per_step
+                if any(before < f <= frames for f in cfg.checkpoint_keep_at) and frames not in kept.steps():
+                    kept.save(frames, checkpoint_tree(state), {"iteration": int(state.iteration), "call": done_calls,
+                                                               "frames": frames})
             if done_calls % cfg.checkpoint_every == 0 or done_calls == trainer.num_calls:
                 ckpt.save(done_calls, checkpoint_tree(state), {"iteration": int(state.iteration), "call": done_calls})
         ckpt.wait()
@@ -333,11 +434,14 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
         (run_dir / "done.json").write_text(json.dumps(final, indent=2) + "\n")
         return run_dir
     finally:
+        watchdog.close()
         for sink in sinks:
             sink.close()
         ckpt.close()
+        if kept is not None:
+            kept.close()
         trainer.close()
 
 
-__all__ = ["RESUMABLE_CHANGES", "MetricAccumulator", "RunStopped", "check_resumable", "config_change", "run_name",
+__all__ = ["ABSENT_MEANS", "HANG_EXIT", "RESUMABLE_CHANGES", "Watchdog", "MetricAccumulator", "RunStopped", "check_resumable", "config_change", "run_name",
            "run_path", "saved_config", "status", "train"]

@@ -92,6 +92,7 @@ class Transition(NamedTuple):
     v_int: jax.Array
     reward: jax.Array
     done: jax.Array
+    terminated: jax.Array
     valid: jax.Array
     game_over: jax.Array
     game_score: jax.Array
@@ -173,11 +174,17 @@ def advantages(p: PPOConfig, traj: Transition, reward_int: jax.Array, last_v_ext
     """Two-stream GAE of one seed's [T, N] rollout: (combined advantage, extrinsic return, intrinsic
     return). The extrinsic stream is cut at every `done`; the intrinsic stream too when
     `p.int_episodic`, else it runs on through episode ends (RND's non-episodic intrinsic return).
-    The advantage PPO sees is `ext_adv_coef * A_ext + int_adv_coef * A_int` (A_int only when the
-    method has an intrinsic reward)."""
-    adv_ext, ret_ext = ppo.gae(traj.reward, traj.v_ext, last_v_ext, traj.done, p.gamma_ext, p.gae_lambda)
-    int_dones = traj.done if p.int_episodic else jnp.zeros_like(traj.done)
-    adv_int, ret_int = ppo.gae(reward_int, traj.v_int, last_v_int, int_dones, p.gamma_int, p.gae_lambda)
+    A cut at a time limit bootstraps from the final observation's value when
+    `p.bootstrap_truncation` (`terminated` steps do not). The advantage PPO sees is
+    `ext_adv_coef * A_ext + int_adv_coef * A_int` (A_int only when the method has an intrinsic
+    reward)."""
+    terminals = traj.terminated if p.bootstrap_truncation else traj.done
+    adv_ext, ret_ext = ppo.gae(traj.reward, traj.v_ext, last_v_ext, traj.done, p.gamma_ext, p.gae_lambda, terminals)
+    if p.int_episodic:
+        adv_int, ret_int = ppo.gae(reward_int, traj.v_int, last_v_int, traj.done, p.gamma_int, p.gae_lambda, terminals)
+    else:
+        never = jnp.zeros_like(traj.done)
+        adv_int, ret_int = ppo.gae(reward_int, traj.v_int, last_v_int, never, p.gamma_int, p.gae_lambda)
     adv = p.ext_adv_coef * adv_ext + (p.int_adv_coef * adv_int if use_int else 0.0)
     return adv, ret_ext, ret_int
 
@@ -331,6 +338,7 @@ class Trainer:
                 v_int=v_int,
                 reward=ps(out.reward),
                 done=ps(out.done),
+                terminated=ps(out.terminated),
                 valid=ps(out.valid),
                 game_over=ps(out.game_over),
                 game_score=ps(out.game_score),
@@ -422,7 +430,8 @@ class Trainer:
 
     def restore(self, state: TrainState, saved: dict) -> TrainState:
         """`state` with a checkpoint's tree (`checkpoint_tree`) in it, on fresh envs."""
-        return self.restart_envs(state.replace(agent=saved["agent"], iteration=saved["iteration"]))
+        state = self.restart_envs(state.replace(agent=saved["agent"], iteration=saved["iteration"]))
+        return jax.device_put(state, jax.devices()[0])
 
     def non_finite(self, metrics: Metrics) -> list[str]:
         """Names of the method's losses that are NaN or infinite for some seed."""

@@ -192,3 +192,44 @@ def pooled_groups(slots: list[int]) -> dict[int, list[int]]:
     for n, k in enumerate(slots):
         groups.setdefault(k, []).append(n)
     return groups
+
+
+def score_and_assign(errors: dict, start, event, dst, filter_state, gamma: float, rew: dict):
+    """After `decide`: who scores each sample, its reward, and which module each sample trains
+    (docs/far.md, "After an event", steps 3 and 4), in loops and float64.
+
+    errors: slot -> [T, N] error of every sample under that slot's module (as the LTM stands after
+    the decision); start [N]; event, dst [T, N]; filter_state [N]; rew: slot -> (mean, var, count),
+    the reward statistics after the decision (fresh ones for new modules), before this rollout's
+    merge. Returns (err [T, N], reward [T, N], filter state [N], rew, passes), where passes[k] is
+    (slots [N] with None for an env without a segment k, mask [T, N]) of training pass k.
+    """
+    event, dst = np.asarray(event), np.asarray(dst)
+    T, N = event.shape
+    owner = np.zeros((T, N), int)
+    seg = np.zeros((T, N), int)
+    for n in range(N):
+        cur, k = int(start[n]), 0
+        for t in range(T):
+            if event[t, n] != NONE:
+                cur, k = int(dst[t, n]), k + 1
+            owner[t, n], seg[t, n] = cur, k
+    err = np.array([[float(errors[owner[t, n]][t, n]) for n in range(N)] for t in range(T)])
+    filt = np.asarray(filter_state, np.float64).copy()
+    filtered = np.zeros((T, N))
+    for t in range(T):
+        filt = gamma * filt + err[t]
+        filtered[t] = filt
+    rew = dict(rew)
+    for slot in sorted(set(owner.ravel().tolist())):
+        values = filtered[owner == slot]
+        mean, var, count = rew[slot]
+        bm, bv, bn = values.mean(), values.var(), values.size
+        delta, tot = bm - mean, count + bn
+        rew[slot] = (mean + delta * bn / tot, (var * count + bv * bn + delta**2 * count * bn / tot) / tot, tot)
+    reward = np.array([[err[t, n] / math.sqrt(rew[owner[t, n]][1] + 1e-8) for n in range(N)] for t in range(T)])
+    passes = []
+    for k in range(int(seg.max()) + 1):
+        slots = [next((int(owner[t, n]) for t in range(T) if seg[t, n] == k), None) for n in range(N)]
+        passes.append((slots, seg == k))
+    return err, reward, filt, rew, passes

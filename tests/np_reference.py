@@ -4,16 +4,18 @@ code to (tests/far_reference.py holds the LTM and the decision scan)."""
 import numpy as np
 
 
-def gae_loop(rewards, values, last_value, dones, gamma, lam):
-    """Plain-Python GAE, step by step backwards: (advantages, returns = advantages + values)."""
+def gae_loop(rewards, values, last_value, dones, gamma, lam, terminals=None):
+    """Plain-Python GAE, step by step backwards: (advantages, returns = advantages + values).
+    `terminals` (default `dones`) zero the next value; `dones` stop the sum."""
     T, N = rewards.shape
+    terminals = dones if terminals is None else terminals
     adv = np.zeros((T, N))
     for n in range(N):
         running = 0.0
         for t in reversed(range(T)):
-            next_v = last_value[n] if t == T - 1 else values[t + 1, n]
+            next_v = 0.0 if terminals[t, n] else (last_value[n] if t == T - 1 else values[t + 1, n])
             nd = 1.0 - float(dones[t, n])
-            delta = rewards[t, n] + gamma * next_v * nd - values[t, n]
+            delta = rewards[t, n] + gamma * next_v - values[t, n]
             running = delta + gamma * lam * nd * running
             adv[t, n] = running
     return adv, adv + values

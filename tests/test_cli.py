@@ -41,11 +41,16 @@ BAD_INPUTS = [
     (["rooms", "--rooms", "1"], "rooms must be at least 2"),
     (["minigrid", "--gamma", "2"], "--gamma must be in (0, 1] or 'ppo', got 2"),
     (["bench", "--iterations", "0"], "iterations must be at least 1, got 0"),
-    (["bench", "--methods", "count"], "methods must be among ppo, rnd and far, got 'count'"),
+    (["bench", "--methods", "count"], "methods must be among ppo, rnd, far and far-start, got 'count'"),
     (["bench-ltm", "--capacity", "0"], "capacity must be at least 1, got 0"),
     (["count-collisions", "--size", "100"], "every size must be a power of two >= 16, got 100"),
     (["sweep", "no/such/spec.toml", "--dry-run"], "spec file no/such/spec.toml does not exist"),
     (["report", "no/such/runs"], "no/such/runs is not a folder"),
+    (["heterogeneity", "--steps", "1"], "steps must be at least 2, got 1"),
+    (["heterogeneity", "--runs", "no/such/run"], "no/such/run is not a run directory"),
+    (["probe", "no/such/run"], "no/such/run is not a run directory"),
+    (["train", "--hang-floor-s", "0"], "hang_floor_s must be > 0.0, got 0.0"),
+    (["train", "--checkpoint-keep-at", "0"], "checkpoint_keep_at[0] must be at least 1, got 0"),
 ]
 
 

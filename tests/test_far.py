@@ -443,3 +443,104 @@ def test_decide_and_train_vmap_over_seeds_like_separate_calls():
         single = jax.jit(one)(ltms[i], far.init_state(N), s[i], phi[i], keys[i], x[i])
         for a, b in zip(jax.tree.leaves(single), jax.tree.leaves(jax.tree.map(lambda v: v[i], packed))):
             np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=1e-5, atol=1e-6)
+
+
+# ----------------------------------------------------------------------------------------------
+# After an event the new module scores, normalizes and trains (far.score_and_decide, train_segments)
+# ----------------------------------------------------------------------------------------------
+
+
+def _room_rollout(rng, protos, T, N):
+    """Envs that stay in a room for a few steps; the targets (and keys) are the room's prototype."""
+    room = np.empty((T, N), int)
+    room[0] = rng.integers(len(protos), size=N)
+    for t in range(1, T):
+        move = rng.random(N) < 0.25
+        room[t] = np.where(move, rng.integers(len(protos), size=N), room[t - 1])
+    y = (protos[room] + 0.05 * rng.normal(size=(T, N, protos.shape[1]))).astype(np.float32)
+    x = (rng.normal(size=(T, N, OBS)) + 2.0 * room[..., None]).astype(np.float32)
+    return jnp.asarray(x), jnp.asarray(y)
+
+
+@pytest.mark.parametrize("cap", [1, 0])
+def test_score_and_decide_and_train_segments_equal_the_reference(cap):
+    """cap 1: the later pass unrolled behind a cond; cap 0 (unlimited events): the while loop over
+    as many segments as the most events of any env."""
+    cfg = FARConfig(capacity=8, rho=1.2, test="ratio", psi=0.9, cos_skip=1.0, warmup=2, events_per_rollout=cap)
+    N, T, gamma = 4, 12, 0.9
+    rng = np.random.default_rng(cap)
+    protos = rng.normal(size=(4, F)) * 2.0
+    l = L.init(SPEC, jax.random.PRNGKey(0), cfg.capacity, F)
+    state, filt = far.init_state(N), jnp.zeros(N, jnp.float32)
+    sd = jax.jit(lambda l, st, x, y, f, k: far.score_and_decide(cfg, SPEC, l, st, x, y, f, gamma, k))
+    sd_old = jax.jit(lambda l, st, x, y, f, k: far.score_and_decide(cfg, SPEC, l, st, x, y, f, gamma, k, rescore=False))
+    train = jax.jit(lambda l, d, x, y, k: far.train_segments(SPEC, l, d, x, y, k, 0.5, max_events=cap))
+    seen = {far.FRAGMENT: 0, far.RECALL: 0, "two segments": 0}
+    for call in range(4):
+        x, y = _room_rollout(rng, protos, T, N)
+        key = jax.random.PRNGKey(100 + call)
+        new_l, new_state, new_filt, err, reward, dec = sd(l, state, x, y, filt, key)
+        *_, dec_old = sd_old(l, state, x, y, filt, key)
+        np.testing.assert_array_equal(np.asarray(dec.event), np.asarray(dec_old.event))  # one decision pass
+        event, dst = np.asarray(dec.event), np.asarray(dec.dst)
+        seen[far.FRAGMENT] += int((event == far.FRAGMENT).sum())
+        seen[far.RECALL] += int((event == far.RECALL).sum())
+        seen["two segments"] += int(((event != far.NONE).sum(0) >= 2).sum())
+        # The reference, from the LTM as the decision left it (new modules: fresh statistics).
+        fresh = set(dst[event == far.FRAGMENT].tolist())
+        rew0 = {c: (0.0, 1.0, 1e-4) if c in fresh else (float(l.rew.mean[c]), float(l.rew.var[c]), float(l.rew.count[c]))
+                for c in range(cfg.capacity)}
+        errors = {c: np.asarray(far.prediction_errors(SPEC, new_l, jnp.full((N,), c, jnp.int32), x, y), np.float64)
+                  for c in range(cfg.capacity)}
+        r_err, r_reward, r_filt, r_rew, passes = ref.score_and_assign(errors, np.asarray(state.slot), event, dst,
+                                                                      np.asarray(filt), gamma, rew0)
+        np.testing.assert_allclose(np.asarray(err), r_err, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(reward), r_reward, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(new_filt), r_filt, rtol=1e-5, atol=1e-6)
+        for c in range(cfg.capacity):
+            np.testing.assert_allclose([float(new_l.rew.mean[c]), float(new_l.rew.var[c]), float(new_l.rew.count[c])],
+                                       r_rew[c], rtol=1e-4, atol=1e-7, err_msg=f"slot {c}")
+        # Training: one train_modules pass per segment index, with the reference's slots and masks.
+        expect = new_l
+        for k, (slots, mask) in enumerate(passes):
+            slots = jnp.asarray([s if s is not None else 0 for s in slots], jnp.int32)
+            kk = key if k == 0 else jax.random.fold_in(key, k)
+            expect, _ = TRAIN(SPEC, expect, slots, x, y, jnp.asarray(mask), kk, 0.5)
+        got, loss_sum, count = train(new_l, dec, x, y, key)
+        np.testing.assert_allclose(_flat_params(got), _flat_params(expect), rtol=1e-5, atol=1e-6)
+        assert float(count) > 0 and np.isfinite(float(loss_sum))
+        l, state, filt = got, new_state, new_filt
+    assert seen[far.FRAGMENT] > 0 and seen[far.RECALL] > 0, seen
+    if cap != 1:
+        assert seen["two segments"] > 0, seen
+
+
+def test_without_events_both_rules_agree_and_the_new_module_trains_only_under_the_new_rule():
+    N, T = 3, 8
+    rng = np.random.default_rng(5)
+    x = jnp.asarray(rng.normal(size=(T, N, OBS)).astype(np.float32))
+    y = jnp.asarray(rng.normal(size=(T, N, F)).astype(np.float32))
+    l = L.init(SPEC, jax.random.PRNGKey(0), 6, F)
+    filt = jnp.zeros(N, jnp.float32)
+    quiet = FARConfig(capacity=6, rho=1e6, psi=0.999999, warmup=0)
+    new = far.score_and_decide(quiet, SPEC, l, far.init_state(N), x, y, filt, 0.9, jax.random.PRNGKey(1))
+    old = far.score_and_decide(quiet, SPEC, l, far.init_state(N), x, y, filt, 0.9, jax.random.PRNGKey(1), rescore=False)
+    assert not np.asarray(new[-1].event).any()
+    for a, b in zip(jax.tree.leaves(new), jax.tree.leaves(old)):  # equal up to XLA's float rounding
+        np.testing.assert_allclose(np.asarray(a, np.float64), np.asarray(b, np.float64), rtol=1e-6, atol=1e-7)
+    # Env 1 fragments at step 3: under the new rule its new module trains on steps 3..7, under the
+    # old one on nothing.
+    s = (1.0 + 0.1 * rng.random((T, N))).astype(np.float32)  # std > 0: the test may fire
+    s[3, 1] = 100.0
+    cfg = FARConfig(capacity=6, rho=10.0, psi=0.999999, cos_skip=1.0, warmup=2)
+    l2, _, dec = far.decide(cfg, SPEC, l, far.init_state(N), jnp.asarray(s), y, jax.random.PRNGKey(2))
+    new_slot = int(dec.dst[3, 1])
+    assert int(dec.event[3, 1]) == far.FRAGMENT and new_slot != 0
+    seg = np.asarray(far.event_segments(dec))
+    np.testing.assert_array_equal(seg[:, 1], [0, 0, 0, 1, 1, 1, 1, 1])
+    np.testing.assert_array_equal(np.asarray(far.segment_slots(dec, jnp.asarray(seg), 1))[1], new_slot)
+    before = _flat_params(l2)[new_slot]
+    trained_new, _, _ = far.train_segments(SPEC, l2, dec, x, y, jax.random.PRNGKey(3), 1.0)
+    trained_old, _, _ = far.train_segments(SPEC, l2, dec, x, y, jax.random.PRNGKey(3), 1.0, rescore=False)
+    assert np.abs(_flat_params(trained_new)[new_slot] - before).max() > 0
+    np.testing.assert_array_equal(_flat_params(trained_old)[new_slot], before)

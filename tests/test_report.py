@@ -167,7 +167,8 @@ def test_report_from_synthetic_runs(runs_dir):
     assert report.main([str(runs_dir), "--bootstrap", "300"]) == 0
     out = runs_dir / "report"
     md = (out / "report.md").read_text()
-    for png in ("learning_curves.png", "first_obs_intrinsic.png", "iqm.png", "fragments_vs_heterogeneity.png", "checkpoint_probe.png"):
+    for png in ("learning_curves.png", "first_obs_intrinsic.png", "iqm.png", "fragments_vs_heterogeneity.png", "checkpoint_probe.png",
+                "first_obs_intrinsic_normalized.png", "relative_vs_heterogeneity.png", "relative_vs_fragments.png"):
         assert (out / png).stat().st_size > 1000, png
         assert f"]({png})" in md
 
@@ -238,3 +239,19 @@ def test_a_run_without_metric_lines_is_listed(tmp_path):
     assert "| Pong | 5120 | 1.0 ± 0.0 | 20.5 | – | 20.6 |" in md
     assert "| Pong | – | 2.2 | – | – | – |" in md  # no FAR metric lines: no module counts
     assert "IQMs pool different games" not in md  # only RND has an IQM
+
+
+def test_first_obs_normalization_by_its_mean():
+    np.testing.assert_allclose(report.normalized_by_mean(np.array([1.0, 2.0, 3.0])), [0.5, 1.0, 1.5])
+    assert np.isnan(report.normalized_by_mean(np.zeros(3))).all()
+
+
+def test_heterogeneity_csv_fills_games_without_a_trajectory(runs_dir, tmp_path):
+    csv_path = tmp_path / "heterogeneity.csv"
+    csv_path.write_text("game,policy,source,frames,resolution,heterogeneity,paper_heterogeneity\n"
+                        "Pong,random,uniform random,100,raw,9.0,2.2\n"
+                        "Breakout,random,uniform random,100,raw,3.0,9.5\n"
+                        "Breakout,checkpoint,runs/x,100,84,4.0,9.5\n")
+    rep = report.compute(report.load_runs(runs_dir), load_reference(), reps=50, heterogeneity_csv=csv_path)
+    assert rep.heterogeneity["Pong"] == (pytest.approx(2.5), 1)  # its trajectory.npz wins
+    assert rep.heterogeneity["Breakout"] == (4.0, 1)  # the checkpoint policy's row before the random one

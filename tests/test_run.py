@@ -103,3 +103,75 @@ def test_resume_after_a_crash_continues_the_run(tmp_path, monkeypatch, capsys):
     assert json.loads((b / "done.json").read_text())["iteration"] == 4
 
 
+def test_a_config_saved_before_a_field_existed_keeps_its_old_behaviour(tmp_path):
+    """config.json files written before `ppo.bootstrap_truncation` existed trained with the time
+    limit as terminal: they load (and resume) with False, new runs default to True."""
+    cfg = _cfg("ppo")
+    d = to_dict(cfg)
+    del d["ppo"]["bootstrap_truncation"]
+    (tmp_path / "config.json").write_text(json.dumps({**d, "preset": "test"}))
+    saved, name = run.saved_config(tmp_path)
+    assert name == "test" and saved.ppo.bootstrap_truncation is False and cfg.ppo.bootstrap_truncation is True
+    assert "bootstrap_truncation" in run.config_change(saved, cfg)
+    assert run.config_change(saved, replace(cfg, ppo=replace(cfg.ppo, bootstrap_truncation=False))) is None
+
+
+# ----------------------------------------------------------------------------------------------
+# The hang watchdog
+# ----------------------------------------------------------------------------------------------
+
+
+def test_watchdog_fires_only_on_a_call_far_over_the_median():
+    import time
+
+    fired = []
+    dog = run.Watchdog(factor=4.0, floor_s=0.5, first_s=3.0, on_hang=fired.append, poll_s=0.02)
+    try:
+        assert dog.limit() == 3.0  # the first call compiles: no median yet
+        for call in range(4):
+            dog.begin(call)
+            time.sleep(0.05)
+            dog.end()
+        assert not fired and dog.limit() == 0.5  # 4 x a 0.05 s median is under the floor
+        dog.begin(4)
+        time.sleep(2.0)
+        assert len(fired) == 1 and fired[0].startswith("hang: jitted call 5 has run")
+        assert "4 x the median call" in fired[0] and "floor 0.5 s" in fired[0]
+    finally:
+        dog.close()
+    assert run.Watchdog(0.0, 1.0, 1.0, fired.append)._thread is None  # factor 0: off
+
+
+HANGING_TRAIN = """
+import sys, time
+from farc_jax import trainer
+from farc_jax.commands import train
+real = trainer.Trainer.step
+calls = {"n": 0}
+def step(self, state):
+    calls["n"] += 1
+    if calls["n"] == 4:
+        time.sleep(600)  # a wedged call
+    return real(self, state)
+trainer.Trainer.step = step
+sys.exit(train.main(sys.argv[1:]))
+"""
+
+
+def test_a_hung_call_exits_75_and_resume_finishes_the_run(tmp_path):
+    """`farc train` whose 4th jitted call never returns: the watchdog ends the process with exit
+    status 75 and a clear message, the checkpoint of call 3 is kept, and --resume finishes the run."""
+    import subprocess
+    import sys
+
+    d = tmp_path / "h"
+    args = ["--preset", "test", "--method", "ppo", "--total-frames", str(6 * 8 * 4 * 4), "--checkpoint-every", "1",
+            "--hang-factor", "5", "--hang-floor-s", "3", "--run-dir", str(tmp_path), "--name", "h"]
+    proc = subprocess.run([sys.executable, "-c", HANGING_TRAIN] + args, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == run.HANG_EXIT, proc.stderr[-2000:]
+    assert "farc train: hang: jitted call 4 has run" in proc.stderr
+    assert "the last checkpoint (call 3) is kept. Continue with --resume" in proc.stderr
+    assert "hang: jitted call 4" in (d / "events.log").read_text()
+    assert run.status(d) == "resume" and not (d / "done.json").exists()
+    assert train_cmd.main(["--resume", str(d)]) == 0
+    assert [r["iteration"] for r in read_jsonl(d / "metrics.jsonl")] == [1, 2, 3, 4, 5, 6]

@@ -228,6 +228,40 @@ def test_a_hanging_run_is_stopped_at_the_time_limit(tmp_path):
     assert far.seconds < 30 and "time limit" in Path(far.log).read_text()
 
 
+# A stand-in for `farc train` whose first launch writes a checkpoint and exits as the hang watchdog
+# does; the resumed launch finishes. A run whose name has "always" hangs every time.
+HANG_TRAIN = """
+import json, pathlib, sys
+a = sys.argv[1:]
+d = pathlib.Path(a[a.index('--run-dir') + 1]) / a[a.index('--name') + 1]
+d.mkdir(parents=True, exist_ok=True)
+with open(d / 'calls.jsonl', 'a') as f:
+    f.write(json.dumps(a) + '\\n')
+if '--resume' not in a or 'always' in d.name:
+    (d / 'checkpoints' / '2').mkdir(parents=True, exist_ok=True)
+    raise SystemExit(75)
+(d / 'done.json').write_text('{}')
+"""
+
+
+def test_a_hang_exit_is_resumed_at_once(tmp_path):
+    from farc_jax import run as run_lib
+
+    assert sweep.HANG_STATUS == run_lib.HANG_EXIT
+    spec = small_spec(tmp_path, games=["Pong"], methods=["rnd"])
+    always = expand({"name": "t", "preset": "test", "games": ["Pong"], "methods": ["far"], "seeds": [0],
+                     "overrides": {"total_frames": 256}, "tag": "always"}, run_dir=str(tmp_path / "runs")).runs
+    lines: list[str] = []
+    results = run_local(spec.runs + always, [sys.executable, "-c", HANG_TRAIN], gpus=[], jobs=1, echo=lines.append)
+    status = {r.name: (r.status, r.returncode) for r in results}
+    first, stuck = spec.runs[0], always[0]
+    assert status[first.name] == ("ok", 0) and status[stuck.name] == ("failed", sweep.HANG_STATUS)
+    calls = [json.loads(l) for l in (first.path / "calls.jsonl").read_text().splitlines()]
+    assert len(calls) == 2 and calls[1][-2:] == ["--resume", str(first.path)]
+    assert len((stuck.path / "calls.jsonl").read_text().splitlines()) == 1 + sweep.MAX_HANG_RESUMES
+    assert sum("[hang]" in line for line in lines) == 1 + sweep.MAX_HANG_RESUMES
+
+
 def test_sigterm_stops_the_sweep_and_its_trainings(tmp_path):
     import os
     import signal

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from farc_jax import ltm, nets, ppo, rnd, trainer
+from farc_jax import far, ltm, nets, ppo, rnd, trainer
 from farc_jax.config import PPOConfig, preset, replace
 from np_reference import forward_filter as _np_forward_filter
 from np_reference import gae_loop
@@ -49,15 +49,21 @@ def _rnd_inputs(tr, agent, next_obs):
 # ----------------------------------------------------------------------------------------------
 
 
-def _hand_trajectory(rng, T=7, N=3):
+def _hand_trajectory(rng, T=7, N=3, truncated=()):
+    """Episode ends at (2, 0), (5, 0) and (3, 1); env 2 never ends. The ends in `truncated` are time
+    limits (done, not terminated)."""
     z = np.zeros((T, N), np.float32)
     done = np.zeros((T, N), bool)
-    done[2, 0] = done[5, 0] = done[3, 1] = True  # env 2 never ends
+    done[2, 0] = done[5, 0] = done[3, 1] = True
+    terminated = done.copy()
+    for t, n in truncated:
+        terminated[t, n] = False
     f = lambda a: jnp.asarray(a)  # noqa: E731
     return trainer.Transition(
         obs=f(z), first=f(z.astype(bool)), action=f(z.astype(np.int32)), logp=f(z),
         v_ext=f(rng.normal(size=(T, N)).astype(np.float32)), v_int=f(rng.normal(size=(T, N)).astype(np.float32)),
-        reward=f(rng.choice([-1.0, 0.0, 1.0], size=(T, N)).astype(np.float32)), done=f(done), valid=f(~z.astype(bool)),
+        reward=f(rng.choice([-1.0, 0.0, 1.0], size=(T, N)).astype(np.float32)), done=f(done),
+        terminated=f(terminated), valid=f(~z.astype(bool)),
         game_over=f(done), game_score=f(z), game_length=f(z.astype(np.int32)), next_game_start=f(z.astype(bool)),
     )
 
@@ -86,6 +92,41 @@ def test_advantages_cut_the_extrinsic_stream_at_done(int_episodic):
     _, ret_later, _ = trainer.advantages(p, later, r_int, last_ext, last_int, use_int=True)
     np.testing.assert_allclose(np.asarray(ret_later[:3, 0]), np.asarray(ret_ext[:3, 0]), rtol=1e-6)
     assert not np.allclose(np.asarray(ret_later[3:, 0]), np.asarray(ret_ext[3:, 0]))
+
+
+@pytest.mark.parametrize("int_episodic", [True, False])
+def test_advantages_bootstrap_at_a_time_limit(int_episodic):
+    """Env 1's episode end at step 3 is a time limit: step 3 bootstraps from the value of the final
+    observation (v[4], the reset step's observation) in both streams and takes nothing else from
+    step 4 on; with `bootstrap_truncation` False the limit is terminal, as before the option."""
+    rng = np.random.default_rng(3)
+    traj = _hand_trajectory(rng, truncated=[(3, 1)])
+    r_int = jnp.asarray(rng.uniform(size=traj.reward.shape).astype(np.float32))
+    last_ext, last_int = jnp.asarray([0.3, -0.2, 0.7]), jnp.asarray([1.1, 0.4, -0.5])
+    p = PPOConfig(gamma_ext=0.97, gamma_int=0.9, gae_lambda=0.8, ext_adv_coef=1.0, int_adv_coef=1.0,
+                  int_episodic=int_episodic)
+    _, ret_ext, ret_int = trainer.advantages(p, traj, r_int, last_ext, last_int, use_int=True)
+    d, term = np.asarray(traj.done), np.asarray(traj.terminated)
+    v, vi, r = np.asarray(traj.v_ext), np.asarray(traj.v_int), np.asarray(traj.reward)
+    a_ext, _ = gae_loop(r, v, np.asarray(last_ext), d, 0.97, 0.8, terminals=term)
+    np.testing.assert_allclose(np.asarray(ret_ext), a_ext + v, rtol=1e-5, atol=1e-5)
+    assert np.isclose(float(ret_ext[3, 1]), r[3, 1] + 0.97 * v[4, 1], atol=1e-5)  # the bootstrap, by hand
+    never = 0 * d
+    a_int, _ = gae_loop(np.asarray(r_int), vi, np.asarray(last_int), d if int_episodic else never, 0.9, 0.8,
+                        terminals=term if int_episodic else never)
+    np.testing.assert_allclose(np.asarray(ret_int), a_int + vi, rtol=1e-5, atol=1e-5)
+    # Rewards after the limit do not reach step 3; the final observation's value does.
+    later = traj._replace(reward=traj.reward.at[4:, 1].add(5.0))
+    _, ret_later, _ = trainer.advantages(p, later, r_int, last_ext, last_int, use_int=True)
+    np.testing.assert_allclose(np.asarray(ret_later[:4, 1]), np.asarray(ret_ext[:4, 1]), rtol=1e-6)
+    # The old behaviour: the limit is terminal.
+    old = replace(p, bootstrap_truncation=False)
+    _, ret_old, _ = trainer.advantages(old, traj, r_int, last_ext, last_int, use_int=True)
+    a_old, _ = gae_loop(r, v, np.asarray(last_ext), d, 0.97, 0.8)
+    np.testing.assert_allclose(np.asarray(ret_old), a_old + v, rtol=1e-5, atol=1e-5)
+    assert np.isclose(float(ret_old[3, 1]), r[3, 1], atol=1e-5)
+    # Terminal ends (env 0) are the same under both.
+    np.testing.assert_allclose(np.asarray(ret_old[:3, 0]), np.asarray(ret_ext[:3, 0]), rtol=1e-6)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -120,6 +161,37 @@ def test_advantage_normalization_ignores_invalid_samples():
     ratio = np.exp(lp[valid] - np.asarray(logp_old)[valid])
     pg = np.maximum(-a * ratio, -a * np.clip(ratio, 0.9, 1.1))
     np.testing.assert_allclose(float(aux.policy_loss), pg.mean(), rtol=1e-5)
+
+
+@pytest.mark.parametrize("int_episodic", [True, False])
+def test_value_losses_leave_out_reset_steps_when_bootstrapping(int_episodic):
+    """A reset step's value target (its observation is an episode's final one) must not train the
+    value that a time limit bootstraps from: with `bootstrap_truncation` it is left out of the
+    extrinsic value loss (and of the intrinsic one when episodic); without, every sample counts."""
+    rng = np.random.default_rng(2)
+    T, N, A = 6, 4, 3
+    logits = jnp.zeros((T, N, A))
+    actions = jnp.zeros((T, N), jnp.int32)
+    valid = rng.uniform(size=(T, N)) > 0.3
+    valid[0, 0] = False
+    v = jnp.asarray(rng.normal(size=(T, N)).astype(np.float32))
+    ret = rng.normal(size=(T, N)).astype(np.float32)
+    wild = np.where(valid, ret, 1e3).astype(np.float32)
+
+    def losses(cfg, r):
+        r = jnp.asarray(r)
+        _, aux = ppo.loss_terms(logits, v, v, actions, jnp.zeros((T, N)), jnp.zeros((T, N)), r, r,
+                                jnp.asarray(valid), cfg, True)
+        return float(aux.value_loss_ext), float(aux.value_loss_int)
+
+    cfg = PPOConfig(int_episodic=int_episodic)
+    ext, int_ = losses(cfg, ret)
+    np.testing.assert_allclose(ext, 0.5 * np.mean((np.asarray(v) - ret)[valid] ** 2), rtol=1e-5)
+    ext_w, int_w = losses(cfg, wild)
+    assert ext_w == pytest.approx(ext, rel=1e-6)
+    assert (int_w == pytest.approx(int_, rel=1e-6)) == int_episodic  # non-episodic: every sample counts
+    old = replace(cfg, bootstrap_truncation=False)
+    np.testing.assert_allclose(losses(old, ret)[0], 0.5 * np.mean((np.asarray(v) - ret) ** 2), rtol=1e-5)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -212,27 +284,54 @@ def far_trainer():
     tr.close()
 
 
+def _errors_under(tr, ltm_state, slots, x, phi):
+    """[T, N] float64 error of sample (t, n) under module slots[t, n] (slots [N] or [T, N])."""
+    slots = np.broadcast_to(np.asarray(slots), x.shape[:2])
+    err = np.zeros(x.shape[:2], np.float64)
+    for k in sorted(set(slots.ravel().tolist())):
+        params = _seed0(ltm.gather(tr.curiosity.spec, ltm_state, jnp.asarray([k]))[0])
+        pred = np.asarray(jax.vmap(lambda xi: tr.curiosity.spec.apply(params, xi), in_axes=1, out_axes=1)(x), np.float64)
+        e = 0.5 * np.sum(np.square(pred - np.asarray(phi, np.float64)), -1)
+        err = np.where(slots == k, e, err)
+    return err
+
+
 def test_far_reward_statistics_equal_a_numpy_forward_filter(far_trainer):
-    """Each env's start module scores its rollout; the forward-filtered errors of the envs on a slot,
-    pooled, merge into that slot's reward statistics (a module that fragments off keeps its own)."""
+    """The decision pass: each env's start module scores its rollout, surprisal = error / std of its
+    statistics merged (a copy) with the env's forward-filtered errors. From an env's event on, the
+    module it switched to scores its samples; the env's filter runs over the final errors, and each
+    module's reward statistics merge the filtered values of exactly the samples it scored, pooled
+    over the envs (docs/far.md, "After an event")."""
     tr, state = far_trainer
     agent, traj, last_obs, learned, _ = _split_iteration(tr, state)
     a0, t0 = _seed0(agent), _seed0(traj)
     next_obs = jnp.concatenate([t0.obs[1:], last_obs[0][None]], axis=0)
     x, phi = _rnd_inputs(tr, a0, next_obs)
-    ltm0, slots = a0.curiosity.ltm, np.asarray(a0.curiosity.far.slot)
-    err = np.zeros(x.shape[:2], np.float64)
-    for n, k in enumerate(slots):
-        params = ltm.gather(tr.curiosity.spec, ltm0, jnp.asarray([k]))[0]
-        pred = tr.curiosity.spec.apply(_seed0(params), x[:, n])
-        err[:, n] = 0.5 * np.sum(np.square(np.asarray(pred, np.float64) - np.asarray(phi[:, n], np.float64)), -1)
-    filt, filtered = _np_forward_filter(a0.rew_filter, err, tr.cfg.ppo.gamma_int)
+    ltm0, start = a0.curiosity.ltm, np.asarray(a0.curiosity.far.slot)
+    assert len(set(start.tolist())) > 1, "the fixture should spread the envs over several modules"
+    gamma = tr.cfg.ppo.gamma_int
+    # The decision pass, in NumPy.
+    err0 = _errors_under(tr, ltm0, start, x, phi)
+    _, filtered0 = _np_forward_filter(a0.rew_filter, err0, gamma)
+    std0 = np.zeros(len(start))
+    for k in set(start.tolist()):
+        _, var, _ = _np_merge(float(ltm0.rew.mean[k]), float(ltm0.rew.var[k]), float(ltm0.rew.count[k]), filtered0[:, start == k])
+        std0[start == k] = np.sqrt(var + 1e-8)
+    surprisal = (err0 / std0[None]).astype(np.float32)
+    # The decision itself (held to its own reference in test_far.py), with the trainer's key.
+    k_score = jax.random.split(a0.rng, 4)[1]
+    decided, _, dec = far.decide(tr.cfg.far, tr.curiosity.spec, ltm0, a0.curiosity.far, jnp.asarray(surprisal), phi, k_score)
+    dst, event = np.asarray(dec.dst), np.asarray(dec.event)
+    assert (event != far.NONE).any(), "the fixture should have events in this rollout"
+    # The final pass: each sample under the module it belongs to.
+    err = _errors_under(tr, decided, dst, x, phi)
+    filt, filtered = _np_forward_filter(a0.rew_filter, err, gamma)
     np.testing.assert_allclose(np.asarray(_seed0(learned.rew_filter)), filt, rtol=1e-4)
     new = _seed0(learned.curiosity.ltm).rew
-    assert len(set(slots.tolist())) > 1, "the fixture should spread the envs over several modules"
-    for k in sorted(set(slots.tolist())):
-        on_k = slots == k
-        ref = _np_merge(float(ltm0.rew.mean[k]), float(ltm0.rew.var[k]), float(ltm0.rew.count[k]), filtered[:, on_k])
+    fresh = set(dst[event == far.FRAGMENT].tolist())
+    for k in sorted(set(dst.ravel().tolist())):
+        old = (0.0, 1.0, 1e-4) if k in fresh else (float(ltm0.rew.mean[k]), float(ltm0.rew.var[k]), float(ltm0.rew.count[k]))
+        ref = _np_merge(*old, filtered[dst == k])
         got = [float(new.mean[k]), float(new.var[k]), float(new.count[k])]
         np.testing.assert_allclose(got, ref, rtol=1e-4, err_msg=f"slot {k}")
 

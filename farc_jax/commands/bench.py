@@ -45,7 +45,15 @@ class BenchConfig:
     far_storage_dtype: Literal["float32", "bfloat16"] = "float32"
     """LTM storage of the FAR run (`far.storage_dtype`); bfloat16 halves the LTM's memory."""
     methods: tuple[str, ...] = ("ppo", "rnd", "far")
-    """Methods timed."""
+    """Methods timed: ppo, rnd, far, and far-start (FAR with `far.rescore_after_event` False: the
+    start module scores the whole rollout, as the trainer did before the option)."""
+    far_rho: float = 10.0
+    """FAR's fragmentation threshold in the benchmark (a low one, e.g. 1, makes events fire in
+    nearly every rollout: the cost of scoring again after events)."""
+    far_cos_skip: float = 0.75
+    """FAR's cosine skip in the benchmark (1.0: never skip)."""
+    far_warmup: int = 25
+    """FAR's warm-up samples per module in the benchmark."""
     iterations: int = 4
     """Timed iterations per method (after one warm-up call that compiles)."""
     env_steps: int = 512
@@ -66,8 +74,8 @@ class BenchConfig:
         if self.policy not in ("cnn", "lstm"):
             raise ConfigError(f"policy must be cnn or lstm, got {self.policy!r}.")
         for m in self.methods:
-            if m not in ("ppo", "rnd", "far"):
-                raise ConfigError(f"methods must be among ppo, rnd and far, got {m!r}.")
+            if m not in ("ppo", "rnd", "far", "far-start"):
+                raise ConfigError(f"methods must be among ppo, rnd, far and far-start, got {m!r}.")
             train_config(self, m)
         return self
 
@@ -76,11 +84,12 @@ def train_config(cfg: BenchConfig, method: str) -> TrainConfig:
     width = 512 if cfg.full_nets else 256
     channels = (32, 64, 64) if cfg.full_nets else (16, 32, 32)
     return TrainConfig(
-        method=method,
+        method="far" if method == "far-start" else method,
         env=EnvConfig(game=cfg.game, num_envs=cfg.num_envs),
         ppo=PPOConfig(policy=cfg.policy, hidden=width),
         rnd=RNDConfig(channels=channels, width=width, init_norm_rollouts=1),  # the warm-up is not timed
-        far=FARConfig(capacity=cfg.capacity, storage_dtype=cfg.far_storage_dtype),
+        far=FARConfig(capacity=cfg.capacity, storage_dtype=cfg.far_storage_dtype, rho=cfg.far_rho,
+                      cos_skip=cfg.far_cos_skip, warmup=cfg.far_warmup, rescore_after_event=method != "far-start"),
         rollout_len=cfg.rollout_len,
         total_frames=10**9,
         iters_per_call=1,
@@ -203,6 +212,11 @@ def write_markdown(path: Path, res: dict) -> None:
         lines.append(f"| {m} | {r['steps_per_s']:.1f} | {r['steps_per_s'] / res['env']['steps_per_s']:.3f} | "
                      f"{r['iteration_s']:.2f} | {r.get('iteration_cpu_s', float('nan')):.2f} | {r['compile_s']:.1f} | "
                      f"{r['load_average']} |")
+    if "far_over_far_start" in res:
+        fs = res["trainer"]["far-start"]
+        lines += ["", f"far / far-start (scoring again after events / the start module scores the rollout): "
+                  f"**{res['far_over_far_start']:.3f}**; far-start's timed iterations had "
+                  f"{fs.get('fragmentations', float('nan')):.0f} fragmentations and {fs.get('recalls', float('nan')):.0f} recalls."]
     if "far_over_rnd" in res:
         far = res["trainer"]["far"]
         lines += ["", f"far_over_rnd (FAR / RND wall time per iteration): **{res['far_over_rnd']:.3f}** "
@@ -238,6 +252,8 @@ def main(argv: list[str] | None = None) -> int:
     if "far" in res["trainer"] and "rnd" in res["trainer"]:
         res["far_over_rnd"] = res["trainer"]["far"]["iteration_s"] / res["trainer"]["rnd"]["iteration_s"]
         res["far_over_rnd_cpu"] = res["trainer"]["far"]["iteration_cpu_s"] / res["trainer"]["rnd"]["iteration_cpu_s"]
+    if "far" in res["trainer"] and "far-start" in res["trainer"]:
+        res["far_over_far_start"] = res["trainer"]["far"]["iteration_s"] / res["trainer"]["far-start"]["iteration_s"]
     if cfg.ltm_capacities:
         print("bench: LTM cost against capacity and envs", flush=True)
         res["ltm"] = ltm_scaling(cfg)

@@ -32,6 +32,7 @@ from typing import Annotated, Any, Iterable, Sequence
 import numpy as np
 import tyro
 
+from ..analysis import heterogeneity
 from ..log import read_jsonl
 
 METHODS = ("ppo", "rnd", "far")
@@ -154,14 +155,6 @@ def relative_improvement(r_far: float, r_rnd: float) -> float:
 
 def signs_differ(a: float, b: float) -> bool:
     return (a < 0 < b) or (b < 0 < a)
-
-
-def heterogeneity(frames: Any) -> float:
-    """`mean_{h,w} std_t(I[t,h,w])` of frames [T, H, W] (or [T, H, W, C]), in pixel units."""
-    x = np.asarray(frames, dtype=np.float64)
-    if x.ndim < 3 or x.shape[0] < 1:
-        raise ValueError(f"frames must be [T, H, W] with T >= 1, got shape {x.shape}.")
-    return float(x.std(axis=0).mean())
 
 
 def trajectory_heterogeneity(path: str | os.PathLike) -> float:
@@ -421,7 +414,40 @@ class Report:
     """Names of the PNG files written."""
 
 
-def compute(runs: Sequence[SeedRun], refs: dict[str, GameRef], last_episodes: int = 100, reps: int = 2000, seed: int = 0) -> Report:
+def read_heterogeneity_csv(path: str | os.PathLike) -> dict[str, tuple[float, str]]:
+    """game -> (heterogeneity, policy) from `farc heterogeneity`'s CSV, a checkpoint policy's row
+    preferred over a random policy's; {} when the file is absent."""
+    path = Path(path)
+    if not path.exists():
+        return {}
+    out: dict[str, tuple[float, str]] = {}
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            g, pol = row["game"], row["policy"]
+            if g not in out or (pol == "checkpoint" and out[g][1] != "checkpoint"):
+                out[g] = (float(row["heterogeneity"]), pol)
+    return out
+
+
+def probe_ratios(probe: dict) -> dict[int, np.ndarray]:
+    """checkpoint frames -> per-step score / the earliest checkpoint's (`ratio_to_first` when the
+    file has it, else computed from the raw scores)."""
+    cks = sorted(probe.get("checkpoints", []), key=lambda c: c.get("frames", 0))
+    if not cks:
+        return {}
+    first = np.asarray(cks[0].get("intrinsic_reward", []), np.float64)
+    out = {}
+    for c in cks:
+        if "ratio_to_first" in c:
+            out[int(c["frames"])] = np.asarray(c["ratio_to_first"], np.float64)
+        else:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                out[int(c["frames"])] = np.where(first != 0, np.asarray(c["intrinsic_reward"], np.float64) / first, np.nan)
+    return out
+
+
+def compute(runs: Sequence[SeedRun], refs: dict[str, GameRef], last_episodes: int = 100, reps: int = 2000, seed: int = 0,
+            heterogeneity_csv: str | os.PathLike | None = None) -> Report:
     rep = Report()
     groups = main_runs(runs)
     for (game, method), rs in groups.items():
@@ -455,6 +481,9 @@ def compute(runs: Sequence[SeedRun], refs: dict[str, GameRef], last_episodes: in
             except (ValueError, OSError) as e:
                 print(f"farc report: skipping {tp}: {e}", file=sys.stderr)
     rep.heterogeneity = {g: (float(np.mean(v)), len(v)) for g, v in het.items()}
+    if heterogeneity_csv is not None:
+        for g, (h, policy) in read_heterogeneity_csv(heterogeneity_csv).items():
+            rep.heterogeneity.setdefault(g, (h, 1))
     for game in {g for g, m in groups if m == "far"}:
         rs = groups[(game, "far")]
         n = [last_value(r.rows, "n_modules") for r in rs]
@@ -607,6 +636,10 @@ def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef
         L += ["No trajectories and no FAR runs found.", ""]
     if "fragments_vs_heterogeneity.png" in rep.figures:
         L += ["![fragments vs heterogeneity](fragments_vs_heterogeneity.png)", ""]
+    for png, what in (("relative_vs_heterogeneity.png", "heterogeneity"), ("relative_vs_fragments.png", "fragmentations")):
+        if png in rep.figures:
+            L += [f"Relative improvement of FAR over RND against {what} (the paper's trend figure), with a least-squares line:", "",
+                  f"![relative improvement vs {what}]({png})", ""]
     # Sensitivity.
     L += ["## Sensitivity to rho and psi", ""]
     if not rep.sensitivity:
@@ -641,19 +674,28 @@ def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef
     if "first_obs_intrinsic.png" in rep.figures:
         L += ["Mean intrinsic reward of the first observation of the episodes started since the previous metric line (`first_obs_intrinsic`). "
               "The paper: it rises over training for RND and stays flat for FARCuriosity (Jamesbond).", "", "![first observation](first_obs_intrinsic.png)", ""]
+        if "first_obs_intrinsic_normalized.png" in rep.figures:
+            L += ["The same, each seed divided by its own average over training (the paper's Figs. 1 and 5):", "",
+                  "![first observation, normalized](first_obs_intrinsic_normalized.png)", ""]
     else:
         L += ["No `first_obs_intrinsic` values in the metrics.", ""]
     L += ["## Checkpoint probe", ""]
     if rep.probes:
         rows = []
         for p in rep.probes:
+            ratio = probe_ratios(p)
             for c in p.get("checkpoints", []):
                 rr = np.asarray(c.get("intrinsic_reward", []), dtype=np.float64)
+                q = ratio.get(int(c.get("frames", -1)), np.array([]))
                 rows.append([p.get("game", "?"), METHOD_LABEL.get(p.get("method", ""), p.get("method", "?")), p.get("seed", "–"),
                              _frames(float(p.get("trajectory_frames", math.nan))), _frames(float(c.get("frames", math.nan))),
-                             _f(float(rr.mean()) if rr.size else math.nan, 4)])
-        L += ["A fixed trajectory generated by the checkpoint at `trajectory frames`, scored by the intrinsic reward of each checkpoint (`probe.json`).", ""]
-        L += _table(["game", "method", "seed", "trajectory frames", "checkpoint frames", "mean intrinsic reward"], rows) + [""]
+                             _f(float(rr.mean()) if rr.size else math.nan, 4),
+                             _f(float(np.nanmean(q)) if np.isfinite(q).any() else math.nan, 3)])
+        L += ["A fixed trajectory generated by the checkpoint at `trajectory frames`, scored by the intrinsic reward of each checkpoint "
+              "(`probe.json`, `farc probe`); the ratio is each step's score divided by the earliest checkpoint's (the paper's Fig. 4), "
+              "averaged over the steps.", ""]
+        L += _table(["game", "method", "seed", "trajectory frames", "checkpoint frames", "mean intrinsic reward",
+                     "mean ratio to the earliest"], rows) + [""]
         L += ["![checkpoint probe](checkpoint_probe.png)", ""]
     else:
         L += [f"No `{PROBE_FILE}` files found.", ""]
@@ -704,7 +746,14 @@ def mean_curve(curves: Sequence[tuple[np.ndarray, np.ndarray]], points: int = 10
     return xs, m, se
 
 
-def _curve_grid(runs: Sequence[SeedRun], refs, key: str, methods: Sequence[str], window: int, ylabel: str, path: Path) -> bool:
+def normalized_by_mean(y: np.ndarray) -> np.ndarray:
+    """A seed's curve divided by its average over training (the paper's Figs. 1 and 5)."""
+    m = float(np.mean(y)) if y.size else math.nan
+    return y / m if math.isfinite(m) and m != 0 else np.full_like(y, math.nan)
+
+
+def _curve_grid(runs: Sequence[SeedRun], refs, key: str, methods: Sequence[str], window: int, ylabel: str, path: Path,
+                normalize: bool = False) -> bool:
     groups = main_runs(runs)
     games = _game_order({g for (g, m) in groups if m in methods}, refs)
     panels = []
@@ -712,6 +761,8 @@ def _curve_grid(runs: Sequence[SeedRun], refs, key: str, methods: Sequence[str],
         lines = []
         for m in methods:
             curves = [series(r.rows, key) for r in groups.get((g, m), [])]
+            if normalize:
+                curves = [(x, normalized_by_mean(y)) for x, y in curves]
             curves = [(x, smooth(y, window)) for x, y in curves if x.size]
             mc = mean_curve(curves)
             if mc is not None:
@@ -746,6 +797,32 @@ def make_figures(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef],
         rep.figures.append("learning_curves.png")
     if _curve_grid(runs, refs, "first_obs_intrinsic", ("rnd", "far"), window, "first-obs intrinsic reward", out / "first_obs_intrinsic.png"):
         rep.figures.append("first_obs_intrinsic.png")
+    if _curve_grid(runs, refs, "first_obs_intrinsic", ("rnd", "far"), window, "first-obs intrinsic / its mean over training",
+                   out / "first_obs_intrinsic_normalized.png", normalize=True):
+        rep.figures.append("first_obs_intrinsic_normalized.png")
+    for name, xlabel, xs in (("relative_vs_heterogeneity.png", "heterogeneity", {g: h for g, (h, _) in rep.heterogeneity.items()}),
+                             ("relative_vs_fragments.png", "fragmentations (mean over FAR seeds)",
+                              {g: f[2] for g, f in rep.fragments.items()})):
+        pts = [(g, xs[g], r) for g, r in rep.relative.items() if g in xs and math.isfinite(xs[g]) and math.isfinite(r)]
+        if not pts:
+            continue
+        fig, ax = plt.subplots(figsize=(5, 4))
+        x, y = np.array([p[1] for p in pts]), np.array([p[2] for p in pts])
+        ax.scatter(x, y)
+        for g, xi, yi in pts:
+            ax.annotate(g, (xi, yi), fontsize=7)
+        if len(pts) >= 2 and np.ptp(x) > 0:
+            slope, icept = np.polyfit(x, y, 1)
+            grid = np.linspace(x.min(), x.max(), 20)
+            ax.plot(grid, slope * grid + icept, color="grey", lw=1, label=f"least squares: slope {slope:.3g}")
+            ax.legend(fontsize=8)
+        ax.axhline(0.0, color="black", lw=0.5)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("relative improvement FAR vs RND")
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=100)
+        plt.close(fig)
+        rep.figures.append(name)
     if rep.iqm:
         fig, ax = plt.subplots(figsize=(5, 3))
         ms = [m for m in METHODS if m in rep.iqm]
@@ -786,14 +863,14 @@ def make_figures(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef],
         n = len(rep.probes)
         fig, axes = plt.subplots(1, n, figsize=(5 * n, 3.5), squeeze=False)
         for ax, p in zip(axes.flat, rep.probes):
-            cks = sorted(p.get("checkpoints", []), key=lambda c: c.get("frames", 0))
+            ratio = probe_ratios(p)
             cmap = plt.get_cmap("viridis")
-            for i, c in enumerate(cks):
-                y = np.asarray(c.get("intrinsic_reward", []), dtype=np.float64)
-                ax.plot(np.arange(y.size), y, color=cmap(i / max(1, len(cks) - 1)), label=f"checkpoint {_frames(float(c.get('frames', math.nan)))}")
+            for i, (f, y) in enumerate(sorted(ratio.items())):
+                ax.plot(np.arange(y.size), y, color=cmap(i / max(1, len(ratio) - 1)), lw=0.8, label=f"checkpoint {_frames(float(f))}")
             ax.set_title(f"{p.get('game', '?')} {METHOD_LABEL.get(p.get('method', ''), '')} s{p.get('seed', '')}: trajectory of {_frames(float(p.get('trajectory_frames', math.nan)))}")
             ax.set_xlabel("trajectory step")
-            ax.set_ylabel("intrinsic reward")
+            ax.set_ylabel("intrinsic reward / earliest checkpoint's")
+            ax.set_yscale("log")
             ax.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(out / "checkpoint_probe.png", dpi=100)
@@ -822,6 +899,10 @@ class ReportArgs:
     """Seed of the bootstrap."""
     smooth: int = 10
     """Metric lines in the moving average of the curves."""
+    heterogeneity: str = ""
+    """`farc heterogeneity`'s table (e.g. results/heterogeneity/heterogeneity.csv; `make report` passes
+    it when it exists): its values fill the heterogeneity column of games without a trajectory.npz (a
+    checkpoint policy's row before a random policy's)."""
 
 
 def build(args: ReportArgs) -> Report:
@@ -830,7 +911,8 @@ def build(args: ReportArgs) -> Report:
     out.mkdir(parents=True, exist_ok=True)
     refs = load_reference()
     runs = load_runs(root)
-    rep = compute(runs, refs, last_episodes=args.last_episodes, reps=args.bootstrap, seed=args.seed)
+    rep = compute(runs, refs, last_episodes=args.last_episodes, reps=args.bootstrap, seed=args.seed,
+                  heterogeneity_csv=args.heterogeneity or None)
     make_figures(rep, runs, refs, out, args.smooth)
     rep.lines = write_markdown(rep, runs, refs, root, args.last_episodes, args.bootstrap)
     (out / "report.md").write_text("\n".join(rep.lines) + "\n")

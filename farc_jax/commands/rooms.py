@@ -146,8 +146,14 @@ def make_run(cfg: RoomsConfig):
             return 0.5 * jnp.sum(jnp.square(pred - probe_y[None]), axis=-1)
 
         def train(l, slots, x, y, scored, k):
-            for i, ki in enumerate(jax.random.split(k, cfg.updates_per_rollout)):
+            for ki in jax.random.split(k, cfg.updates_per_rollout):
                 l, _ = far.train_modules(spec, l, slots, x, y, scored, ki, cfg.sample_share)
+            return l
+
+        def train_far(l, dec, x, y, k):
+            for ki in jax.random.split(k, cfg.updates_per_rollout):
+                l, _, _ = far.train_segments(spec, l, dec, x, y, ki, cfg.sample_share, cfg.far.rescore_after_event,
+                                             cfg.far.events_per_rollout)
             return l
 
         def rollout(carry, inputs):
@@ -160,12 +166,11 @@ def make_run(cfg: RoomsConfig):
             # RND: one module, every env's samples pooled into it.
             rnd_l = train(rnd_l, zeros, x, y, jnp.ones((T, N), bool), k_rnd_train)
 
-            # FARCuriosity: score with each env's module; as RND, merge the rollout's rewards into the
-            # module's reward statistics before normalizing (the toy's intrinsic return is the raw error,
-            # gamma = 0); decide; train the modules that scored the samples.
-            far_l, _, _, surprisal = far.score(spec, far_l, st.slot, x, y, jnp.zeros((N,), jnp.float32), 0.0)
-            far_l, st, dec = far.decide(cfg.far, spec, far_l, st, surprisal, y, k_dec)
-            far_l = train(far_l, dec.start_slot, x, y, dec.scored, k_far_train)
+            # FARCuriosity as the trainer runs it (`far.score_and_decide`; the toy's intrinsic return is
+            # the raw error, gamma = 0); then every sample trains the module that scored it.
+            far_l, st, _, _, _, dec = far.score_and_decide(cfg.far, spec, far_l, st, x, y, jnp.zeros((N,), jnp.float32),
+                                                           0.0, k_dec, cfg.far.rescore_after_event)
+            far_l = train_far(far_l, dec, x, y, k_far_train)
 
             # Probes: RND's single module; FAR's module picked by the recall rule.
             rnd_probe = probe_errors(rnd_l, jnp.zeros((1,), jnp.int32))[0]

@@ -379,6 +379,28 @@ def _slot_label(env: dict[str, str], i: int) -> str:
 TIMEOUT_STATUS = 124
 """Exit status recorded for a run that the sweep stopped at its time limit (as `timeout` does)."""
 
+HANG_STATUS = 75
+"""Exit status of a run that `farc train`'s hang watchdog ended (`run.HANG_EXIT`; this module does
+not import the trainer). The sweep resumes such a run at once, up to `MAX_HANG_RESUMES` times."""
+
+MAX_HANG_RESUMES = 3
+
+
+def _launch(run: "Run", prefix: Sequence[str], extra_env: dict[str, str], where: str, timeout_s: float | None = None,
+            echo=print) -> tuple[int, float]:
+    """Start (or resume) `run` and resume it after each hang exit; returns (last exit status, seconds)."""
+    total, hangs = 0.0, 0
+    while True:
+        stale = run.prepare()
+        if stale is not None:
+            echo(f"[restart] {run.name}: it stopped before its first checkpoint; old directory moved to {stale}")
+        rc, secs = _run_process(run.command(prefix), log_path(run), extra_env, where, timeout_s)
+        total += secs
+        if rc != HANG_STATUS or hangs >= MAX_HANG_RESUMES:
+            return rc, total
+        hangs += 1
+        echo(f"[hang] {run.name}: the watchdog ended a wedged call; resuming ({hangs}/{MAX_HANG_RESUMES})")
+
 
 def _run_process(cmd: list[str], log: Path, extra_env: dict[str, str], where: str, timeout_s: float | None = None) -> tuple[int, float]:
     """Run one training process with its output in `log`; returns (exit status, seconds).
@@ -472,12 +494,8 @@ def run_local(
                     return
                 i = queue.pop(0)
             run = runs[i]
-            stale = run.prepare()
-            if stale is not None:
-                echo(f"[restart] {run.name}: it stopped before its first checkpoint; old directory moved to {stale}")
-            cmd = run.command(prefix)
             echo(f"[start] {run.name} on {where}")
-            rc, secs = _run_process(cmd, log_path(run), slot_env, where, timeout_min * 60 if timeout_min > 0 else None)
+            rc, secs = _launch(run, prefix, slot_env, where, timeout_min * 60 if timeout_min > 0 else None, echo)
             ok = rc == 0
             res = Result(run.name, "ok" if ok else "failed", rc, str(log_path(run)), secs, where)
             results[i] = res
@@ -535,8 +553,7 @@ class TrainJob:
             where = f"slurm job {os.environ.get('SLURM_ARRAY_JOB_ID', os.environ['SLURM_JOB_ID'])}_{os.environ.get('SLURM_ARRAY_TASK_ID', '0')}"
         else:
             where = f"submitit local job {os.environ.get('SUBMITIT_LOCAL_JOB_ID', '?')}"
-        run.prepare()
-        rc, secs = _run_process(run.command(self.prefix), log_path(run), self.env, where)
+        rc, secs = _launch(run, self.prefix, self.env, where)
         if rc != 0:
             raise RuntimeError(f"run {run.name} exited with status {rc}; log: {log_path(run)}")
         return {"name": run.name, "status": "ok", "returncode": rc, "log": str(log_path(run)), "seconds": secs}
