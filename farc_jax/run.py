@@ -31,10 +31,10 @@ from .trainer import Metrics, Trainer, checkpoint_tree
 
 RESUMABLE_CHANGES = ("total_frames", "log_every", "checkpoint_every", "checkpoint_keep_at", "hang_factor", "hang_floor_s",
                      "hang_first_s")
+"""Fields a resumed run may change; any other difference from the saved config is refused."""
 
 HANG_EXIT = 75
 """Exit status of a run the hang watchdog ended (EX_TEMPFAIL): resume it (`farc sweep` does)."""
-"""Fields a resumed run may change; any other difference from the saved config is refused."""
 
 
 class RunStopped(RuntimeError):
@@ -335,7 +335,9 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
     often (for logs and batch jobs). `stop_after_calls` ends the host loop early without writing
     done.json (an interruption, for tests). Raises `ConfigError` before anything compiles when the
     directory holds another run or cannot be resumed with `cfg`, and `RunStopped` when a loss
-    turned non-finite (the last good checkpoint is kept; `resume=True` continues from it).
+    turned non-finite (the last good checkpoint is kept; `resume=True` continues from it). A jitted
+    call past the hang watchdog's limit (`cfg.hang_*`) ends the whole process with exit status
+    `HANG_EXIT`, since a wedged XLA call cannot be interrupted: set `hang_factor` 0 to turn it off.
     """
     from . import checkpoint
     from .log import read_jsonl, save_config
