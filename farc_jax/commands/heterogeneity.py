@@ -94,11 +94,9 @@ def measure(a: HeterogeneityArgs) -> list[dict]:
 
 
 def plot(rows: list[dict], path: Path, rho: float) -> None:
-    import matplotlib
+    from .report import _plt
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _plt()
     rows = sorted(rows, key=lambda r: -(r["paper_heterogeneity"] or 0))
     x = np.arange(len(rows))
     fig, ax = plt.subplots(figsize=(max(6, 0.55 * len(rows)), 3.6))

@@ -72,23 +72,12 @@ def probe(run_dir: Path, steps: int, log=print) -> dict:
 
 
 def plot(data: dict, path: Path) -> None:
-    import matplotlib
+    """The probe's figure: the report's probe panel (`report.plot_probe`) on its own."""
+    from .report import _plt, plot_probe
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 3.5))
-    cks = data["checkpoints"]
-    cmap = plt.get_cmap("viridis")
-    for i, c in enumerate(cks):
-        ax.plot(np.asarray(c["ratio_to_first"], np.float64), color=cmap(i / max(1, len(cks) - 1)), lw=0.8,
-                label=f"checkpoint {c['frames']:,} frames (mean {c['mean_ratio']:.2f})")
-    ax.axhline(1.0, color="grey", lw=0.5)
-    ax.set_yscale("log")
-    ax.set_xlabel(f"step of the trajectory of the {data['trajectory_frames']:,}-frame policy")
-    ax.set_ylabel("intrinsic reward / earliest checkpoint's")
-    ax.set_title(f"{data['game']} {data['method']} seed {data['seed']}: checkpoint probe", fontsize=10)
-    ax.legend(fontsize=7)
+    plot_probe(ax, data)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

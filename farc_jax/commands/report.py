@@ -432,18 +432,29 @@ def read_heterogeneity_csv(path: str | os.PathLike) -> dict[str, tuple[float, st
 def probe_ratios(probe: dict) -> dict[int, np.ndarray]:
     """checkpoint frames -> per-step score / the earliest checkpoint's (`ratio_to_first` when the
     file has it, else computed from the raw scores)."""
-    cks = sorted(probe.get("checkpoints", []), key=lambda c: c.get("frames", 0))
-    if not cks:
-        return {}
-    first = np.asarray(cks[0].get("intrinsic_reward", []), np.float64)
-    out = {}
-    for c in cks:
-        if "ratio_to_first" in c:
-            out[int(c["frames"])] = np.asarray(c["ratio_to_first"], np.float64)
-        else:
-            with np.errstate(divide="ignore", invalid="ignore"):
-                out[int(c["frames"])] = np.where(first != 0, np.asarray(c["intrinsic_reward"], np.float64) / first, np.nan)
-    return out
+    from .probe import ratios
+
+    cks = probe.get("checkpoints", [])
+    if all("ratio_to_first" in c for c in cks):
+        return {int(c["frames"]): np.asarray(c["ratio_to_first"], np.float64) for c in cks}
+    return ratios({int(c["frames"]): np.asarray(c["intrinsic_reward"], np.float64) for c in cks}) if cks else {}
+
+
+def plot_probe(ax, probe: dict) -> None:
+    """One probe's ratios to the earliest checkpoint, one line per checkpoint, log scale."""
+    plt = _plt()
+    ratio = probe_ratios(probe)
+    cmap = plt.get_cmap("viridis")
+    for i, (f, y) in enumerate(sorted(ratio.items())):
+        ax.plot(np.arange(y.size), y, color=cmap(i / max(1, len(ratio) - 1)), lw=0.8,
+                label=f"checkpoint {_frames(float(f))} (mean {float(np.nanmean(y)):.2f})")
+    ax.axhline(1.0, color="grey", lw=0.5)
+    ax.set_title(f"{probe.get('game', '?')} {METHOD_LABEL.get(probe.get('method', ''), '')} s{probe.get('seed', '')}: "
+                 f"trajectory of {_frames(float(probe.get('trajectory_frames', math.nan)))}", fontsize=10)
+    ax.set_xlabel("trajectory step")
+    ax.set_ylabel("intrinsic reward / earliest checkpoint's")
+    ax.set_yscale("log")
+    ax.legend(fontsize=7)
 
 
 def compute(runs: Sequence[SeedRun], refs: dict[str, GameRef], last_episodes: int = 100, reps: int = 2000, seed: int = 0,
@@ -863,15 +874,7 @@ def make_figures(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef],
         n = len(rep.probes)
         fig, axes = plt.subplots(1, n, figsize=(5 * n, 3.5), squeeze=False)
         for ax, p in zip(axes.flat, rep.probes):
-            ratio = probe_ratios(p)
-            cmap = plt.get_cmap("viridis")
-            for i, (f, y) in enumerate(sorted(ratio.items())):
-                ax.plot(np.arange(y.size), y, color=cmap(i / max(1, len(ratio) - 1)), lw=0.8, label=f"checkpoint {_frames(float(f))}")
-            ax.set_title(f"{p.get('game', '?')} {METHOD_LABEL.get(p.get('method', ''), '')} s{p.get('seed', '')}: trajectory of {_frames(float(p.get('trajectory_frames', math.nan)))}")
-            ax.set_xlabel("trajectory step")
-            ax.set_ylabel("intrinsic reward / earliest checkpoint's")
-            ax.set_yscale("log")
-            ax.legend(fontsize=7)
+            plot_probe(ax, p)
         fig.tight_layout()
         fig.savefig(out / "checkpoint_probe.png", dpi=100)
         plt.close(fig)
