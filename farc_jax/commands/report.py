@@ -802,6 +802,15 @@ def _curve_grid(runs: Sequence[SeedRun], refs, key: str, methods: Sequence[str],
     return True
 
 
+def _save(fig, out: Path, name: str, rep: "Report") -> None:
+    """Write a figure of the report into `out` and list it in `rep.figures`."""
+    plt = _plt()
+    fig.tight_layout()
+    fig.savefig(out / name, dpi=100)
+    plt.close(fig)
+    rep.figures.append(name)
+
+
 def make_figures(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef], out: Path, window: int) -> None:
     plt = _plt()
     if _curve_grid(runs, refs, "episodic_return", METHODS, window, "episodic return", out / "learning_curves.png"):
@@ -830,10 +839,7 @@ def make_figures(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef],
         ax.axhline(0.0, color="black", lw=0.5)
         ax.set_xlabel(xlabel)
         ax.set_ylabel("relative improvement FAR vs RND")
-        fig.tight_layout()
-        fig.savefig(out / name, dpi=100)
-        plt.close(fig)
-        rep.figures.append(name)
+        _save(fig, out, name, rep)
     if rep.iqm:
         fig, ax = plt.subplots(figsize=(5, 3))
         ms = [m for m in METHODS if m in rep.iqm]
@@ -844,10 +850,7 @@ def make_figures(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef],
         ax.set_yticks(range(len(ms)), [METHOD_LABEL[m] for m in ms])
         ax.set_xlabel("IQM human-normalized score (95% CI)")
         ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out / "iqm.png", dpi=100)
-        plt.close(fig)
-        rep.figures.append("iqm.png")
+        _save(fig, out, "iqm.png", rep)
     pts = []
     for g, (n_mean, n_se, _, _) in rep.fragments.items():
         if g in rep.heterogeneity:
@@ -866,19 +869,13 @@ def make_figures(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef],
         ax.set_xlabel("heterogeneity")
         ax.set_ylabel("FAR modules at the end (n_modules)")
         ax.legend(fontsize=8)
-        fig.tight_layout()
-        fig.savefig(out / "fragments_vs_heterogeneity.png", dpi=100)
-        plt.close(fig)
-        rep.figures.append("fragments_vs_heterogeneity.png")
+        _save(fig, out, "fragments_vs_heterogeneity.png", rep)
     if rep.probes:
         n = len(rep.probes)
         fig, axes = plt.subplots(1, n, figsize=(5 * n, 3.5), squeeze=False)
         for ax, p in zip(axes.flat, rep.probes):
             plot_probe(ax, p)
-        fig.tight_layout()
-        fig.savefig(out / "checkpoint_probe.png", dpi=100)
-        plt.close(fig)
-        rep.figures.append("checkpoint_probe.png")
+        _save(fig, out, "checkpoint_probe.png", rep)
 
 
 # --------------------------------------------------------------------------------------------
