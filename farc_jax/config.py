@@ -158,9 +158,9 @@ class PPOConfig:
     """PPO ratio clip."""
     norm_adv: bool = True
     """Normalize the combined advantage over each minibatch."""
-    policy: Literal["cnn", "lstm", "grid"] = "lstm"
-    """Policy network: Nature CNN or the paper's conv + LSTM policy (Atari), or the MLP on MiniGrid's
-    one-hot 7x7x3 view (`grid`)."""
+    policy: Literal["cnn", "lstm", "grid", "grid-lstm"] = "lstm"
+    """Policy network: Nature CNN or the paper's conv + LSTM policy (Atari); on MiniGrid's one-hot
+    7x7x3 view an MLP (`grid`) or conv + LSTM (`grid-lstm`)."""
     hidden: int = 512
     """Width of the policy's dense layer and LSTM."""
 
@@ -289,12 +289,14 @@ class TrainConfig:
         if self.env.suite == "minigrid":
             _check(self.method in ("ppo", "count"),
                    f"method {self.method} needs Atari frames; on MiniGrid use ppo or count.")
-            _check(self.ppo.policy == "grid", f"MiniGrid needs ppo.policy grid, got {self.ppo.policy!r}.")
+            _check(self.ppo.policy in ("grid", "grid-lstm"),
+                   f"MiniGrid needs ppo.policy grid or grid-lstm, got {self.ppo.policy!r}.")
             _check(self.env.minigrid_backend in ("jax", "envpool"),
                    f"env.minigrid_backend must be jax or envpool, got {self.env.minigrid_backend!r}.")
             _check(self.env.num_levels >= 1, f"env.num_levels must be at least 1, got {self.env.num_levels}.")
         else:
-            _check(self.ppo.policy != "grid", "ppo.policy grid is for MiniGrid (env.suite minigrid).")
+            _check(not self.ppo.policy.startswith("grid"),
+                   f"ppo.policy {self.ppo.policy} is for MiniGrid (env.suite minigrid).")
         if self.method == "count":
             _check(0.0 < self.count.gamma <= 1.0, f"count.gamma must be in (0, 1], got {self.count.gamma}.")
             _check(self.count.table_size >= 16 and self.count.table_size & (self.count.table_size - 1) == 0,
@@ -430,6 +432,21 @@ def _minigrid() -> TrainConfig:
     )
 
 
+def _minigrid_paper() -> TrainConfig:
+    """Fig. 3 with the main experiments' settings, as the paper's MiniGrid appendix states ("other
+    hyperparameters are the same as the main experiments"): 32 envs x 128 steps, PPO's lr 1e-4, clip
+    0.1, entropy 0.001, value coefficient 1, 4 epochs x 4 minibatches, a recurrent policy (conv + LSTM
+    on the view, `grid-lstm`). docs/minigrid.md says what is chosen where the paper is silent."""
+    cfg = _minigrid()
+    return replace(
+        cfg,
+        env=replace(cfg.env, num_envs=32),
+        ppo=PPOConfig(policy="grid-lstm", hidden=64),
+        iters_per_call=4,
+        log_every=2,
+    )
+
+
 def _minigrid_test() -> TrainConfig:
     """Tiny MiniGrid config for unit tests."""
     cfg = _minigrid()
@@ -448,7 +465,7 @@ def _minigrid_test() -> TrainConfig:
 METHODS = ("ppo", "rnd", "far", "count")
 
 PRESETS = {"paper": _paper, "rnd": _rnd_paper, "small": _small, "test": _test, "minigrid": _minigrid,
-           "minigrid-test": _minigrid_test}
+           "minigrid-paper": _minigrid_paper, "minigrid-test": _minigrid_test}
 
 
 def preset(name: str) -> TrainConfig:

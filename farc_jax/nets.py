@@ -298,12 +298,50 @@ class GridPolicy(nn.Module):
         return (carry,) + _Heads(self.num_actions)(x)
 
 
+class GridLSTMPolicy(nn.Module):
+    """MiniGrid's recurrent policy: conv + LSTM on the one-hot 7x7x3 view (`grid-lstm`).
+
+    The main experiments' policy shape (conv layers, a dense layer of `hidden`, an LSTM of `hidden`,
+    the heads), sized for a 7x7 view with the conv stack common in MiniGrid work: 2x2 convolutions of
+    16 channels, a 2x2 max-pool, 2x2 convolutions of 32 and 64 (7 -> 6 -> 3 -> 2 -> 1, ReLU), on
+    the 20 one-hot channels of each cell. The carry (c, h) is reset at episode starts as in
+    `LSTMPolicy`; obs [T, B, 7, 7, 3].
+    """
+
+    num_actions: int
+    hidden: int = 128
+
+    def initial_carry(self, batch: int):
+        z = jnp.zeros((batch, self.hidden), jnp.float32)
+        return (z, z)
+
+    @nn.compact
+    def __call__(self, carry, obs, first):
+        x = grid_one_hot(obs).reshape(obs.shape[:-1] + (sum(GRID_CHANNELS),))
+        x = nn.relu(_conv(16, 2, 1)(x))
+        lead = x.shape[:-3]
+        # 2x2 max-pool by a reshape (6 -> 3): its gradient is cheaper on XLA:CPU than nn.max_pool's.
+        x = x.reshape(lead + (3, 2, 3, 2, 16)).max(axis=(-4, -2))
+        for c in (32, 64):
+            x = nn.relu(_conv(c, 2, 1)(x))
+        x = x.reshape(lead + (-1,))
+        x = nn.relu(_dense(self.hidden)(x))
+        carry, y = _ResetLSTM(self.hidden)(carry, x, first)
+        return (carry,) + _Heads(self.num_actions)(y)
+
+
+GRID_POLICIES = ("grid", "grid-lstm")
+"""Policies on MiniGrid's view (the others take Atari frames)."""
+
+
 def make_policy(kind: str, num_actions: int, hidden: int) -> nn.Module:
-    """`cnn` or `lstm` (Atari) or `grid` (MiniGrid): PPOConfig.policy."""
+    """`cnn` or `lstm` (Atari) or `grid` / `grid-lstm` (MiniGrid): PPOConfig.policy."""
     if kind == "cnn":
         return NatureCNNPolicy(num_actions, hidden)
     if kind == "lstm":
         return LSTMPolicy(num_actions, hidden)
     if kind == "grid":
         return GridPolicy(num_actions, hidden)
-    raise ValueError(f"unknown policy {kind!r}; choose cnn, lstm or grid.")
+    if kind == "grid-lstm":
+        return GridLSTMPolicy(num_actions, hidden)
+    raise ValueError(f"unknown policy {kind!r}; choose cnn, lstm, grid or grid-lstm.")

@@ -1,7 +1,9 @@
-"""Nets: the patch convolution and the RND nets built on it equal flax's convolution."""
+"""Nets: the patch convolution and the RND nets built on it equal flax's convolution; the MiniGrid
+conv + LSTM policy resets at episode starts."""
 
 import flax.linen as nn
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -80,3 +82,29 @@ def test_rnd_nets_equal_the_same_nets_with_flax_convolutions():
         torso = {f"PatchConv_{i}": p["_ConvTorso_0"][f"Conv_{i}"] for i in range(3)}
         q = {"PatchAtariTorso_0": torso, **{k: v for k, v in p.items() if k != "_ConvTorso_0"}}
         np.testing.assert_allclose(ours.apply({"params": q}, x), ref.apply({"params": p}, x), rtol=1e-4, atol=1e-4)
+
+
+def test_grid_lstm_policy_resets_at_episode_starts_and_steps_like_a_sequence():
+    """`grid-lstm` over a sequence equals stepping it one observation at a time (the rollout's
+    calls), and where `first` is set its output equals a fresh start from a zero carry."""
+    pol = nets.make_policy("grid-lstm", 7, 16)
+    rng = np.random.default_rng(0)
+    T, B = 6, 3
+    obs = jnp.asarray(rng.integers(0, 3, (T, B, 7, 7, 3)), jnp.uint8)
+    first = jnp.asarray(rng.random((T, B)) < 0.3).at[0].set(True)
+    carry0 = pol.initial_carry(B)
+    params = pol.init(jax.random.PRNGKey(0), carry0, obs, first)
+    apply = jax.jit(pol.apply)
+    _, logits, v_ext, v_int = apply(params, carry0, obs, first)
+    assert logits.shape == (T, B, 7) and v_ext.shape == v_int.shape == (T, B)
+    carry = jax.tree_util.tree_map(lambda z: z + 5.0, carry0)  # junk: reset by first[0]
+    for t in range(T):
+        carry, lt, _, _ = apply(params, carry, obs[t:t + 1], first[t:t + 1])
+        np.testing.assert_allclose(lt[0], logits[t], rtol=1e-5, atol=1e-6)
+        for b in np.flatnonzero(np.asarray(first[t])):
+            _, fresh, _, _ = apply(params, pol.initial_carry(1), obs[t:t + 1, b:b + 1], first[t:t + 1, b:b + 1])
+            np.testing.assert_allclose(fresh[0, 0], logits[t, b], rtol=1e-5, atol=1e-6)
+    # The output depends on the past: without resets, step 1 differs from a fresh start.
+    _, no_reset, _, _ = apply(params, carry0, obs, jnp.zeros_like(first).at[0].set(True))
+    _, fresh1, _, _ = apply(params, carry0, obs[1:2], jnp.ones((1, B), bool))
+    assert not np.allclose(no_reset[1], fresh1[0], atol=1e-4)

@@ -38,7 +38,7 @@ from typing import Annotated, Any, Literal, Sequence
 
 import tyro
 
-METHODS = ("ppo", "rnd", "far")
+from ..config import METHODS  # noqa: E402  (ppo, rnd, far, count)
 SWEEP_DIR = "_sweep"
 """Folder under a sweep's run_dir that holds its logs, summary and submitit files."""
 
