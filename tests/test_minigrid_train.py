@@ -122,6 +122,36 @@ def test_farc_minigrid_writes_curves_figure_and_config(tmp_path, capsys):
     assert "other settings" in capsys.readouterr().err
 
 
+def test_search_table_scores_each_configuration_by_its_last_tenth(tmp_path):
+    """search.csv / search.md: per seed the episode-weighted return over the last 10% of the steps,
+    then the mean over seeds; settings that differ get a column; best configuration first."""
+    from farc_jax.config import to_dict
+
+    def fake(name, cfg, lines):
+        d = tmp_path / name
+        d.mkdir()
+        (d / "config.json").write_text(json.dumps(to_dict(cfg)))
+        with open(d / "metrics.jsonl", "w") as f:
+            for seed, step, ret, eps in lines:
+                f.write(json.dumps({"seed": seed, "step": step, "episodic_return": ret, "episodes": eps}) + "\n")
+
+    base = preset("minigrid")
+    steps = [100 * i for i in range(1, 21)]  # the last 10%: steps 1900 and 2000
+    lines = [(s, t, 0.0, 4) for s in (0, 1) for t in steps[:-2]]
+    fake("a", base, lines + [(0, 1900, 0.5, 2), (0, 2000, 0.2, 6), (1, 1900, 0.0, 0), (1, 2000, 0.1, 1)])
+    fake("b", replace(base, ppo=replace(base.ppo, lr=3e-4)), lines + [(0, 2000, 0.9, 1), (1, 2000, 0.0, 3)])
+    md = minigrid.write_search_table(tmp_path)
+    with open(tmp_path / "search.csv") as f:
+        rows = {r["name"]: r for r in csv.DictReader(f)}
+    a = (0.5 * 2 + 0.2 * 6) / 8, 0.1  # seed 1's line at 1900 has no episodes
+    assert float(rows["a"]["return_tail"]) == pytest.approx(np.mean(a))
+    assert float(rows["b"]["return_tail"]) == pytest.approx(0.45)
+    assert rows["a"]["goal_return_sum_per_seed"] == "2.2 0.1"
+    text = md.read_text()
+    assert "| name | ppo.lr |" in text and text.index("| b |") < text.index("| a |")
+    with pytest.raises(ConfigError, match="no run directories"):
+        minigrid.write_search_table(tmp_path / "a")
+
 
 def _goal_return(method, steps=800_000):
     """Extrinsic return collected over training on N4-S5 (6 rooms of size <= 5), per seed."""

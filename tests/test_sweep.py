@@ -68,6 +68,9 @@ def test_all_shipped_specs_expand():
     # ppo+rnd x 3 seeds, rho {5,10,15} x 3, psi {0.95,0.975} x 3 (psi 0.99 = the rho 10 run).
     assert counts["sensitivity"] == 21
     assert counts["smoke"] >= 2 and counts["first_obs"] == 6 and counts["checkpoint_probe"] == 2
+    # The MiniGrid search: at least 8 count-based configurations, each 2 seeds in one process.
+    search = load_spec(SWEEPS / "minigrid_search.toml").runs
+    assert len(search) >= 8 and all(r.method == "count" and r.seeds == (0, 1) for r in search)
 
 
 def test_grid_tags_duplicates_and_flags():

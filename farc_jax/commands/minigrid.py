@@ -61,12 +61,12 @@ def parse_gamma(text: str) -> str:
 
 def run_config(args: MinigridArgs, gamma: str) -> TrainConfig:
     """The trainer config of one configuration."""
-    cfg = preset("minigrid")
+    cfg = preset(args.preset)
     cfg = replace(
         cfg,
         method="ppo" if gamma == "ppo" else "count",
-        env=replace(cfg.env, game=args.env_id, num_envs=args.num_envs, minigrid_backend=args.backend,
-                    num_levels=args.levels),
+        env=replace(cfg.env, game=args.env_id, num_envs=args.num_envs or cfg.env.num_envs,
+                    minigrid_backend=args.backend, num_levels=args.levels),
         count=cfg.count if gamma == "ppo" else replace(cfg.count, gamma=float(gamma)),
         num_seeds=args.seeds,
         seed=args.seed,
@@ -240,7 +240,7 @@ def gather(args: MinigridArgs, log=print) -> None:
         "experiment": "paper Sec. 3.4 / Fig. 3: decaying visit counts on MiniGrid MultiRoom",
         "env_id": args.env_id, "backend": args.backend, "num_levels": args.levels if args.backend == "jax" else None,
         "steps_per_seed": args.steps, "seeds": args.seeds, "base_seed": args.seed,
-        "num_envs": args.num_envs, "gamma_unit": "one training iteration (rollout + PPO update)",
+        "preset": args.preset, "num_envs": example.env.num_envs, "gamma_unit": "one training iteration (rollout + PPO update)",
         "shortest_path_return": top, "trainer_config_gamma_1": to_dict(example), "runs": runs,
     })
     log(f"wrote {out / 'curves.csv'}, {out / 'fig3.png'}, {out / 'config.json'}")
@@ -264,6 +264,81 @@ def _last_quarter(rows: list[dict], gamma: str) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
+# A search over configurations (experiments/sweeps/minigrid_search.toml)
+# ----------------------------------------------------------------------------------------------
+
+SEARCH_KNOBS = ("ppo.policy", "ppo.hidden", "env.num_envs", "rollout_len", "ppo.lr", "ppo.clip_eps",
+                "ppo.ent_coef", "ppo.vf_coef", "ppo.max_grad_norm", "ppo.ext_adv_coef", "ppo.int_adv_coef",
+                "ppo.int_episodic", "count.gamma")
+"""The settings a search varies, shown per configuration in search.csv / search.md."""
+SEARCH_TAIL = 0.1
+"""The score of a configuration: mean episodic return over the last 10% of its steps."""
+
+
+def _knob(cfg: dict, dotted: str):
+    for part in dotted.split("."):
+        cfg = cfg[part]
+    return cfg
+
+
+def search_row(run_dir: Path, tail: float = SEARCH_TAIL) -> dict:
+    """One configuration's settings and returns (per seed and mean) from its run directory.
+
+    `return_tail`: episodic return averaged over the episodes that ended in the last `tail` of the
+    steps, per seed, then over seeds. `goal_return_sum`: every episode's return summed (about the
+    number of goals reached, each worth 0.1-1)."""
+    cfg = json.loads((run_dir / "config.json").read_text())
+    rows = read_jsonl(run_dir / "metrics.jsonl")
+    top = max(r["step"] for r in rows)
+    seeds = sorted({r["seed"] for r in rows})
+    tail_ret, total, goals_eps = [], [], []
+    for sd in seeds:
+        mine = [r for r in rows if r["seed"] == sd and r["episodes"]]
+        late = [r for r in mine if r["step"] > (1 - tail) * top]
+        n = sum(r["episodes"] for r in late)
+        tail_ret.append(sum(r["episodic_return"] * r["episodes"] for r in late) / n if n else math.nan)
+        total.append(sum(r["episodic_return"] * r["episodes"] for r in mine))
+    done = run_dir / "done.json"
+    row = {"name": run_dir.name}
+    row.update({k: _knob(cfg, k) for k in SEARCH_KNOBS})
+    row.update({
+        "steps_per_seed": top, "seeds": len(seeds), "finished": done.exists(),
+        "wall_s": round(json.loads(done.read_text())["wall_s"]) if done.exists() else None,
+        "return_tail": float(np.mean(tail_ret)),
+        "return_tail_per_seed": " ".join(f"{v:.4f}" for v in tail_ret),
+        "goal_return_sum_per_seed": " ".join(f"{v:.1f}" for v in total),
+    })
+    return row
+
+
+def write_search_table(folder: Path) -> Path:
+    """search.csv and search.md for every run directory under `folder`; returns the .md path."""
+    dirs = sorted(p for p in folder.iterdir() if (p / "metrics.jsonl").exists() and (p / "config.json").exists())
+    if not dirs:
+        raise ConfigError(f"no run directories with metrics.jsonl under {folder}.")
+    rows = [search_row(p) for p in dirs]
+    rows.sort(key=lambda r: -r["return_tail"] if math.isfinite(r["return_tail"]) else math.inf)
+    fields = list(rows[0])
+    with open(folder / "search.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+    cols = ["name"] + [k for k in SEARCH_KNOBS if len({str(r[k]) for r in rows}) > 1] + [
+        "steps_per_seed", "seeds", "wall_s", "return_tail", "return_tail_per_seed", "goal_return_sum_per_seed"]
+    same = {k: rows[0][k] for k in SEARCH_KNOBS if len({str(r[k]) for r in rows}) == 1}
+    lines = [f"# Search: {folder}", "",
+             f"Score: mean episodic return over the last {SEARCH_TAIL:.0%} of each run's steps, per seed, then over seeds.",
+             "Settings every configuration shares: " + ", ".join(f"{k} = {v}" for k, v in same.items()), "",
+             "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for r in rows:
+        cells = [f"{r[c]:.4f}" if c == "return_tail" else ("" if r[c] is None else str(r[c])) for c in cols]
+        lines.append("| " + " | ".join(cells) + " |")
+    md = folder / "search.md"
+    md.write_text("\n".join(lines) + "\n")
+    return md
+
+
+# ----------------------------------------------------------------------------------------------
 # Command line
 # ----------------------------------------------------------------------------------------------
 
@@ -280,8 +355,11 @@ class MinigridArgs:
     """Seeds packed in one process."""
     seed: int = 0
     """Base seed."""
-    num_envs: int = 16
-    """Envs per seed."""
+    preset: Literal["minigrid", "minigrid-paper"] = "minigrid"
+    """Trainer preset: `minigrid` (MLP policy, tuned PPO) or `minigrid-paper` (the main experiments'
+    PPO settings with a conv + LSTM policy, 32 envs; docs/minigrid.md)."""
+    num_envs: int = 0
+    """Envs per seed (0: the preset's, 16 for minigrid and 32 for minigrid-paper)."""
     env_id: str = "MiniGrid-MultiRoom-N6-v0"
     """MiniGrid MultiRoom id."""
     backend: Literal["jax", "envpool"] = "jax"
@@ -298,6 +376,9 @@ class MinigridArgs:
     """Compute and draw the shortest-path return of the backend's levels."""
     progress: bool = False
     """Draw a progress bar (set on a terminal)."""
+    search_table: str = ""
+    """Train nothing: summarize the run directories under this folder (a search, e.g.
+    runs/minigrid_search) into its search.csv and search.md."""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -308,6 +389,10 @@ def main(argv: list[str] | None = None) -> int:
     if sys.stdout.isatty():
         args = dataclasses.replace(args, progress=True)
     try:
+        if args.search_table:
+            table = write_search_table(Path(args.search_table))
+            print(table.read_text())
+            return 0
         envs.check(run_config(args, "ppo").env)
         gammas = list(RUN_ORDER) if args.fig3 else [parse_gamma(args.gamma)]
         for g in gammas:
@@ -322,4 +407,5 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["FIG3_GAMMAS", "MinigridArgs", "collect", "gather", "label", "main", "parse_gamma", "plot_fig3", "run_config", "run_one"]
+__all__ = ["FIG3_GAMMAS", "MinigridArgs", "collect", "gather", "label", "main", "parse_gamma", "plot_fig3", "run_config",
+           "run_one", "search_row", "write_search_table"]
