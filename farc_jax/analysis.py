@@ -73,8 +73,6 @@ class RunCheckpoints:
 
         self.run_dir = Path(run_dir)
         self.cfg, _ = saved_config(self.run_dir)
-        if self.cfg.env.suite != "atari":
-            raise ConfigError(f"{self.run_dir} is not an Atari run.")
         self.trainer = Trainer(self.cfg)
         self.template = self.trainer.init()
         self._rollout = None
@@ -106,9 +104,10 @@ class RunCheckpoints:
             ck.close()
         return self.trainer.restore(self.template, saved)
 
-    def trajectory(self, state, steps: int) -> np.ndarray:
-        """[steps, stack, 84, 84] uint8 observations of env 0 of seed 0 under the state's policy,
-        sampling its actions, on the run's own env settings."""
+    def trajectory(self, state, steps: int, all_envs: bool = False) -> np.ndarray:
+        """[steps, *obs] uint8 observations of env 0 of seed 0 under the state's policy, sampling
+        its actions, on the run's own env settings (Atari: [steps, stack, 84, 84]). `all_envs`:
+        [steps, N, *obs], every env of seed 0 in step order."""
         import jax
 
         if self._rollout is None:
@@ -117,7 +116,7 @@ class RunCheckpoints:
         while sum(len(o) for o in out) < steps:
             agent, env, handle, traj, _ = self._rollout(state)
             state = state.replace(agent=agent, env=env, handle=handle)
-            out.append(np.asarray(traj.obs[0, :, 0]))
+            out.append(np.asarray(traj.obs[0] if all_envs else traj.obs[0, :, 0]))
         return np.concatenate(out)[:steps]
 
     def score(self, state, obs: np.ndarray) -> np.ndarray:

@@ -31,6 +31,8 @@ Counts are float32: with gamma = 1 they are exact integers up to 2^24 visits of 
 
 from __future__ import annotations
 
+import hashlib
+
 from typing import Any
 
 import jax
@@ -211,7 +213,9 @@ def collision_report(obs: np.ndarray, size: int, probe: int = 8, batch: int = 1,
 
     `obs` [T, *obs_shape] is visited `batch` rows per clock tick. Returns:
     `visits`, `distinct` (exact distinct observations), `wrong_visits` / `collision_rate` (visits
-    whose table count differs from the dict's), `fingerprint_clashes` (distinct observations whose
+    whose table count differs from the dict's), `md5_distinct` and the wrong visits of the table and
+    of a dict keyed by the MD5 of the view (the paper's key) against each other and the exact dict,
+    `load` (distinct observations per slot), `fingerprint_clashes` (distinct observations whose
     fingerprint equals another's: a superset of the merged ones), `evictions`, and `table_counts` / `exact_counts`
     (per visit, for tests).
     """
@@ -233,11 +237,16 @@ def collision_report(obs: np.ndarray, size: int, probe: int = 8, batch: int = 1,
     table_counts = np.rint(np.asarray(counts, np.float64).reshape(-1)).astype(np.int64)
 
     exact: dict[bytes, int] = {}
+    by_md5: dict[bytes, int] = {}
     exact_counts = np.empty(t_len, np.int64)
+    md5_counts = np.empty(t_len, np.int64)
     for i in range(t_len):
         k = obs[i].tobytes()
         exact[k] = exact.get(k, 0) + 1
         exact_counts[i] = exact[k]
+        m = hashlib.md5(k).digest()
+        by_md5[m] = by_md5.get(m, 0) + 1
+        md5_counts[i] = by_md5[m]
 
     distinct = list(exact)
     h1, fp = hash_obs(table.coef, jnp.asarray(np.stack([np.frombuffer(k, obs.dtype) for k in distinct])))
@@ -246,6 +255,10 @@ def collision_report(obs: np.ndarray, size: int, probe: int = 8, batch: int = 1,
     return {
         "visits": int(t_len),
         "distinct": len(distinct),
+        "md5_distinct": len(by_md5),
+        "table_vs_md5_wrong_visits": int(np.sum(table_counts != md5_counts)),
+        "md5_vs_exact_wrong_visits": int(np.sum(md5_counts != exact_counts)),
+        "load": len(distinct) / size,
         "size": int(size),
         "probe": int(probe),
         "wrong_visits": wrong,

@@ -23,6 +23,9 @@ def test_table_counts_equal_an_exact_dict(trajectory):
     assert rep["fingerprint_clashes"] == 0 and rep["evictions"] == 0
     assert rep["collision_rate"] == 0.0
     np.testing.assert_array_equal(rep["table_counts"], rep["exact_counts"])
+    # Keyed by the MD5 of the view (the paper's key) the counts are the same.
+    assert rep["md5_distinct"] == rep["distinct"]
+    assert rep["table_vs_md5_wrong_visits"] == rep["md5_vs_exact_wrong_visits"] == 0
 
 
 def test_collision_rate_reports_the_errors_of_a_small_table(trajectory):
@@ -30,6 +33,7 @@ def test_collision_rate_reports_the_errors_of_a_small_table(trajectory):
     assert rep["distinct"] > 64 and rep["evictions"] > 0
     wrong = rep["table_counts"] != rep["exact_counts"]
     assert rep["wrong_visits"] == int(wrong.sum()) > 0
+    assert rep["table_vs_md5_wrong_visits"] == rep["wrong_visits"] and rep["load"] == rep["distinct"] / 64
     assert rep["collision_rate"] == pytest.approx(wrong.mean())
     # Without fingerprint clashes nothing merges: an eviction only ever loses counts.
     assert rep["fingerprint_clashes"] == 0
@@ -129,6 +133,22 @@ def test_command_line_report(capsys):
     assert rep["visits"] == 200 and rep["size"] == 256 and 0 <= rep["collision_rate"] < 1
     assert count_collisions.main(["--size", "100"]) == 2
     assert "power of two" in capsys.readouterr().err
+
+
+def test_command_line_report_on_a_runs_policy(tmp_path, capsys):
+    """`--run`: the views every env of a MiniGrid run's seed 0 sees under its checkpoint's policy."""
+    import json
+
+    from farc_jax import run
+    from farc_jax.commands import count_collisions
+    from farc_jax.config import preset, replace
+
+    cfg = replace(preset("minigrid-test"), run_dir=str(tmp_path), name="mg")
+    run.train(cfg, "test", log=lambda *a: None)
+    assert count_collisions.main(["--run", str(tmp_path / "mg"), "--steps", "20", "--size", "1024"]) == 0
+    rep = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rep["views"].startswith("policy of") and rep["visits"] == 20 * cfg.env.num_envs
+    assert rep["md5_distinct"] == rep["distinct"] and rep["table_vs_md5_wrong_visits"] == 0
 
 
 def test_visits_update_a_large_table_in_place():

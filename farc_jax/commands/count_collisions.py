@@ -1,5 +1,6 @@
-"""`farc count-collisions`: how often the count table's keys collide, on a random-policy trajectory
-of envpool's MiniGrid views (one JSON line per table size)."""
+"""`farc count-collisions`: how often the count table's keys collide, against exact counts and
+against counts keyed by the MD5 of the view, on a random-policy trajectory of envpool's MiniGrid
+views or on the views a trained run's policy sees (`--run`); one JSON line per table size."""
 
 from __future__ import annotations
 
@@ -27,6 +28,9 @@ class CollisionArgs:
     """Slots an observation may occupy (bounded linear probe)."""
     seed: int = 0
     """Seed of the envs, the random policy and the hash."""
+    run: str = ""
+    """A MiniGrid run directory: record the views of all envs of its seed 0 under its newest
+    checkpoint's policy (its own env settings; --env and --envs are then ignored)."""
 
     def validate(self) -> "CollisionArgs":
         for name in ("envs", "steps", "probe"):
@@ -49,12 +53,25 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"farc count-collisions: {e}", file=sys.stderr)
         return 2
-    views = envpool_minigrid.record_views(a.env, a.envs, a.steps, a.seed)
+    source, batch = f"random policy, {a.envs} envs", a.envs
+    if a.run:
+        from ..analysis import RunCheckpoints
+
+        with RunCheckpoints(a.run) as rc:
+            if rc.cfg.env.suite != "minigrid":
+                print(f"farc count-collisions: {a.run} is not a MiniGrid run.", file=sys.stderr)
+                return 2
+            views = rc.trajectory(rc.state(), a.steps, all_envs=True)
+            batch = views.shape[1]
+            views = views.reshape((-1,) + views.shape[2:])
+        source = f"policy of {a.run}, {batch} envs"
+    else:
+        views = envpool_minigrid.record_views(a.env, a.envs, a.steps, a.seed)
     for size in a.size:
         t0 = time.perf_counter()
-        rep = collision_report(views, size=size, probe=a.probe, batch=a.envs, seed=a.seed)
+        rep = collision_report(views, size=size, probe=a.probe, batch=batch, seed=a.seed)
         rep = {k: v for k, v in rep.items() if not k.endswith("_counts")}
-        print(json.dumps({"env": a.env, **rep, "seconds": round(time.perf_counter() - t0, 1)}), flush=True)
+        print(json.dumps({"views": source, **rep, "seconds": round(time.perf_counter() - t0, 1)}), flush=True)
     return 0
 
 
