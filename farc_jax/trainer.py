@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Any, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -355,50 +355,68 @@ class Trainer:
         return agent, env, handle, traj, start_carry
 
     def _learn(self, agent: Agent, traj: Transition, start_carry, last_obs, last_first, iteration):
-        """Everything after the rollout for one seed: curiosity, GAE, PPO and predictor updates."""
+        """Everything after the rollout for one seed: curiosity, GAE, PPO and predictor updates
+        (`learn_phases`, in order)."""
+        c = dict(agent=agent, traj=traj, start_carry=start_carry, last_obs=last_obs, last_first=last_first,
+                 iteration=iteration)
+        for _, phase in self.learn_phases():
+            c = phase(c)
+        return c["agent"], c["metrics"]
+
+    def learn_phases(self) -> tuple[tuple[str, Callable[[dict], dict]], ...]:
+        """The steps of `_learn` as (name, function of one dict of values -> that dict with the
+        step's results added); `farc bench` times them one by one."""
         cur, p = self.curiosity, self.cfg.ppo
-        rng, k_score, k_ppo, k_learn = jax.random.split(agent.rng, 4)
-        # Value of the observation after the rollout.
-        _, _, last_v_ext, last_v_int = self.policy.apply(agent.policy, agent.carry, last_obs[None], last_first[None])
-        next_obs = jnp.concatenate([traj.obs[1:], last_obs[None]], axis=0)  # [T, N, *obs_shape]
 
-        x, phi = cur.features(agent.target, agent.obs_rms, next_obs)
-        ctx = Context(next_obs=next_obs, iteration=iteration)
-        cstate, rew_filter, scored = cur.score(agent.curiosity, x, phi, agent.rew_filter, k_score, ctx)
+        def target_features(c):
+            traj, agent = c["traj"], c["agent"]
+            next_obs = jnp.concatenate([traj.obs[1:], c["last_obs"][None]], axis=0)  # [T, N, *obs_shape]
+            x, phi = cur.features(agent.target, agent.obs_rms, next_obs)
+            return {**c, "keys": jax.random.split(agent.rng, 4), "next_obs": next_obs, "x": x, "phi": phi}
 
-        adv, ret_ext, ret_int = advantages(p, traj, scored.reward, last_v_ext[0], last_v_int[0], cur.intrinsic)
-        batch = ppo.Batch(
-            obs=traj.obs,
-            first=traj.first,
-            actions=traj.action,
-            logp=traj.logp,
-            advantages=adv,
-            ret_ext=ret_ext,
-            ret_int=ret_int,
-            valid=traj.valid,
-            carry=start_carry,
-        )
-        params, opt, aux = ppo.update(
-            agent.policy, agent.policy_opt, batch, k_ppo, self.policy.apply, self.policy_opt, p, cur.intrinsic
-        )
-        cstate, cmetrics = cur.learn(cstate, x, phi, scored, k_learn)
-        obs_rms = cur.update_obs_stats(agent.obs_rms, next_obs)
+        def score(c):
+            ctx = Context(next_obs=c["next_obs"], iteration=c["iteration"])
+            cstate, rew_filter, scored = cur.score(c["agent"].curiosity, c["x"], c["phi"], c["agent"].rew_filter,
+                                                   c["keys"][1], ctx)
+            return {**c, "cstate": cstate, "rew_filter": rew_filter, "scored": scored}
 
-        metrics = Metrics.make(
-            **episode_metrics(traj, scored, cur.intrinsic),
-            policy_loss=aux.policy_loss,
-            value_loss_ext=aux.value_loss_ext,
-            entropy=aux.entropy,
-            approx_kl=aux.approx_kl,
-            clip_frac=aux.clip_frac,
-            **({"value_loss_int": aux.value_loss_int} if cur.intrinsic else {}),
-            **cmetrics,
-            **cur.summary(cstate, scored),
-        )
-        agent = agent.replace(
-            policy=params, policy_opt=opt, curiosity=cstate, obs_rms=obs_rms, rew_filter=rew_filter, rng=rng
-        )
-        return agent, metrics
+        def gae(c):
+            agent, traj = c["agent"], c["traj"]
+            # Value of the observation after the rollout.
+            _, _, last_v_ext, last_v_int = self.policy.apply(agent.policy, agent.carry, c["last_obs"][None],
+                                                             c["last_first"][None])
+            adv, ret_ext, ret_int = advantages(p, traj, c["scored"].reward, last_v_ext[0], last_v_int[0], cur.intrinsic)
+            batch = ppo.Batch(obs=traj.obs, first=traj.first, actions=traj.action, logp=traj.logp, advantages=adv,
+                              ret_ext=ret_ext, ret_int=ret_int, valid=traj.valid, carry=c["start_carry"])
+            return {**c, "batch": batch}
+
+        def ppo_epochs(c):
+            agent = c["agent"]
+            params, opt, aux = ppo.update(agent.policy, agent.policy_opt, c["batch"], c["keys"][2], self.policy.apply,
+                                          self.policy_opt, p, cur.intrinsic)
+            return {**c, "policy": params, "policy_opt": opt, "ppo_aux": aux}
+
+        def curiosity_update(c):
+            scored, aux = c["scored"], c["ppo_aux"]
+            cstate, cmetrics = cur.learn(c["cstate"], c["x"], c["phi"], scored, c["keys"][3])
+            obs_rms = cur.update_obs_stats(c["agent"].obs_rms, c["next_obs"])
+            metrics = Metrics.make(
+                **episode_metrics(c["traj"], scored, cur.intrinsic),
+                policy_loss=aux.policy_loss,
+                value_loss_ext=aux.value_loss_ext,
+                entropy=aux.entropy,
+                approx_kl=aux.approx_kl,
+                clip_frac=aux.clip_frac,
+                **({"value_loss_int": aux.value_loss_int} if cur.intrinsic else {}),
+                **cmetrics,
+                **cur.summary(cstate, scored),
+            )
+            agent = c["agent"].replace(policy=c["policy"], policy_opt=c["policy_opt"], curiosity=cstate,
+                                       obs_rms=obs_rms, rew_filter=c["rew_filter"], rng=c["keys"][0])
+            return {**c, "agent": agent, "metrics": metrics}
+
+        return (("target features", target_features), ("score", score), ("advantages", gae),
+                ("ppo epochs", ppo_epochs), ("curiosity update", curiosity_update))
 
     def _iteration(self, state: TrainState) -> tuple[TrainState, Metrics]:
         agent, env, handle, traj, start_carry = self._rollout(state)

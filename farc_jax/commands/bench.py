@@ -1,14 +1,17 @@
-"""`farc bench` / `make bench`: trainer throughput against the environment ceiling, FAR's overhead
-over RND, the LTM's cost against capacity and number of envs, compile time and peak memory.
+"""`farc bench` / `make bench`: trainer throughput against the environment ceiling, the methods
+timed round robin with their ratios per round, a roofline (FLOPs per iteration against this
+machine's matmul peak) and the time of each phase of an iteration, the LTM's cost against capacity
+and number of envs, compile time and peak memory.
 
-Everything runs in one process on one config, so the ratios compare like with like on a noisy
-machine. Results: `results/bench/bench.json` and `results/bench/bench.md`.
+One config for every method, run in turns, so the ratios compare like with like on a noisy machine.
+Results: `results/bench/bench.json` and `results/bench/bench.md`.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import platform
 import resource
@@ -54,8 +57,12 @@ class BenchConfig:
     """FAR's cosine skip in the benchmark (1.0: never skip)."""
     far_warmup: int = 25
     """FAR's warm-up samples per module in the benchmark."""
-    iterations: int = 4
-    """Timed iterations per method (after one warm-up call that compiles)."""
+    iterations: int = 2
+    """Timed iterations per method in each round (after one warm-up call that compiles)."""
+    rounds: int = 5
+    """Rounds of the round robin (every method runs `iterations` calls per round)."""
+    phases: bool = True
+    """Also time each phase of an iteration on its own and count its FLOPs (the roofline)."""
     env_steps: int = 512
     """Random-action steps per env for the environment ceiling."""
     ltm_capacities: tuple[int, ...] = (100, 400, 800, 1600)
@@ -66,7 +73,7 @@ class BenchConfig:
     """Where bench.json and bench.md are written."""
 
     def validate(self) -> "BenchConfig":
-        for name in ("num_envs", "rollout_len", "capacity", "iterations", "env_steps"):
+        for name in ("num_envs", "rollout_len", "capacity", "iterations", "rounds", "env_steps"):
             check_range(name, getattr(self, name), 1)
         for name in ("ltm_capacities", "ltm_envs"):
             for v in getattr(self, name):
@@ -134,48 +141,173 @@ def env_ceiling(cfg: BenchConfig) -> dict:
     return {"steps_per_s": cfg.num_envs * cfg.env_steps / seconds, "seconds": seconds}
 
 
-def time_trainers(cfg: BenchConfig) -> dict:
-    """Per method: build and compile its trainer, time `iterations` calls, close its env pool.
+def matmul_peak(n: int = 2048, repeats: int = 5) -> dict:
+    """GFLOP/s of an n x n float32 matrix product under XLA on this device (best of `repeats`): the
+    roofline's compute ceiling, measured in the same process as the trainers."""
+    import jax.numpy as jnp
 
-    One trainer at a time, so that only one envpool pool is open at once (several open pools in
-    one process have hung here). The load is printed beside the figures: run on a quiet machine.
-    """
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    f = jax.jit(lambda x: x @ x)
+    jax.block_until_ready(f(a))
+    best = math.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(f(a))
+        best = min(best, time.perf_counter() - t)
+    return {"n": n, "gflop_per_s": 2 * n**3 / best / 1e9}
+
+
+def _flops(fn, *args) -> float:
+    """XLA's FLOP count of the compiled `fn(*args)` (each loop body counted once)."""
+    cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return math.nan if cost is None else float(cost.get("flops", 0.0))  # no "flops": nothing to count
+
+
+def _median_time(fn, arg, repeats: int) -> float:
+    out = fn(arg)  # compiles
+    jax.block_until_ready(out)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(arg))
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def phase_split(trainer, state, repeats: int = 3) -> dict:
+    """Time and FLOPs of each phase of one iteration, each phase jitted on its own: the rollout,
+    then `Trainer.learn_phases` (target features, score, advantages, PPO epochs, curiosity update).
+
+    FLOPs are XLA's cost analysis of the phase times the trip count of its main loop, because the
+    analysis counts a loop body once: the rollout x T steps, the PPO epochs and the curiosity update x
+    epochs x minibatches. Smaller loops are counted once (GAE's scan, FAR's decision scan, an LSTM's
+    scan over time inside a minibatch: so the lstm policy's FLOPs are undercounted)."""
+    import jax.numpy as jnp
+
+    cfg = trainer.cfg
+    loops = cfg.ppo.num_epochs * cfg.ppo.num_minibatches
+    trips = {"rollout": trainer.T, "ppo epochs": loops, "curiosity update": loops}
+    rollout = jax.jit(trainer._rollout)
+    out = {"rollout": {"s": _median_time(rollout, state, repeats), "gflop": _flops(trainer._rollout, state) * trainer.T / 1e9}}
+    agent, env, handle, traj, start_carry = rollout(state)
+    c = dict(agent=agent, traj=traj, start_carry=start_carry, last_obs=trainer._per_seed(env.obs),
+             last_first=trainer._per_seed(env.first), iteration=jnp.broadcast_to(state.iteration, (trainer.S,)))
+    for name, phase in trainer.learn_phases():
+        f = trainer._over_seeds(phase)
+        jf = jax.jit(f)
+        out[name] = {"s": _median_time(jf, c, repeats), "gflop": _flops(f, c) * trips.get(name, 1) / 1e9}
+        c = jf(c)
+    return out
+
+
+def _worker(conn, cfg: BenchConfig, method: str) -> None:
+    """One method's trainer in its own process: compile, then run the parent's requests.
+
+    Requests: ("step", n) times n calls; ("phases", repeats) gives `phase_split`; ("close",) ends.
+    Each method lives in its own process because several envpool pools open in one process have hung
+    here; an idle worker waits in `recv` and takes no CPU."""
     from ..trainer import make_train
 
+    trainer = make_train(train_config(cfg, method))
+    state = trainer.init()
+    t0 = time.perf_counter()
+    state, _ = trainer.step(state)
+    conn.send({"first_call_s": time.perf_counter() - t0})
+    while True:
+        msg = conn.recv()
+        if msg[0] == "step":
+            times, cpu, events = [], [], {"fragmentations": 0.0, "recalls": 0.0}
+            for _ in range(msg[1]):
+                t, c = time.perf_counter(), time.process_time()
+                state, metrics = trainer.step(state)
+                times.append(time.perf_counter() - t)
+                cpu.append(time.process_time() - c)
+                for k in events:
+                    events[k] += float(np.nansum(metrics[k]))
+            conn.send({"times": times, "cpu": cpu, **events})
+        elif msg[0] == "phases":
+            conn.send(phase_split(trainer, state, msg[1]))
+        else:
+            trainer.close()
+            conn.send({"peak_rss_gb": peak_rss_gb()})
+            return
+
+
+def _round_ratio(rounds: list[dict], num: str, den: str) -> dict:
+    """num/den of each round's median iteration time, then the median and range over rounds."""
+    r = [float(np.median(x[num]["times"]) / np.median(x[den]["times"])) for x in rounds]
+    return {"median": float(np.median(r)), "min": min(r), "max": max(r), "per_round": r}
+
+
+def time_trainers(cfg: BenchConfig) -> dict:
+    """Round robin: every method's trainer compiles in its own worker process, then `rounds` rounds
+    each time `iterations` calls of every method in turn (the order rotates every round), so a
+    change in the machine's load falls on all methods alike. Per method: median and min-max of all
+    timed iterations; per pair of methods: the ratio in each round, then its median (`ratios`)."""
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    methods = list(cfg.methods)
+    workers = {}
+    try:
+        for m in methods:  # one compile at a time
+            print(f"bench: {m} trainer (compiling)", flush=True)
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_worker, args=(child, cfg, m), daemon=True)
+            proc.start()
+            workers[m] = (proc, parent)
+            first = parent.recv()
+            workers[m] += (first["first_call_s"],)
+        rounds = []
+        for r in range(cfg.rounds):
+            order = methods[r % len(methods):] + methods[: r % len(methods)]
+            got = {}
+            for m in order:
+                workers[m][1].send(("step", cfg.iterations))
+                got[m] = workers[m][1].recv()
+            rounds.append(got)
+            print(f"  round {r + 1}/{cfg.rounds}: " + ", ".join(
+                f"{m} {np.median(got[m]['times']):.2f} s" for m in methods) + f"  (load {os.getloadavg()[0]:.2f})", flush=True)
+        phases = {}
+        if cfg.phases:
+            for m in methods:
+                print(f"bench: {m} phases", flush=True)
+                workers[m][1].send(("phases", 3))
+                phases[m] = workers[m][1].recv()
+        for m in methods:
+            workers[m][1].send(("close",))
+            workers[m] += (workers[m][1].recv()["peak_rss_gb"],)
+    finally:
+        for w in workers.values():
+            w[0].join(timeout=60)
+            if w[0].is_alive():
+                w[0].kill()
     res = {}
-    for m in cfg.methods:
-        print(f"bench: {m} trainer", flush=True)
-        trainer = make_train(train_config(cfg, m))
-        state = trainer.init()
-        t0 = time.perf_counter()
-        state, _ = trainer.step(state)  # compiles
-        first = time.perf_counter() - t0
-        times, cpu, events = [], [], {"fragmentations": 0.0, "recalls": 0.0}
-        for _ in range(cfg.iterations):
-            t, c = time.perf_counter(), time.process_time()
-            state, metrics = trainer.step(state)
-            times.append(time.perf_counter() - t)
-            cpu.append(time.process_time() - c)
-            for k in events:
-                events[k] += float(np.nansum(metrics[k]))
-        trainer.close()
+    for m in methods:
+        times = [t for x in rounds for t in x[m]["times"]]
+        cpu = [t for x in rounds for t in x[m]["cpu"]]
         per_iter = float(np.median(times))
         res[m] = {
             "iteration_s": per_iter,
+            "iteration_s_min": min(times),
+            "iteration_s_max": max(times),
             "iteration_s_all": times,
-            # CPU seconds of this process per iteration (all its threads): less sensitive than wall
+            # CPU seconds of the worker per iteration (all its threads): less sensitive than wall
             # time to other jobs sharing the cores.
             "iteration_cpu_s": float(np.median(cpu)),
             "steps_per_s": cfg.num_envs * cfg.rollout_len / per_iter,
-            "compile_s": first - per_iter,
-            # FAR's events during the timed calls (its cost depends on them; NaN-free 0 for ppo/rnd).
-            **events,
-            "peak_rss_gb": peak_rss_gb(),
-            "load_average": round(os.getloadavg()[0], 2),
+            "compile_s": workers[m][2] - per_iter,
+            # FAR's events during the timed calls (its cost depends on them; 0 for ppo/rnd).
+            "fragmentations": sum(x[m]["fragmentations"] for x in rounds),
+            "recalls": sum(x[m]["recalls"] for x in rounds),
+            "peak_rss_gb": workers[m][3],
         }
-        print(f"  {res[m]['steps_per_s']:.1f} steps/s, {per_iter:.2f} s/iteration ({res[m]['iteration_cpu_s']:.2f} CPU s), "
-              f"compile {first - per_iter:.1f} s, load {res[m]['load_average']}", flush=True)
-    return res
+        if m in phases:
+            res[m]["phases"] = phases[m]
+    pairs = [("far", "rnd"), ("rnd", "ppo"), ("far", "far-start")]
+    ratios = {f"{a}/{b}": _round_ratio(rounds, a, b) for a, b in pairs if a in methods and b in methods}
+    return {"methods": res, "ratios": ratios, "load_average_end": round(os.getloadavg()[0], 2)}
 
 
 def ltm_scaling(cfg: BenchConfig) -> list[dict]:
@@ -191,38 +323,66 @@ def ltm_scaling(cfg: BenchConfig) -> list[dict]:
     return rows
 
 
+def roofline(res: dict) -> None:
+    """Add to each method with a phase split: GFLOP per iteration (sum of its phases), GFLOP/s at
+    the round robin's median iteration time, and the share of the measured matmul peak."""
+    peak = res["matmul"]["gflop_per_s"]
+    for r in res["trainer"]["methods"].values():
+        if "phases" in r:
+            gflop = sum(p["gflop"] for p in r["phases"].values())
+            r["gflop_per_iteration"] = gflop
+            r["gflop_per_s"] = gflop / r["iteration_s"]
+            r["share_of_matmul_peak"] = r["gflop_per_s"] / peak
+
+
 def write_markdown(path: Path, res: dict) -> None:
-    c = res["config"]
+    c, tr = res["config"], res["trainer"]
+    env_sps = res["env"]["steps_per_s"]
     lines = [
         "# farc bench",
         "",
         f"Command: `{res['command']}`  ",
-        f"Machine: {res['machine']}; JAX {res['jax']} on {res['platform']}; load average at start {res['load_average']}.",
+        f"Machine: {res['machine']}; JAX {res['jax']} on {res['platform']}; load average at start "
+        f"{res['load_average']}, at the end {tr['load_average_end']}.",
         f"Config: {c['game']}, {c['num_envs']} envs x {c['rollout_len']} steps, {c['policy']} policy, "
         f"{'full-size' if c['full_nets'] else 'small'} nets, LTM capacity {c['capacity']} "
         f"({c.get('far_storage_dtype', 'float32')} storage).",
+        f"Matmul peak ({res['matmul']['n']}x{res['matmul']['n']} float32, same process): "
+        f"**{res['matmul']['gflop_per_s']:.0f} GFLOP/s**.",
         "",
-        "Trainer iterations: median of the timed calls after the compiling one; one method at a time.",
+        f"Trainer iterations: round robin, {c['rounds']} rounds x {c['iterations']} calls of every method "
+        "(each in its own process, the order rotating); median and range of all timed calls.",
         "",
-        "| what | steps/s | ratio to env ceiling | s / iteration | CPU s / iteration | compile s | load |",
-        "|---|---|---|---|---|---|---|",
-        f"| env only (random actions) | {res['env']['steps_per_s']:.0f} | 1.00 | | | | |",
+        "| what | steps/s | ratio to env ceiling | s / iteration (min-max) | CPU s / iteration | compile s | "
+        "GFLOP / iteration | GFLOP/s | share of matmul peak | events (frag / recall) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        f"| env only (random actions) | {env_sps:.0f} | 1.00 | | | | | | | |",
     ]
-    for m, r in res["trainer"].items():
-        lines.append(f"| {m} | {r['steps_per_s']:.1f} | {r['steps_per_s'] / res['env']['steps_per_s']:.3f} | "
-                     f"{r['iteration_s']:.2f} | {r.get('iteration_cpu_s', float('nan')):.2f} | {r['compile_s']:.1f} | "
-                     f"{r['load_average']} |")
-    if "far_over_far_start" in res:
-        fs = res["trainer"]["far-start"]
-        lines += ["", f"far / far-start (scoring again after events / the start module scores the rollout): "
-                  f"**{res['far_over_far_start']:.3f}**; far-start's timed iterations had "
-                  f"{fs.get('fragmentations', float('nan')):.0f} fragmentations and {fs.get('recalls', float('nan')):.0f} recalls."]
-    if "far_over_rnd" in res:
-        far = res["trainer"]["far"]
-        lines += ["", f"far_over_rnd (FAR / RND wall time per iteration): **{res['far_over_rnd']:.3f}** "
-                  f"(by CPU time: {res['far_over_rnd_cpu']:.3f}); FAR's timed iterations had "
-                  f"{far.get('fragmentations', float('nan')):.0f} fragmentations and {far.get('recalls', float('nan')):.0f} recalls."]
-    lines += ["", f"Peak host memory: {res['peak_rss_gb']:.2f} GB" + (
+    for m, r in tr["methods"].items():
+        g = (f"{r['gflop_per_iteration']:.1f} | {r['gflop_per_s']:.1f} | {r['share_of_matmul_peak']:.0%}"
+             if "gflop_per_iteration" in r else " | | ")
+        lines.append(f"| {m} | {r['steps_per_s']:.1f} | {r['steps_per_s'] / env_sps:.3f} | {r['iteration_s']:.2f} "
+                     f"({r['iteration_s_min']:.2f}-{r['iteration_s_max']:.2f}) | {r['iteration_cpu_s']:.2f} | "
+                     f"{r['compile_s']:.1f} | {g} | {r['fragmentations']:.0f} / {r['recalls']:.0f} |")
+    if tr["ratios"]:
+        lines += ["", "Ratios of iteration times: in each round, then the median over rounds.", "",
+                  "| ratio | median | min-max over rounds |", "|---|---|---|"]
+        for k, v in tr["ratios"].items():
+            lines.append(f"| {k} | **{v['median']:.3f}** | {v['min']:.3f}-{v['max']:.3f} |")
+    with_phases = {m: r["phases"] for m, r in tr["methods"].items() if "phases" in r}
+    if with_phases:
+        lines += ["", "## Where an iteration's time goes (each phase jitted on its own, median of 3)", "",
+                  "FLOPs: XLA's cost analysis times the trip count of the phase's main loop (phase_split's "
+                  "docstring says which loops are counted once).", "",
+                  "| method | phase | s | share | GFLOP | GFLOP/s |", "|---|---|---|---|---|---|"]
+        for m, ph in with_phases.items():
+            total = sum(p["s"] for p in ph.values())
+            for name, p in ph.items():
+                lines.append(f"| {m} | {name} | {p['s']:.3f} | {p['s'] / total:.0%} | {p['gflop']:.2f} | "
+                             f"{p['gflop'] / p['s']:.1f} |")
+            lines.append(f"| {m} | sum of phases (whole iteration: {tr['methods'][m]['iteration_s']:.2f}) | "
+                         f"{total:.3f} | | {sum(p['gflop'] for p in ph.values()):.2f} | |")
+    lines += ["", f"Peak host memory (largest worker): {res['peak_rss_gb']:.2f} GB" + (
         f"; peak device memory {res['device_peak_gb']:.2f} GB" if res.get("device_peak_gb") else ""), ""]
     if res.get("ltm"):
         lines += ["## LTM cost against capacity and envs (MLP modules, one rollout)", "",
@@ -248,16 +408,19 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(f"bench: env ceiling, {cfg.num_envs} envs", flush=True)
     res["env"] = env_ceiling(cfg)
+    res["matmul"] = matmul_peak()
+    print(f"bench: matmul peak {res['matmul']['gflop_per_s']:.0f} GFLOP/s", flush=True)
     res["trainer"] = time_trainers(cfg)
-    if "far" in res["trainer"] and "rnd" in res["trainer"]:
-        res["far_over_rnd"] = res["trainer"]["far"]["iteration_s"] / res["trainer"]["rnd"]["iteration_s"]
-        res["far_over_rnd_cpu"] = res["trainer"]["far"]["iteration_cpu_s"] / res["trainer"]["rnd"]["iteration_cpu_s"]
-    if "far" in res["trainer"] and "far-start" in res["trainer"]:
-        res["far_over_far_start"] = res["trainer"]["far"]["iteration_s"] / res["trainer"]["far-start"]["iteration_s"]
+    ratios = res["trainer"]["ratios"]
+    if "far/rnd" in ratios:
+        res["far_over_rnd"] = ratios["far/rnd"]["median"]
+    if "far/far-start" in ratios:
+        res["far_over_far_start"] = ratios["far/far-start"]["median"]
+    roofline(res)
     if cfg.ltm_capacities:
         print("bench: LTM cost against capacity and envs", flush=True)
         res["ltm"] = ltm_scaling(cfg)
-    res["peak_rss_gb"] = peak_rss_gb()
+    res["peak_rss_gb"] = max([peak_rss_gb()] + [r["peak_rss_gb"] for r in res["trainer"]["methods"].values()])
     res["device_peak_gb"] = device_peak_gb()
     (out / "bench.json").write_text(json.dumps(res, indent=2) + "\n")
     write_markdown(out / "bench.md", res)
