@@ -291,7 +291,7 @@ def search_row(run_dir: Path, tail: float = SEARCH_TAIL) -> dict:
     rows = read_jsonl(run_dir / "metrics.jsonl")
     top = max(r["step"] for r in rows)
     seeds = sorted({r["seed"] for r in rows})
-    tail_ret, total, goals_eps = [], [], []
+    tail_ret, total = [], []
     for sd in seeds:
         mine = [r for r in rows if r["seed"] == sd and r["episodes"]]
         late = [r for r in mine if r["step"] > (1 - tail) * top]
