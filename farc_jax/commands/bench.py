@@ -58,7 +58,7 @@ class BenchConfig:
     """FAR's cosine skip in the benchmark (1.0: never skip)."""
     far_warmup: int = 25
     """FAR's warm-up samples per module in the benchmark."""
-    iterations: int = 2
+    iterations: int = 1
     """Timed iterations per method in each round (after one warm-up call that compiles)."""
     rounds: int = 5
     """Rounds of the round robin (every method runs `iterations` calls per round)."""
@@ -182,30 +182,52 @@ def _median_time(fn, arg, repeats: int) -> float:
     return float(np.median(times))
 
 
-def phase_split(trainer, state, repeats: int = 3) -> dict:
+def phase_split(trainer, holder: list, repeats: int = 2) -> dict:
     """Time and FLOPs of each phase of one iteration, each phase jitted on its own: the rollout,
     then `Trainer.learn_phases` (target features, score, advantages, PPO epochs, curiosity update).
 
     FLOPs are XLA's cost analysis of the phase times the trip count of its main loop, because the
     analysis counts a loop body once: the rollout x T steps, the PPO epochs and the curiosity update x
     epochs x minibatches. Smaller loops are counted once (GAE's scan, FAR's decision scan, an LSTM's
-    scan over time inside a minibatch: so the lstm policy's FLOPs are undercounted)."""
+    scan over time inside a minibatch: so the lstm policy's FLOPs are undercounted).
+
+    `holder` is a one-element list with the train state: it is taken out, so that the state's
+    memory (a FAR agent's LTM) is freed once the rollout has its successor."""
     import jax.numpy as jnp
 
+    state = holder.pop()
     cfg = trainer.cfg
     loops = cfg.ppo.num_epochs * cfg.ppo.num_minibatches
     trips = {"rollout": trainer.T, "ppo epochs": loops, "curiosity update": loops}
     rollout = jax.jit(trainer._rollout)
     out = {"rollout": {"s": _median_time(rollout, state, repeats), "gflop": _flops(trainer._rollout, state) * trainer.T / 1e9}}
     agent, env, handle, traj, start_carry = rollout(state)
+    iteration = jnp.broadcast_to(state.iteration, (trainer.S,))
+    del state
     c = dict(agent=agent, traj=traj, start_carry=start_carry, last_obs=trainer._per_seed(env.obs),
-             last_first=trainer._per_seed(env.first), iteration=jnp.broadcast_to(state.iteration, (trainer.S,)))
+             last_first=trainer._per_seed(env.first), iteration=iteration)
+    del agent
     for name, phase in trainer.learn_phases():
-        f = trainer._over_seeds(phase)
+        f = _new_values(trainer._over_seeds(phase))
         jf = jax.jit(f)
         out[name] = {"s": _median_time(jf, c, repeats), "gflop": _flops(f, c) * trips.get(name, 1) / 1e9}
-        c = jf(c)
+        c = {**c, **jf(c)}
+        if "cstate" in c and name == "score":
+            # The scored curiosity state replaces the agent's (whose LTM would otherwise be held twice);
+            # no later phase reads the agent's own curiosity state.
+            c["agent"] = c["agent"].replace(curiosity=c["cstate"])
     return out
+
+
+def _new_values(f):
+    """`f(c)` that returns only the entries it added or replaced, so that a jitted phase does not
+    copy every input it passes through (a FAR agent's LTM) into its outputs."""
+
+    def g(c):
+        out = f(c)
+        return {k: v for k, v in out.items() if k not in c or v is not c[k]}
+
+    return g
 
 
 def _worker(conn, cfg: BenchConfig, method: str) -> None:
@@ -235,12 +257,24 @@ def _worker(conn, cfg: BenchConfig, method: str) -> None:
                 for k in events:
                     events[k] += float(np.nansum(metrics[k]))
             conn.send({"times": times, "cpu": cpu, **events})
-        elif msg[0] == "phases":
-            conn.send(phase_split(trainer, state, msg[1]))
+        elif msg[0] == "phases":  # the last request before "close": the state goes to phase_split
+            holder = [state]
+            del state
+            conn.send(phase_split(trainer, holder, msg[1]))
         else:
             trainer.close()
             conn.send({"peak_rss_gb": peak_rss_gb()})
             return
+
+
+def _recv(proc, conn, method: str):
+    """The worker's next message; stops with a clear error if the worker died (e.g. killed when
+    the machine ran out of memory) instead of waiting for ever."""
+    while not conn.poll(5.0):
+        if not proc.is_alive():
+            raise RuntimeError(f"bench: the {method} worker died (exit code {proc.exitcode}; -9 is a kill, "
+                               "often the kernel's out-of-memory killer: try a smaller --capacity).")
+    return conn.recv()
 
 
 def _round_ratio(rounds: list[dict], num: str, den: str) -> dict:
@@ -266,7 +300,7 @@ def time_trainers(cfg: BenchConfig) -> dict:
             proc = ctx.Process(target=_worker, args=(child, cfg, m), daemon=True)
             proc.start()
             workers[m] = (proc, parent)
-            first = parent.recv()
+            first = _recv(proc, parent, m)
             workers[m] += (first["first_call_s"],)
         rounds = []
         for r in range(cfg.rounds):
@@ -274,7 +308,7 @@ def time_trainers(cfg: BenchConfig) -> dict:
             got = {}
             for m in order:
                 workers[m][1].send(("step", cfg.iterations))
-                got[m] = workers[m][1].recv()
+                got[m] = _recv(workers[m][0], workers[m][1], m)
             rounds.append(got)
             print(f"  round {r + 1}/{cfg.rounds}: " + ", ".join(
                 f"{m} {np.median(got[m]['times']):.2f} s" for m in methods) + f"  (load {os.getloadavg()[0]:.2f})", flush=True)
@@ -282,11 +316,11 @@ def time_trainers(cfg: BenchConfig) -> dict:
         if cfg.phases:
             for m in methods:
                 print(f"bench: {m} phases", flush=True)
-                workers[m][1].send(("phases", 3))
-                phases[m] = workers[m][1].recv()
+                workers[m][1].send(("phases", 2))
+                phases[m] = _recv(workers[m][0], workers[m][1], m)
         for m in methods:
             workers[m][1].send(("close",))
-            workers[m] += (workers[m][1].recv()["peak_rss_gb"],)
+            workers[m] += (_recv(workers[m][0], workers[m][1], m)["peak_rss_gb"],)
     finally:
         for w in workers.values():
             w[0].join(timeout=60)
@@ -381,7 +415,7 @@ def write_markdown(path: Path, res: dict) -> None:
             lines.append(f"| {k} | **{v['median']:.3f}** | {v['min']:.3f}-{v['max']:.3f} |")
     with_phases = {m: r["phases"] for m, r in tr["methods"].items() if "phases" in r}
     if with_phases:
-        lines += ["", "## Where an iteration's time goes (each phase jitted on its own, median of 3)", "",
+        lines += ["", "## Where an iteration's time goes (each phase jitted on its own, median of 2)", "",
                   "FLOPs: XLA's cost analysis times the trip count of the phase's main loop (phase_split's "
                   "docstring says which loops are counted once).", "",
                   "| method | phase | s | share | GFLOP | GFLOP/s |", "|---|---|---|---|---|---|"]
