@@ -28,10 +28,6 @@ def scaled_normal(gain: float) -> nn.initializers.Initializer:
 
 _ORTHO = scaled_normal(np.sqrt(2))
 
-XLA_FORWARD_CONV = True
-"""Whether `PatchConv(forward_only=True)` runs XLA's convolution on the CPU. False runs every
-convolution as the patch matmul (what the trainer did before; `farc bench`'s `@patch` methods)."""
-
 
 def orthogonal_kernels(params, seed: int, gain: float = float(np.sqrt(2))):
     """Replace every `kernel` leaf by a (gain-scaled) random orthogonal matrix, computed on the host.
@@ -170,7 +166,7 @@ class PatchConv(nn.Module):
         kernel = self.param("kernel", _ORTHO, (k, k, c, self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
         ho, wo = (h - k) // s + 1, (w - k) // s + 1
-        if (self.forward_only and XLA_FORWARD_CONV) or jax.default_backend() != "cpu":
+        if self.forward_only or jax.default_backend() != "cpu":
             # Accelerators have fast convolutions (cuDNN): use the real one there.
             y = jax.lax.conv_general_dilated(
                 x.reshape((-1, h, w, c)), kernel, (s, s), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")

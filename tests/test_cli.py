@@ -41,7 +41,7 @@ BAD_INPUTS = [
     (["rooms", "--rooms", "1"], "rooms must be at least 2"),
     (["minigrid", "--gamma", "2"], "--gamma must be in (0, 1] or 'ppo', got 2"),
     (["bench", "--iterations", "0"], "iterations must be at least 1, got 0"),
-    (["bench", "--methods", "count"], "methods must be among ppo, rnd, far and far-start (each optionally with @patch), got 'count'"),
+    (["bench", "--methods", "count"], "methods must be among ppo, rnd, far and far-start, got 'count'"),
     (["bench-ltm", "--capacity", "0"], "capacity must be at least 1, got 0"),
     (["count-collisions", "--size", "100"], "every size must be a power of two >= 16, got 100"),
     (["sweep", "no/such/spec.toml", "--dry-run"], "spec file no/such/spec.toml does not exist"),

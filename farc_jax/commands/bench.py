@@ -49,8 +49,7 @@ class BenchConfig:
     """LTM storage of the FAR run (`far.storage_dtype`); bfloat16 halves the LTM's memory."""
     methods: tuple[str, ...] = ("ppo", "rnd", "far")
     """Methods timed: ppo, rnd, far, and far-start (FAR with `far.rescore_after_event` False: the
-    start module scores the whole rollout, as the trainer did before the option); `<method>@patch`
-    runs every convolution as the patch matmul (before the forward-only calls used XLA's)."""
+    start module scores the whole rollout, as the trainer did before the option)."""
     far_rho: float = 10.0
     """FAR's fragmentation threshold in the benchmark (a low one, e.g. 1, makes events fire in
     nearly every rollout: the cost of scoring again after events)."""
@@ -82,21 +81,15 @@ class BenchConfig:
         if self.policy not in ("cnn", "lstm"):
             raise ConfigError(f"policy must be cnn or lstm, got {self.policy!r}.")
         for m in self.methods:
-            if m.removesuffix("@patch") not in METHODS:
-                raise ConfigError(f"methods must be among ppo, rnd, far and far-start (each optionally with @patch), got {m!r}.")
+            if m not in ("ppo", "rnd", "far", "far-start"):
+                raise ConfigError(f"methods must be among ppo, rnd, far and far-start, got {m!r}.")
             train_config(self, m)
         return self
-
-
-METHODS = ("ppo", "rnd", "far", "far-start")
-"""Methods `farc bench` times; `<method>@patch` is the method with every convolution as the patch
-matmul (`nets.XLA_FORWARD_CONV` False), for comparing the two."""
 
 
 def train_config(cfg: BenchConfig, method: str) -> TrainConfig:
     width = 512 if cfg.full_nets else 256
     channels = (32, 64, 64) if cfg.full_nets else (16, 32, 32)
-    method = method.removesuffix("@patch")
     return TrainConfig(
         method="far" if method == "far-start" else method,
         env=EnvConfig(game=cfg.game, num_envs=cfg.num_envs),
@@ -236,10 +229,8 @@ def _worker(conn, cfg: BenchConfig, method: str) -> None:
     Requests: ("step", n) times n calls; ("phases", repeats) gives `phase_split`; ("close",) ends.
     Each method lives in its own process because several envpool pools open in one process have hung
     here; an idle worker waits in `recv` and takes no CPU."""
-    from .. import nets
     from ..trainer import make_train
 
-    nets.XLA_FORWARD_CONV = not method.endswith("@patch")
     trainer = make_train(train_config(cfg, method))
     state = trainer.init()
     t0 = time.perf_counter()
@@ -348,8 +339,7 @@ def time_trainers(cfg: BenchConfig) -> dict:
         }
         if m in phases:
             res[m]["phases"] = phases[m]
-    pairs = [("far", "rnd"), ("rnd", "ppo"), ("far", "far-start")] + [(m.removesuffix("@patch"), m) for m in methods
-                                                                     if m.endswith("@patch")]
+    pairs = [("far", "rnd"), ("rnd", "ppo"), ("far", "far-start")]
     ratios = {f"{a}/{b}": _round_ratio(rounds, a, b) for a, b in pairs if a in methods and b in methods}
     return {"methods": res, "ratios": ratios, "load_average_end": round(os.getloadavg()[0], 2)}
 
