@@ -143,7 +143,7 @@ def score_observations(trainer, state, obs: np.ndarray) -> np.ndarray:
     x, phi = cur.features(agent.target, agent.obs_rms, jnp.asarray(obs)[:, None])  # [T, 1, ...]
     x, phi = x[:, 0], phi[:, 0]
     if cfg.method == "rnd":
-        err = prediction_error(phi, cur.spec.score_apply(agent.curiosity.params, x))
+        err = prediction_error(phi, cur.spec.apply(agent.curiosity.params, x))
         return np.asarray(err / jnp.sqrt(agent.curiosity.rew_rms.var + 1e-8))
     mem = agent.curiosity.ltm
     sim, best = ltm_lib.best_key(mem, phi)

@@ -191,7 +191,7 @@ class RNDCuriosity(_TargetCuriosity):
 
     def _errors(self, params, x, phi):
         t, n = x.shape[:2]
-        pred = self.spec.score_apply(params, x.reshape((t * n,) + x.shape[2:]))
+        pred = self.spec.apply(params, x.reshape((t * n,) + x.shape[2:]))
         return rnd.prediction_error(phi.reshape(t * n, -1), pred).reshape(t, n)
 
     def score(self, state, x, phi, filt, key, ctx):

@@ -242,7 +242,7 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
 def prediction_errors(spec: ModuleSpec, ltm: LTM, slots: jax.Array, inputs: jax.Array, targets: jax.Array) -> jax.Array:
     """RND's raw error [B, N] of every sample under its env's module: inputs [B, N, ...], targets [B, N, D]."""
     params, _ = ltm_lib.gather(spec, ltm, slots)
-    pred = jax.vmap(spec.score_apply, in_axes=(0, 1), out_axes=1)(params, inputs)
+    pred = jax.vmap(spec.apply, in_axes=(0, 1), out_axes=1)(params, inputs)
     return prediction_error(targets, pred)
 
 
@@ -401,7 +401,7 @@ def score_and_decide(
         params, _ = ltm_lib.gather(spec, ltm, segment_slots(decision, seg, k))
 
         def predict(err):
-            pred = jax.vmap(spec.score_apply, in_axes=(0, 1), out_axes=1)(params, inputs)
+            pred = jax.vmap(spec.apply, in_axes=(0, 1), out_axes=1)(params, inputs)
             return jnp.where(seg == k, prediction_error(targets, pred), err)
 
         return jax.lax.cond(active, predict, lambda e: e, err)

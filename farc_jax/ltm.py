@@ -45,13 +45,6 @@ class ModuleSpec:
     """Dtype of the floating params/optimizer leaves in the LTM ("float32" or "bfloat16")."""
     stochastic_rounding: bool = True
     """Round to bfloat16 storage stochastically (unbiased); False rounds to nearest."""
-    score: Callable[[Params, jax.Array], jax.Array] | None = None
-    """`apply` for calls that are not differentiated (scoring), if a faster one exists (the conv
-    predictor's twin on XLA's convolution); None: `apply`."""
-
-    @property
-    def score_apply(self) -> Callable[[Params, jax.Array], jax.Array]:
-        return self.apply if self.score is None else self.score
 
     @property
     def dtype(self):
@@ -91,9 +84,7 @@ def atari_spec(
     opt = optax.adam(lr)
     if max_grad_norm > 0:
         opt = optax.chain(optax.clip_by_global_norm(max_grad_norm), opt)
-    scorer = nets.AtariPredictor(channels=tuple(channels), width=width, forward_only=True)
-    return ModuleSpec(init=lambda k: model.init(k, dummy), apply=model.apply, optimizer=opt, storage_dtype=storage_dtype,
-                      score=scorer.apply)
+    return ModuleSpec(init=lambda k: model.init(k, dummy), apply=model.apply, optimizer=opt, storage_dtype=storage_dtype)
 
 
 @struct.dataclass

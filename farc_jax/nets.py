@@ -79,13 +79,11 @@ class AtariTorso(nn.Module):
     also inside `lax.scan`), the real convolution on accelerators; same parameters either way."""
 
     channels: Sequence[int] = (32, 64, 64)
-    forward_only: bool = False
-    """`PatchConv.forward_only`."""
 
     @nn.compact
     def __call__(self, x):
         for c, (k, s) in zip(self.channels, ((8, 4), (4, 2), (3, 1))):
-            x = nn.leaky_relu(PatchConv(c, k, s, self.forward_only)(x))
+            x = nn.leaky_relu(PatchConv(c, k, s)(x))
         return x.reshape(x.shape[:-3] + (-1,))
 
 
@@ -94,15 +92,14 @@ _TORSO = "PatchAtariTorso_0"
 
 
 class AtariTarget(nn.Module):
-    """Fixed random target: conv stack + one linear layer to `width` features. Never trained, so its
-    convolutions are XLA's (`PatchConv.forward_only`)."""
+    """Fixed random target: conv stack + one linear layer to `width` features."""
 
     channels: Sequence[int] = (32, 64, 64)
     width: int = 512
 
     @nn.compact
     def __call__(self, x):
-        return _dense(self.width)(AtariTorso(self.channels, forward_only=True, name=_TORSO)(x))
+        return _dense(self.width)(AtariTorso(self.channels, name=_TORSO)(x))
 
 
 class AtariPredictor(nn.Module):
@@ -110,12 +107,10 @@ class AtariPredictor(nn.Module):
 
     channels: Sequence[int] = (32, 64, 64)
     width: int = 512
-    forward_only: bool = False
-    """`PatchConv.forward_only`: True for a twin that only scores (same parameters)."""
 
     @nn.compact
     def __call__(self, x):
-        x = AtariTorso(self.channels, self.forward_only, name=_TORSO)(x)
+        x = AtariTorso(self.channels, name=_TORSO)(x)
         x = nn.relu(_dense(self.width)(x))
         x = nn.relu(_dense(self.width)(x))
         return _dense(self.width)(x)
@@ -154,10 +149,6 @@ class PatchConv(nn.Module):
     features: int
     kernel: int
     stride: int
-    forward_only: bool = False
-    """Use XLA's convolution on the CPU too: faster where nothing is differentiated (the policy's
-    rollout steps, the fixed RND target, the predictor's scores); keep False in a network that is
-    trained, whose kernel gradient the patch matmul computes fast."""
 
     @nn.compact
     def __call__(self, x):
@@ -166,7 +157,7 @@ class PatchConv(nn.Module):
         kernel = self.param("kernel", _ORTHO, (k, k, c, self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
         ho, wo = (h - k) // s + 1, (w - k) // s + 1
-        if self.forward_only or jax.default_backend() != "cpu":
+        if jax.default_backend() != "cpu":
             # Accelerators have fast convolutions (cuDNN): use the real one there.
             y = jax.lax.conv_general_dilated(
                 x.reshape((-1, h, w, c)), kernel, (s, s), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
@@ -185,8 +176,8 @@ class PatchConv(nn.Module):
         return patches @ kernel.reshape(k * k * c, self.features) + bias
 
 
-def _conv(c: int, k: int, s: int, forward_only: bool = False) -> nn.Module:
-    return PatchConv(c, k, s, forward_only)
+def _conv(c: int, k: int, s: int) -> nn.Module:
+    return PatchConv(c, k, s)
 
 
 class _Heads(nn.Module):
@@ -210,8 +201,6 @@ class NatureCNNPolicy(nn.Module):
 
     num_actions: int
     hidden: int = 512
-    forward_only: bool = False
-    """`PatchConv.forward_only`: True for the twin that acts (same parameters)."""
 
     def initial_carry(self, batch: int):
         return jnp.zeros((batch, 1), jnp.float32)
@@ -220,7 +209,7 @@ class NatureCNNPolicy(nn.Module):
     def __call__(self, carry, obs, first):
         x = _frames(obs)
         for c, k, s in ((32, 8, 4), (64, 4, 2), (64, 3, 1)):
-            x = nn.relu(_conv(c, k, s, self.forward_only)(x))
+            x = nn.relu(_conv(c, k, s)(x))
         x = x.reshape(x.shape[:-3] + (-1,))
         x = nn.relu(_dense(self.hidden)(x))
         return (carry,) + _Heads(self.num_actions)(x)
@@ -262,8 +251,6 @@ class LSTMPolicy(nn.Module):
 
     num_actions: int
     hidden: int = 512
-    forward_only: bool = False
-    """`PatchConv.forward_only`: True for the twin that acts (same parameters)."""
 
     def initial_carry(self, batch: int):
         z = jnp.zeros((batch, self.hidden), jnp.float32)
@@ -273,7 +260,7 @@ class LSTMPolicy(nn.Module):
     def __call__(self, carry, obs, first):
         x = _frames(obs)
         for c, k, s in ((16, 8, 4), (32, 4, 2)):
-            x = nn.relu(_conv(c, k, s, self.forward_only)(x))
+            x = nn.relu(_conv(c, k, s)(x))
         x = x.reshape(x.shape[:-3] + (-1,))
         x = nn.relu(_dense(self.hidden)(x))
         carry, y = _ResetLSTM(self.hidden)(carry, x, first)
@@ -347,15 +334,12 @@ GRID_POLICIES = ("grid", "grid-lstm")
 """Policies on MiniGrid's view (the others take Atari frames)."""
 
 
-def make_policy(kind: str, num_actions: int, hidden: int, forward_only: bool = False) -> nn.Module:
-    """`cnn` or `lstm` (Atari) or `grid` / `grid-lstm` (MiniGrid): PPOConfig.policy.
-
-    `forward_only`: the twin that acts, with the same parameters; the Atari policies then run
-    XLA's convolution (`PatchConv.forward_only`), the MiniGrid ones are unchanged."""
+def make_policy(kind: str, num_actions: int, hidden: int) -> nn.Module:
+    """`cnn` or `lstm` (Atari) or `grid` / `grid-lstm` (MiniGrid): PPOConfig.policy."""
     if kind == "cnn":
-        return NatureCNNPolicy(num_actions, hidden, forward_only)
+        return NatureCNNPolicy(num_actions, hidden)
     if kind == "lstm":
-        return LSTMPolicy(num_actions, hidden, forward_only)
+        return LSTMPolicy(num_actions, hidden)
     if kind == "grid":
         return GridPolicy(num_actions, hidden)
     if kind == "grid-lstm":

@@ -220,8 +220,6 @@ class Trainer:
         self.S, self.N, self.T = cfg.num_seeds, cfg.env.num_envs, cfg.rollout_len
         self.pool = envs.make_pool(cfg.env, self.S * self.N, cfg.seed)
         self.policy = nets.make_policy(cfg.ppo.policy, self.pool.num_actions, cfg.ppo.hidden)
-        # The same network for the forward-only calls (acting, the last value): XLA's convolution.
-        self.policy_act = nets.make_policy(cfg.ppo.policy, self.pool.num_actions, cfg.ppo.hidden, forward_only=True)
         self.policy_opt = ppo.make_optimizer(cfg.ppo.lr, cfg.ppo.max_grad_norm)
         self.curiosity = curiosity.make(cfg, self.pool.obs_shape)
         self.frames_per_iter = self.T * self.N * cfg.env.frames_per_step
@@ -318,7 +316,7 @@ class Trainer:
     # ---- one iteration ------------------------------------------------------------------------
 
     def _act(self, agent: Agent, obs, first, key):
-        carry, logits, v_ext, v_int = self.policy_act.apply(agent.policy, agent.carry, obs[None], first[None])
+        carry, logits, v_ext, v_int = self.policy.apply(agent.policy, agent.carry, obs[None], first[None])
         action = jax.random.categorical(key, logits[0])
         logp = jax.nn.log_softmax(logits[0])[jnp.arange(self.N), action]
         return carry, action, logp, v_ext[0], v_int[0]
@@ -385,7 +383,7 @@ class Trainer:
         def gae(c):
             agent, traj = c["agent"], c["traj"]
             # Value of the observation after the rollout.
-            _, _, last_v_ext, last_v_int = self.policy_act.apply(agent.policy, agent.carry, c["last_obs"][None],
+            _, _, last_v_ext, last_v_int = self.policy.apply(agent.policy, agent.carry, c["last_obs"][None],
                                                              c["last_first"][None])
             adv, ret_ext, ret_int = advantages(p, traj, c["scored"].reward, last_v_ext[0], last_v_int[0], cur.intrinsic)
             batch = ppo.Batch(obs=traj.obs, first=traj.first, actions=traj.action, logp=traj.logp, advantages=adv,

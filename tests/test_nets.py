@@ -39,27 +39,6 @@ def test_patch_conv_accelerator_path_gives_the_same_result(monkeypatch):
     np.testing.assert_allclose(conv.apply(params, x), y_cpu, rtol=1e-4, atol=1e-4)
 
 
-def test_forward_only_twins_compute_the_same_networks():
-    """The acting policy and the scoring predictor (XLA's convolution on the CPU) give what the
-    trained networks (the patch matmul) give, with the same parameters."""
-    rng = np.random.default_rng(0)
-    obs = jnp.asarray(rng.integers(0, 256, (3, 2, 4, 84, 84)), jnp.uint8)
-    first = jnp.zeros((3, 2), bool).at[0].set(True)
-    for kind in ("lstm",):  # the cnn policy takes the same path (nets._conv)
-        pol, twin = nets.make_policy(kind, 6, 32), nets.make_policy(kind, 6, 32, forward_only=True)
-        carry = pol.initial_carry(2)
-        params = pol.init(jax.random.PRNGKey(0), carry, obs, first)
-        for a, b in zip(pol.apply(params, carry, obs, first)[1:], twin.apply(params, carry, obs, first)[1:]):
-            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
-    from farc_jax import ltm
-
-    spec = ltm.atari_spec((4, 8, 8), 16)
-    x = jnp.asarray(rng.standard_normal((5, 84, 84, 1)), jnp.float32)
-    p = spec.init(jax.random.PRNGKey(1))
-    np.testing.assert_allclose(spec.score_apply(p, x), spec.apply(p, x), rtol=1e-4, atol=1e-5)
-    assert spec.score_apply is not spec.apply
-
-
 class _ConvTorso(nn.Module):
     """RND's conv stack written with flax's own convolution: the reference for `nets.AtariTorso`."""
 

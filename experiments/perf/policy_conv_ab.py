@@ -17,6 +17,9 @@ Timings per variant, alternated round by round, minimum and median of the rounds
            of a loss on logits and values; skipped for xla unless --with-xla-update);
   forward_1024: the policy on all 1024 frames of a rollout at once (forward only, like the RND
            target's features and the predictor's scores).
+
+Alone, XLA's convolution ran the rollout's forward passes faster (docs/perf.md section 7); inside
+the trainer the same change made full-net RND 1.18x slower, so the trainer keeps the patch matmul.
 """
 
 import json
