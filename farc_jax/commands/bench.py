@@ -61,8 +61,10 @@ class BenchConfig:
     """Timed iterations per method in each round (after one warm-up call that compiles)."""
     rounds: int = 5
     """Rounds of the round robin (every method runs `iterations` calls per round)."""
-    phases: bool = True
-    """Also time each phase of an iteration on its own and count its FLOPs (the roofline)."""
+    phase_methods: tuple[str, ...] = ("ppo", "rnd")
+    """Methods whose iteration is also split into phases, each timed and counted on its own (the
+    roofline). FAR is left out by default: jitted alone, a phase cannot update the LTM in place, so
+    at 800 slots its copies of the LTM exceed a 24 GB machine (add far with a smaller --capacity)."""
     env_steps: int = 512
     """Random-action steps per env for the environment ceiling."""
     ltm_capacities: tuple[int, ...] = (100, 400, 800, 1600)
@@ -304,8 +306,8 @@ def time_trainers(cfg: BenchConfig) -> dict:
             print(f"  round {r + 1}/{cfg.rounds}: " + ", ".join(
                 f"{m} {np.median(got[m]['times']):.2f} s" for m in methods) + f"  (load {os.getloadavg()[0]:.2f})", flush=True)
         phases = {}
-        if cfg.phases:
-            for m in methods:
+        if cfg.phase_methods:
+            for m in [m for m in methods if m in cfg.phase_methods]:
                 print(f"bench: {m} phases", flush=True)
                 workers[m][1].send(("phases", 2))
                 phases[m] = _recv(workers[m][0], workers[m][1], m)
