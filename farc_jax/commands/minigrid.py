@@ -324,7 +324,7 @@ def write_search_table(folder: Path) -> Path:
         w.writeheader()
         w.writerows(rows)
     cols = ["name"] + [k for k in SEARCH_KNOBS if len({str(r[k]) for r in rows}) > 1] + [
-        "steps_per_seed", "seeds", "wall_s", "return_tail", "return_tail_per_seed", "goal_return_sum_per_seed"]
+        "steps_per_seed", "seeds", "finished", "wall_s", "return_tail", "return_tail_per_seed", "goal_return_sum_per_seed"]
     same = {k: rows[0][k] for k in SEARCH_KNOBS if len({str(r[k]) for r in rows}) == 1}
     lines = [f"# Search: {folder}", "",
              f"Score: mean episodic return over the last {SEARCH_TAIL:.0%} of each run's steps, per seed, then over seeds.",
