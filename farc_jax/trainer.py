@@ -15,6 +15,7 @@ One iteration, top to bottom (`Trainer._iteration`):
 5. the method's predictor update and observation statistics;
 6. metrics (`Metrics`: typed fields, each with one declared reduction, reduced once over the
    iterations of a call).
+Steps 2 to 6 are `Trainer.learn_phases` (one function per phase, in order; `farc bench` times them).
 Seeds: the agent is vmapped over a leading seed axis; the envs of all seeds form one pool (envpool's
 XLA step cannot be vmapped).
 """
