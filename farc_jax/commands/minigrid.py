@@ -267,9 +267,9 @@ def _last_quarter(rows: list[dict], gamma: str) -> dict:
 # A search over configurations (experiments/sweeps/minigrid_search.toml)
 # ----------------------------------------------------------------------------------------------
 
-SEARCH_KNOBS = ("ppo.policy", "ppo.hidden", "env.num_envs", "env.num_levels", "rollout_len", "ppo.lr", "ppo.clip_eps",
-                "ppo.ent_coef", "ppo.vf_coef", "ppo.max_grad_norm", "ppo.ext_adv_coef", "ppo.int_adv_coef",
-                "ppo.int_episodic", "count.gamma")
+SEARCH_KNOBS = ("ppo.policy", "ppo.hidden", "env.num_envs", "env.num_levels", "rollout_len", "ppo.lr",
+                "ppo.clip_eps", "ppo.ent_coef", "ppo.vf_coef", "ppo.max_grad_norm", "ppo.ext_adv_coef",
+                "ppo.int_adv_coef", "ppo.int_episodic", "count.gamma")
 """The settings a search varies, shown per configuration in search.csv / search.md."""
 SEARCH_TAIL = 0.1
 """The score of a configuration: mean episodic return over the last 10% of its steps."""
