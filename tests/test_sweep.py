@@ -70,7 +70,8 @@ def test_all_shipped_specs_expand():
     assert counts["smoke"] >= 2 and counts["first_obs"] == 6 and counts["checkpoint_probe"] == 2
     # The MiniGrid search: at least 8 count-based configurations, each 2 seeds in one process.
     search = load_spec(SWEEPS / "minigrid_search.toml").runs
-    assert len(search) >= 8 and all(r.method == "count" and r.seeds == (0, 1) for r in search)
+    assert len(search) >= 8 and all(r.seeds == (0, 1) for r in search)
+    assert sum(r.method == "count" for r in search) >= 8
 
 
 def test_grid_tags_duplicates_and_flags():

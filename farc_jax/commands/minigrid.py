@@ -267,7 +267,7 @@ def _last_quarter(rows: list[dict], gamma: str) -> dict:
 # A search over configurations (experiments/sweeps/minigrid_search.toml)
 # ----------------------------------------------------------------------------------------------
 
-SEARCH_KNOBS = ("ppo.policy", "ppo.hidden", "env.num_envs", "env.num_levels", "rollout_len", "ppo.lr",
+SEARCH_KNOBS = ("method", "ppo.policy", "ppo.hidden", "env.num_envs", "env.num_levels", "rollout_len", "ppo.lr",
                 "ppo.clip_eps", "ppo.ent_coef", "ppo.vf_coef", "ppo.max_grad_norm", "ppo.ext_adv_coef",
                 "ppo.int_adv_coef", "ppo.int_episodic", "count.gamma")
 """The settings a search varies, shown per configuration in search.csv / search.md."""
