@@ -281,14 +281,17 @@ def _knob(cfg: dict, dotted: str):
     return cfg
 
 
-def search_row(run_dir: Path, tail: float = SEARCH_TAIL) -> dict:
-    """One configuration's settings and returns (per seed and mean) from its run directory.
+def search_row(run_dir: Path, tail: float = SEARCH_TAIL) -> dict | None:
+    """One configuration's settings and returns (per seed and mean) from its run directory (None
+    before its first metric line).
 
     `return_tail`: episodic return averaged over the episodes that ended in the last `tail` of the
     steps, per seed, then over seeds. `goal_return_sum`: every episode's return summed (about the
     number of goals reached, each worth 0.1-1)."""
     cfg = json.loads((run_dir / "config.json").read_text())
     rows = read_jsonl(run_dir / "metrics.jsonl")
+    if not rows:
+        return None  # started, no metric line yet
     top = max(r["step"] for r in rows)
     seeds = sorted({r["seed"] for r in rows})
     tail_ret, total = [], []
@@ -316,7 +319,9 @@ def write_search_table(folder: Path) -> Path:
     dirs = sorted(p for p in folder.iterdir() if (p / "metrics.jsonl").exists() and (p / "config.json").exists())
     if not dirs:
         raise ConfigError(f"no run directories with metrics.jsonl under {folder}.")
-    rows = [search_row(p) for p in dirs]
+    rows = [r for r in map(search_row, dirs) if r is not None]
+    if not rows:
+        raise ConfigError(f"no run under {folder} has written a metric line yet.")
     rows.sort(key=lambda r: -r["return_tail"] if math.isfinite(r["return_tail"]) else math.inf)
     fields = list(rows[0])
     with open(folder / "search.csv", "w", newline="") as f:
