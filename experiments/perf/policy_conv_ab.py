@@ -83,7 +83,7 @@ def _patch_conv(x, kernel, s):
     blocks = [xb[..., i : i + ho, j : j + wo, :, :, :] for i in range(k // s) for j in range(k // s)]
     patches = jnp.stack(blocks, axis=-4).reshape(tuple(lead) + (ho, wo, k // s, k // s, s, s, c))
     patches = jnp.moveaxis(patches, -3, -4).reshape(tuple(lead) + (ho, wo, k * k * c))
-    return patches @ kernel.reshape(k * k * c, -1)
+    return patches.astype(kernel.dtype) @ kernel.reshape(k * k * c, -1)
 
 
 def _xla_conv(x, kernel, s):
@@ -129,23 +129,13 @@ class HybridConv(nn.Module):
 
 def conv_with(conv, x):
     k, s, mode, first = conv.kernel, conv.stride, conv.mode, conv.first
-    *lead, h, w, c = x.shape
-    kernel = conv.param("kernel", nets._ORTHO, (k, k, c, conv.features))
+    kernel = conv.param("kernel", nets._ORTHO, (k, k, x.shape[-1], conv.features))
     bias = conv.param("bias", nn.initializers.zeros, (conv.features,))
     if mode == "xla":
         xf = x.astype(jnp.float32) / (255.0 if first and x.dtype == jnp.uint8 else 1.0)
-        y = jax.lax.conv_general_dilated(xf.reshape((-1, h, w, c)), kernel, (s, s), "VALID",
-                                         dimension_numbers=("NHWC", "HWIO", "NHWC"))
-        return y.reshape(tuple(lead) + y.shape[1:]) + bias
+        return _xla_conv(xf, kernel, s) + bias
     # uint8 patches, as PatchConv takes them, converted to float only as the matmul's input.
-    ho, wo = (h - k) // s + 1, (w - k) // s + 1
-    hb, wb = ho - 1 + k // s, wo - 1 + k // s
-    xb = x[..., : hb * s, : wb * s, :].reshape(tuple(lead) + (hb, s, wb, s, c))
-    xb = jnp.moveaxis(xb, -4, -3)
-    blocks = [xb[..., i : i + ho, j : j + wo, :, :, :] for i in range(k // s) for j in range(k // s)]
-    patches = jnp.stack(blocks, axis=-4).reshape(tuple(lead) + (ho, wo, k // s, k // s, s, s, c))
-    patches = jnp.moveaxis(patches, -3, -4).reshape(tuple(lead) + (ho, wo, k * k * c))
-    return patches.astype(jnp.float32) @ (kernel.reshape(k * k * c, conv.features) / 255.0) + bias
+    return _patch_conv(x, kernel / 255.0, s) + bias
 
 
 def main() -> None:
