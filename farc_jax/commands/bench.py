@@ -159,22 +159,20 @@ def matmul_peak(n: int = 2048, repeats: int = 5) -> dict:
     return {"n": n, "gflop_per_s": 2 * n**3 / best / 1e9}
 
 
-def _flops(fn, *args) -> float:
-    """XLA's FLOP count of the compiled `fn(*args)` (each loop body counted once)."""
-    cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+def _time_and_flops(fn, arg, repeats: int) -> tuple[float, float, object]:
+    """Compile `fn(arg)` once; its median time over `repeats` calls (after a first one), XLA's FLOP
+    count of the compiled program (each loop body counted once) and the first call's result."""
+    compiled = jax.jit(fn).lower(arg).compile()
+    cost = compiled.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    return math.nan if cost is None else float(cost.get("flops", 0.0))  # no "flops": nothing to count
-
-
-def _median_time(fn, arg, repeats: int) -> float:
-    out = fn(arg)  # compiles
-    jax.block_until_ready(out)
+    flops = math.nan if cost is None else float(cost.get("flops", 0.0))  # no "flops": nothing to count
+    out = jax.block_until_ready(compiled(arg))
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
-        jax.block_until_ready(fn(arg))
+        jax.block_until_ready(compiled(arg))
         times.append(time.perf_counter() - t)
-    return float(np.median(times))
+    return float(np.median(times)), flops, out
 
 
 def phase_split(trainer, holder: list, repeats: int = 2) -> dict:
@@ -194,19 +192,17 @@ def phase_split(trainer, holder: list, repeats: int = 2) -> dict:
     cfg = trainer.cfg
     loops = cfg.ppo.num_epochs * cfg.ppo.num_minibatches
     trips = {"rollout": trainer.T, "ppo epochs": loops, "curiosity update": loops}
-    rollout = jax.jit(trainer._rollout)
-    out = {"rollout": {"s": _median_time(rollout, state, repeats), "gflop": _flops(trainer._rollout, state) * trainer.T / 1e9}}
-    agent, env, handle, traj, start_carry = rollout(state)
+    seconds, flops, (agent, env, handle, traj, start_carry) = _time_and_flops(trainer._rollout, state, repeats)
+    out = {"rollout": {"s": seconds, "gflop": flops * trainer.T / 1e9}}
     iteration = jnp.broadcast_to(state.iteration, (trainer.S,))
     del state
     c = dict(agent=agent, traj=traj, start_carry=start_carry, last_obs=trainer._per_seed(env.obs),
              last_first=trainer._per_seed(env.first), iteration=iteration)
     del agent
     for name, phase in trainer.learn_phases():
-        f = _new_values(trainer._over_seeds(phase))
-        jf = jax.jit(f)
-        out[name] = {"s": _median_time(jf, c, repeats), "gflop": _flops(f, c) * trips.get(name, 1) / 1e9}
-        c = {**c, **jf(c)}
+        seconds, flops, new = _time_and_flops(_new_values(trainer._over_seeds(phase)), c, repeats)
+        out[name] = {"s": seconds, "gflop": flops * trips.get(name, 1) / 1e9}
+        c = {**c, **new}
         if "cstate" in c and name == "score":
             # The scored curiosity state replaces the agent's (whose LTM would otherwise be held twice);
             # no later phase reads the agent's own curiosity state.
