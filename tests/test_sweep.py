@@ -13,14 +13,18 @@ from farc_jax.commands.sweep import SpecError, expand, load_spec, run_local, run
 
 SWEEPS = Path(__file__).resolve().parents[1] / "experiments" / "sweeps"
 
-# A stand-in for `farc train`: records its arguments, fails for Breakout, else marks the run done.
-FAKE_TRAIN = """
+# The start of every stand-in for `farc train`: make the run directory and record the arguments.
+RECORD_CALL = """
 import json, pathlib, sys
 a = sys.argv[1:]
 d = pathlib.Path(a[a.index('--run-dir') + 1]) / a[a.index('--name') + 1]
 d.mkdir(parents=True, exist_ok=True)
 with open(d / 'calls.jsonl', 'a') as f:
     f.write(json.dumps(a) + '\\n')
+"""
+
+# A stand-in for `farc train`: records its arguments, fails for Breakout, else marks the run done.
+FAKE_TRAIN = RECORD_CALL + """
 print('training', d.name)
 if 'Breakout' in d.name:
     raise SystemExit(3)
@@ -234,13 +238,7 @@ def test_a_hanging_run_is_stopped_at_the_time_limit(tmp_path):
 
 # A stand-in for `farc train` whose first launch writes a checkpoint and exits as the hang watchdog
 # does; the resumed launch finishes. A run whose name has "always" hangs every time.
-HANG_TRAIN = """
-import json, pathlib, sys
-a = sys.argv[1:]
-d = pathlib.Path(a[a.index('--run-dir') + 1]) / a[a.index('--name') + 1]
-d.mkdir(parents=True, exist_ok=True)
-with open(d / 'calls.jsonl', 'a') as f:
-    f.write(json.dumps(a) + '\\n')
+HANG_TRAIN = RECORD_CALL + """
 if '--resume' not in a or 'always' in d.name:
     (d / 'checkpoints' / '2').mkdir(parents=True, exist_ok=True)
     raise SystemExit(75)
