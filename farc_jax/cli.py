@@ -14,6 +14,7 @@ COMMANDS = {
     "toy": ("farc_jax.commands.toy", "grid-toy forgetting experiment (paper Fig. 2)"),
     "rooms": ("farc_jax.commands.rooms", "heterogeneous rooms toy: RND vs FARCuriosity forgetting and fragment quality"),
     "minigrid": ("farc_jax.commands.minigrid", "decaying visit counts on MiniGrid MultiRoom (paper Fig. 3)"),
+    "minigrid-far": ("farc_jax.commands.minigrid_far", "PPO vs RND vs FARCuriosity on MiniGrid MultiRoom"),
     "sweep": ("farc_jax.commands.sweep", "expand a sweep spec into runs and launch them locally or on SLURM"),
     "report": ("farc_jax.commands.report", "tables and figures of the paper from run directories"),
     "bench": ("farc_jax.commands.bench", "throughput, FAR overhead and LTM cost benchmarks"),

@@ -287,8 +287,6 @@ class TrainConfig:
         _check(self.method in METHODS, f"method must be one of {', '.join(METHODS)}, got {self.method!r}.")
         _check(self.env.suite in ("atari", "minigrid"), f"env.suite must be atari or minigrid, got {self.env.suite!r}.")
         if self.env.suite == "minigrid":
-            _check(self.method in ("ppo", "count"),
-                   f"method {self.method} needs Atari frames; on MiniGrid use ppo or count.")
             _check(self.ppo.policy in ("grid", "grid-lstm"),
                    f"MiniGrid needs ppo.policy grid or grid-lstm, got {self.ppo.policy!r}.")
             _check(self.env.minigrid_backend in ("jax", "envpool"),
@@ -424,6 +422,9 @@ def _minigrid() -> TrainConfig:
             vf_coef=0.5, gamma_ext=0.99, gamma_int=0.99, int_episodic=False, ext_adv_coef=2.0, int_adv_coef=0.2,
         ),
         count=CountConfig(gamma=1.0, table_size=1 << 21),
+        # RND and FAR on the one-hot view (dense nets, docs/minigrid.md); an LTM of 128 slots.
+        rnd=RNDConfig(width=64),
+        far=FARConfig(capacity=128),
         total_frames=10_000_000,
         iters_per_call=8,
         log_every=2,
@@ -455,6 +456,8 @@ def _minigrid_test() -> TrainConfig:
         env=replace(cfg.env, game="MiniGrid-MultiRoom-N2-S4-v0", num_envs=4, num_levels=64),
         ppo=replace(cfg.ppo, hidden=16, num_minibatches=2, num_epochs=1),
         count=CountConfig(table_size=1 << 12),
+        rnd=RNDConfig(width=16, init_norm_rollouts=1),
+        far=FARConfig(capacity=8),
         rollout_len=8,
         total_frames=4 * 8 * 2,
         iters_per_call=1,

@@ -84,9 +84,17 @@ class NoCuriosity:
     intrinsic = False
     loss_keys = POLICY_LOSSES
     obs_norm_steps = 0
+    input_shape: tuple[int, ...] = (84, 84, 1)
+    """Shape of one RND input (`Agent.obs_rms`). Methods without a target keep Atari's, unused, so
+    their checkpoints keep the tree they always had."""
 
     def __init__(self, cfg: TrainConfig, obs_shape: tuple[int, ...]):
         self.cfg = cfg
+
+    def encode(self, obs):
+        """RND's input of observations [..., *obs_shape] uint8 -> [..., *input_shape] float32 (before
+        normalization): Atari's last frame, channels last; MiniGrid's one-hot view."""
+        return nets.rnd_input(obs)
 
     def init_target(self, key):
         return {}
@@ -116,9 +124,12 @@ class NoCuriosity:
 
 
 def predictor_spec(cfg: TrainConfig) -> ltm_lib.ModuleSpec:
-    """RND's conv predictor as an LTM module (`ltm.atari_spec`: `nets.AtariPredictor` on
-    [B, 84, 84, 1] inputs, Adam with lr `rnd.lr` after the policy's gradient-norm clip). RND uses one
-    such module, FAR an LTM of them."""
+    """RND's predictor as an LTM module, Adam with lr `rnd.lr` after the policy's gradient-norm clip:
+    on Atari the conv predictor (`ltm.atari_spec`: `nets.AtariPredictor` on [B, 84, 84, 1]), on
+    MiniGrid the dense one (`ltm.grid_spec`: `nets.GridPredictor` on the [B, 980] one-hot view). RND
+    uses one such module, FAR an LTM of them."""
+    if cfg.env.suite == "minigrid":
+        return ltm_lib.grid_spec(cfg.rnd.width, cfg.rnd.lr, cfg.ppo.max_grad_norm, storage_dtype=cfg.far.storage_dtype)
     return ltm_lib.atari_spec(cfg.rnd.channels, cfg.rnd.width, cfg.rnd.lr, cfg.ppo.max_grad_norm,
                               storage_dtype=cfg.far.storage_dtype)
 
@@ -146,29 +157,43 @@ def rnd_subset_loss(apply, params, x_flat, phi_flat, rows) -> jax.Array:
 
 
 class _TargetCuriosity(NoCuriosity):
-    """A method with the shared fixed random target on RND's input (RND and FAR)."""
+    """A method with the shared fixed random target on RND's input (RND and FAR).
+
+    The input and the nets follow the suite. Atari: the last frame [84, 84, 1] and RND's conv nets.
+    MiniGrid: the one-hot view [980] (`nets.grid_one_hot`) and dense nets (`nets.GridTarget`,
+    `nets.GridPredictor`); the one-hot code is the exact content and position of every cell, which
+    is what makes a view new, and a 7x7 view is too small for RND's strided convolutions. Either
+    way the input is normalized per dimension by the running statistics and clipped (RND's rule)."""
 
     intrinsic = True
     loss_keys = POLICY_LOSSES + ("value_loss_int", "intrinsic_reward", "predictor_loss")
 
     def __init__(self, cfg: TrainConfig, obs_shape: tuple[int, ...]):
         super().__init__(cfg, obs_shape)
-        self.target = nets.AtariTarget(tuple(cfg.rnd.channels), cfg.rnd.width)
+        self.grid = cfg.env.suite == "minigrid"
+        if self.grid:
+            self.target = nets.GridTarget(cfg.rnd.width)
+            self.input_shape = (nets.GRID_INPUT,)
+        else:
+            self.target = nets.AtariTarget(tuple(cfg.rnd.channels), cfg.rnd.width)
         self.obs_norm_steps = cfg.rnd.init_norm_rollouts * cfg.rollout_len
 
+    def encode(self, obs):
+        return nets.grid_one_hot(obs) if self.grid else nets.rnd_input(obs)
+
     def init_target(self, key):
-        return self.target.init(key, jnp.zeros((1, 84, 84, 1)))
+        return self.target.init(key, jnp.zeros((1,) + self.input_shape))
 
     def features(self, target, obs_rms, next_obs):
-        """x = RND's normalized input [T, N, 84, 84, 1], phi = target(x) [T, N, F]: the one call
+        """x = RND's normalized input [T, N, *input_shape], phi = target(x) [T, N, F]: the one call
         of the target per iteration."""
-        x = obs_rms.normalize(nets.rnd_input(next_obs), self.cfg.rnd.obs_clip)
+        x = obs_rms.normalize(self.encode(next_obs), self.cfg.rnd.obs_clip)
         t, n = x.shape[:2]
         phi = self.target.apply(target, x.reshape((t * n,) + x.shape[2:])).reshape(t, n, -1)
         return x, phi
 
     def update_obs_stats(self, obs_rms, next_obs):
-        return obs_rms.update(nets.rnd_input(next_obs))
+        return obs_rms.update(self.encode(next_obs))
 
 
 @struct.dataclass

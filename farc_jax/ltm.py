@@ -87,6 +87,17 @@ def atari_spec(
     return ModuleSpec(init=lambda k: model.init(k, dummy), apply=model.apply, optimizer=opt, storage_dtype=storage_dtype)
 
 
+def grid_spec(width: int = 64, lr: float = 1e-4, max_grad_norm: float = 0.0, storage_dtype: str = "float32") -> ModuleSpec:
+    """RND's predictor on MiniGrid (nets.GridPredictor) on [B, 980] one-hot views, Adam with optional
+    clipping."""
+    model = nets.GridPredictor(width=width)
+    dummy = jnp.zeros((1, nets.GRID_INPUT), jnp.float32)
+    opt = optax.adam(lr)
+    if max_grad_norm > 0:
+        opt = optax.chain(optax.clip_by_global_norm(max_grad_norm), opt)
+    return ModuleSpec(init=lambda k: model.init(k, dummy), apply=model.apply, optimizer=opt, storage_dtype=storage_dtype)
+
+
 @struct.dataclass
 class LTM:
     params: Params
@@ -330,6 +341,7 @@ __all__ = [
     "best_key",
     "fresh_modules",
     "gather",
+    "grid_spec",
     "init",
     "mlp_spec",
     "n_live",

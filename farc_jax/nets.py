@@ -278,6 +278,39 @@ def grid_one_hot(obs: jnp.ndarray) -> jnp.ndarray:
     return x.reshape(x.shape[:-3] + (-1,))
 
 
+GRID_INPUT = 7 * 7 * sum(GRID_CHANNELS)
+"""Width of the one-hot view (980): the RND input on MiniGrid."""
+
+
+class GridTarget(nn.Module):
+    """RND's fixed random target on MiniGrid: the normalized one-hot view [B, 980] -> two leaky-ReLU
+    layers of `width` -> a linear layer to `width` features (the Atari target's conv stack + linear
+    layer, with dense layers for the 7x7 view)."""
+
+    width: int = 64
+
+    @nn.compact
+    def __call__(self, x):
+        for _ in range(2):
+            x = nn.leaky_relu(_dense(self.width)(x))
+        return _dense(self.width)(x)
+
+
+class GridPredictor(nn.Module):
+    """RND's trained predictor on MiniGrid: the target's two layers + three linear layers (ReLU
+    between), as `AtariPredictor` adds them to the conv stack."""
+
+    width: int = 64
+
+    @nn.compact
+    def __call__(self, x):
+        for _ in range(2):
+            x = nn.leaky_relu(_dense(self.width)(x))
+        for _ in range(2):
+            x = nn.relu(_dense(self.width)(x))
+        return _dense(self.width)(x)
+
+
 class GridPolicy(nn.Module):
     """MiniGrid's policy: the one-hot 7x7x3 view, two ReLU layers of `hidden`, then the heads.
 

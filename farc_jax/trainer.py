@@ -55,7 +55,7 @@ class Agent:
     curiosity: Any
     """The method's state: () for ppo, `RNDState`, `FARCurState` or `CountState`."""
     obs_rms: RunningMeanStd
-    """Per-pixel statistics of the RND input ([84, 84, 1])."""
+    """Per-dimension statistics of the RND input (Atari [84, 84, 1], MiniGrid [980])."""
     rew_filter: jax.Array
     """[N] RND's discounted forward filter of raw intrinsic rewards, per env, carried over rollouts."""
     carry: Any
@@ -280,7 +280,7 @@ class Trainer:
         carry = self.policy.initial_carry(self.N)
         first = jnp.ones((1, self.N), bool)
         params = self.policy.init(k_pol, carry, obs0[None], first)
-        rms = RunningMeanStd.create((84, 84, 1))
+        rms = RunningMeanStd.create(self.curiosity.input_shape)
         target = self.curiosity.init_target(k_tgt)
         return Agent(
             policy=params,
@@ -304,7 +304,7 @@ class Trainer:
             handle, env, rms = c
             actions = jax.vmap(lambda ki: jax.random.randint(ki, (self.N,), 0, self.pool.num_actions))(k).reshape(-1)
             handle, env, _ = self.pool.step(handle, env, actions)
-            x = self._per_seed(nets.rnd_input(env.obs))
+            x = self._per_seed(self.curiosity.encode(env.obs))
             rms = self._over_seeds(lambda r, xi: r.update(xi))(rms, x)
             return (handle, env, rms), None
 

@@ -49,6 +49,19 @@ class RefLTM:
         return len(self.slots)
 
 
+def from_ltm(l) -> RefLTM:
+    """The reference's copy of a JAX LTM (`farc_jax.ltm.LTM`): its slots' statistics, keys and
+    bookkeeping (not the params)."""
+    slots = {}
+    for c in range(int(l.live.shape[0])):
+        slots[c] = Slot(
+            count=float(l.count[c]), mean=float(l.mean[c]), m2=float(l.m2[c]),
+            key=np.asarray(l.key[c], np.float64), key_valid=bool(l.key_valid[c]),
+            last_used=int(l.last_used[c]), parent=int(l.parent[c]), created=int(l.created[c]), live=bool(l.live[c]),
+        )
+    return RefLTM(slots=slots, clock=int(l.clock))
+
+
 def _unit(x) -> np.ndarray:
     x = np.asarray(x, np.float64)
     n = math.sqrt(float(np.dot(x, x)))

@@ -52,15 +52,7 @@ def make_stream(rng, T, N, protos, stay=0.9, noise=0.03, spike=25.0):
     return s.astype(np.float32), phi.astype(np.float32)
 
 
-def ref_from_jax(l: L.LTM) -> ref.RefLTM:
-    slots = {}
-    for c in range(l.capacity):
-        slots[c] = ref.Slot(
-            count=float(l.count[c]), mean=float(l.mean[c]), m2=float(l.m2[c]),
-            key=np.asarray(l.key[c], np.float64), key_valid=bool(l.key_valid[c]),
-            last_used=int(l.last_used[c]), parent=int(l.parent[c]), created=int(l.created[c]), live=bool(l.live[c]),
-        )
-    return ref.RefLTM(slots=slots, clock=int(l.clock))
+ref_from_jax = ref.from_ltm
 
 
 def assert_same_ltm(l: L.LTM, r: ref.RefLTM):

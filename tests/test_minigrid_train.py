@@ -82,8 +82,6 @@ def test_decay_keeps_the_first_observation_rewarding():
 
 
 def test_minigrid_config_errors():
-    with pytest.raises(ConfigError, match="needs Atari frames"):
-        _cfg(method="far").validate()
     with pytest.raises(ConfigError, match="count.gamma"):
         _cfg(count=replace(preset("minigrid-test").count, gamma=1.5)).validate()
     bad = replace(preset("minigrid-test").env, game="MiniGrid-MultiRom-N6-v0")

@@ -12,14 +12,19 @@ import pytest
 
 from farc_jax import far, ltm, nets, ppo, rnd, trainer
 from farc_jax.config import PPOConfig, preset, replace
+import far_reference
 from np_reference import forward_filter as _np_forward_filter
 from np_reference import gae_loop
 from np_reference import merge as _np_merge
 from trainer_runs import run_calls
 
 
-def _cfg(method, **kw):
-    return replace(preset("test"), method=method, **kw)
+SUITES = {"atari": "test", "minigrid": "minigrid-test"}
+"""The tiny preset of each suite."""
+
+
+def _cfg(method, suite="atari", **kw):
+    return replace(preset(SUITES[suite]), method=method, **kw)
 
 
 def _split_iteration(tr, state):
@@ -36,9 +41,21 @@ def _seed0(tree):
     return jax.tree.map(lambda x: x[0], tree)
 
 
+def _np_rnd_input(cfg, obs):
+    """RND's input before normalization, in NumPy. Atari: the last frame of the stack, channels last
+    [..., 84, 84, 1]. MiniGrid: each cell's three codes one-hot (11 + 6 + 3), cells in row-major
+    order [..., 980]."""
+    obs = np.asarray(obs)
+    if cfg.env.suite == "minigrid":
+        parts = [np.eye(n, dtype=np.float32)[obs[..., i]] for i, n in enumerate(nets.GRID_CHANNELS)]
+        x = np.concatenate(parts, axis=-1)
+        return x.reshape(x.shape[:-3] + (-1,))
+    return obs[..., -1, :, :, None].astype(np.float32)
+
+
 def _rnd_inputs(tr, agent, next_obs):
     """The RND input and the shared target's features of next_obs [T, N, ...] for one seed's agent."""
-    x = agent.obs_rms.normalize(nets.rnd_input(next_obs), tr.cfg.rnd.obs_clip)
+    x = agent.obs_rms.normalize(jnp.asarray(_np_rnd_input(tr.cfg, next_obs)), tr.cfg.rnd.obs_clip)
     t, n = x.shape[:2]
     phi = tr.curiosity.target.apply(agent.target, x.reshape((t * n,) + x.shape[2:])).reshape(t, n, -1)
     return x, phi
@@ -242,10 +259,11 @@ def test_lstm_carry_matters_for_the_replay(lstm_one_minibatch):
 # ----------------------------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def rnd_trainer():
+@pytest.fixture(scope="module", params=list(SUITES))
+def rnd_trainer(request):
     # Every sample trains the predictor, at a high lr: its loss moves visibly within a few calls.
-    tr = trainer.make_train(_cfg("rnd", rnd=replace(preset("test").rnd, lr=1e-3, sample_share=1.0)))
+    base = preset(SUITES[request.param])
+    tr = trainer.make_train(_cfg("rnd", request.param, rnd=replace(base.rnd, lr=1e-3, sample_share=1.0)))
     yield tr
     tr.close()
 
@@ -271,12 +289,14 @@ def test_rnd_reward_statistics_equal_a_numpy_forward_filter(rnd_trainer):
     assert abs(var_raw - var) > 0.01 * var
 
 
-@pytest.fixture(scope="module")
-def far_trainer():
-    base = preset("test")
+@pytest.fixture(scope="module", params=list(SUITES))
+def far_trainer(request):
+    base = preset(SUITES[request.param])
     cfg = _cfg(
         "far",
-        env=replace(base.env, max_episode_steps=10),
+        request.param,
+        # Short Atari episodes, so that envs restart; MultiRoom-N2's episodes are at most 40 steps.
+        env=replace(base.env, max_episode_steps=10) if request.param == "atari" else base.env,
         far=replace(base.far, rho=1.0, psi=0.5, cos_skip=1.0, warmup=4),
     )
     tr, state, _ = run_calls(cfg, 3)  # envs spread over several modules
@@ -323,6 +343,21 @@ def test_far_reward_statistics_equal_a_numpy_forward_filter(far_trainer):
     decided, _, dec = far.decide(tr.cfg.far, tr.curiosity.spec, ltm0, a0.curiosity.far, jnp.asarray(surprisal), phi, k_score)
     dst, event = np.asarray(dec.dst), np.asarray(dec.event)
     assert (event != far.NONE).any(), "the fixture should have events in this rollout"
+    # ... and on these features (Atari's conv target, MiniGrid's dense one) the decision is the
+    # plain-Python reference's: every event, source and destination, the env's slots after the
+    # rollout, and the bookkeeping of every slot.
+    r_ltm = far_reference.from_ltm(ltm0)
+    r_slots, _, records, margin = far_reference.decide(tr.cfg.far, r_ltm, start.tolist(), np.asarray(a0.curiosity.far.events).tolist(),
+                                             surprisal.astype(np.float64), np.asarray(phi, np.float64))
+    assert margin > 1e-5, f"a float32 tie at a threshold ({margin}): change the fixture's seed"
+    records = np.asarray(records)
+    np.testing.assert_array_equal(event, records[..., 0])
+    np.testing.assert_array_equal(np.asarray(dec.src), records[..., 1])
+    np.testing.assert_array_equal(dst, records[..., 2])
+    np.testing.assert_array_equal(np.asarray(_seed0(learned.curiosity.far.slot)), r_slots)
+    for name in ("live", "key_valid", "last_used", "parent", "created", "count"):
+        np.testing.assert_array_equal(np.asarray(getattr(decided, name)),
+                                      [getattr(r_ltm.slots[c], name) for c in range(r_ltm.capacity)], err_msg=name)
     # The final pass: each sample under the module it belongs to.
     err = _errors_under(tr, decided, dst, x, phi)
     filt, filtered = _np_forward_filter(a0.rew_filter, err, gamma)

@@ -78,14 +78,19 @@ def run_config(args: MinigridArgs, gamma: str) -> TrainConfig:
 
 
 def run_one(args: MinigridArgs, gamma: str, log=print) -> Path:
-    """Train one configuration (or reuse / resume it); returns its run directory. A directory with
-    another config is refused (`run.config_change`); one that stopped before its first checkpoint
-    starts again."""
+    """Train one configuration (or reuse / resume it); returns its run directory."""
+    return train_or_reuse(run_config(args, gamma), label(gamma), args.restart, args.progress,
+                          f"{args.seeds} seeds x {args.steps:,} steps on {args.env_id}", log)
+
+
+def train_or_reuse(cfg: TrainConfig, tag: str, restart: bool, progress: bool, what: str, log=print) -> Path:
+    """Train `cfg` into its run directory, or reuse a finished run of it, or resume an interrupted
+    one; returns the directory. A directory with another config is refused (`run.config_change`);
+    one that stopped before its first checkpoint starts again. `tag` names the run in the log."""
     from .. import run
 
-    cfg = run_config(args, gamma)
     run_dir = run.run_path(cfg)
-    if args.restart and run_dir.exists():
+    if restart and run_dir.exists():
         shutil.rmtree(run_dir)
     if (run_dir / "config.json").exists():
         if run.config_change(run.saved_config(run_dir)[0], cfg):
@@ -94,17 +99,17 @@ def run_one(args: MinigridArgs, gamma: str, log=print) -> Path:
             )
         done = run_dir / "done.json"
         if done.exists() and json.loads(done.read_text())["frames"] >= cfg.total_frames:
-            log(f"{label(gamma)}: already done ({run_dir}).")
+            log(f"{tag}: already done ({run_dir}).")
             return run_dir
         done.unlink(missing_ok=True)  # a finished run asked for more steps continues from its last checkpoint
         if run.status(run_dir) == "resume":
-            log(f"{label(gamma)}: resuming {run_dir}.")
-            return run.train(cfg, "minigrid", resume=True, progress=args.progress, log=log, heartbeat_s=60.0)
+            log(f"{tag}: resuming {run_dir}.")
+            return run.train(cfg, "minigrid", resume=True, progress=progress, log=log, heartbeat_s=60.0)
         shutil.rmtree(run_dir)
-    log(f"{label(gamma)}: training {args.seeds} seeds x {args.steps:,} steps on {args.env_id} -> {run_dir}")
+    log(f"{tag}: training {what} -> {run_dir}")
     t0 = time.time()
-    out = run.train(cfg, "minigrid", progress=args.progress, log=log, heartbeat_s=60.0)
-    log(f"{label(gamma)}: {time.time() - t0:.0f} s")
+    out = run.train(cfg, "minigrid", progress=progress, log=log, heartbeat_s=60.0)
+    log(f"{tag}: {time.time() - t0:.0f} s")
     return out
 
 
@@ -152,18 +157,24 @@ def write_curves(path: Path, rows: list[dict]) -> None:
     tmp.replace(path)
 
 
-def _series(rows: list[dict], gamma: str, key: str, smooth: int):
-    """(steps, mean, lo, hi) over seeds of a trailing `smooth`-line moving average of `key`.
+def series(rows: list[dict], value: str, key: str, smooth: int, by: str = "gamma", scale_by_mean: bool = False):
+    """(steps, mean, lo, hi) over seeds of a trailing `smooth`-line moving average of `key`, over the
+    rows whose column `by` is `value`. `scale_by_mean`: each seed's curve divided by its mean over
+    training first (the paper's normalization of the first-observation reward, Figs. 1 and 5).
 
     Lines without a value (no episode ended in that interval) are skipped by the average."""
     by_seed: dict[int, list[tuple[int, float]]] = {}
     for r in rows:
-        if r["gamma"] == gamma:
-            by_seed.setdefault(r["seed"], []).append((r["step"], np.nan if r[key] is None else r[key]))
+        if r[by] == value:
+            by_seed.setdefault(r["seed"], []).append((r["step"], np.nan if r[key] in (None, "") else float(r[key])))
     curves, steps = [], None
     for pts in by_seed.values():
         pts.sort()
         v = np.asarray([p[1] for p in pts], np.float64)
+        if scale_by_mean:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)
+                v = v / np.nanmean(v)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             curves.append(np.array([np.nanmean(v[max(0, i - smooth + 1): i + 1]) for i in range(len(v))]))
@@ -192,7 +203,7 @@ def plot_fig3(path: Path, rows: list[dict], ceiling: float | None, env_id: str, 
         for ax, key in zip(axes, ("first_obs_intrinsic", "episodic_return")):
             if key == "first_obs_intrinsic" and g == "ppo":
                 continue
-            x, m, lo, hi = _series(rows, g, key, smooth)
+            x, m, lo, hi = series(rows, g, key, smooth)
             ax.plot(x, m, color=c, label=name)
             ax.fill_between(x, lo, hi, color=c, alpha=0.2, linewidth=0)
     axes[0].set_title("intrinsic reward of the first observation")
@@ -294,13 +305,7 @@ def search_row(run_dir: Path, tail: float = SEARCH_TAIL) -> dict | None:
         return None  # started, no metric line yet
     top = max(r["step"] for r in rows)
     seeds = sorted({r["seed"] for r in rows})
-    tail_ret, total = [], []
-    for sd in seeds:
-        mine = [r for r in rows if r["seed"] == sd and r["episodes"]]
-        late = [r for r in mine if r["step"] > (1 - tail) * top]
-        n = sum(r["episodes"] for r in late)
-        tail_ret.append(sum(r["episodic_return"] * r["episodes"] for r in late) / n if n else math.nan)
-        total.append(sum(r["episodic_return"] * r["episodes"] for r in mine))
+    tail_ret, total = tail_returns(rows, tail)
     done = run_dir / "done.json"
     row = {"name": run_dir.name}
     row.update({k: _knob(cfg, k) for k in SEARCH_KNOBS})
@@ -312,6 +317,21 @@ def search_row(run_dir: Path, tail: float = SEARCH_TAIL) -> dict | None:
         "goal_return_sum_per_seed": " ".join(f"{v:.1f}" for v in total),
     })
     return row
+
+
+def tail_returns(rows: list[dict], tail: float = SEARCH_TAIL) -> tuple[list[float], list[float]]:
+    """Per seed (in seed order) of a run's metric lines: the episodic return averaged over the
+    episodes that ended in the last `tail` of the steps (NaN when none did), and every episode's
+    return summed."""
+    top = max(r["step"] for r in rows)
+    tail_ret, total = [], []
+    for sd in sorted({r["seed"] for r in rows}):
+        mine = [r for r in rows if r["seed"] == sd and r["episodes"]]
+        late = [r for r in mine if r["step"] > (1 - tail) * top]
+        n = sum(r["episodes"] for r in late)
+        tail_ret.append(sum(r["episodic_return"] * r["episodes"] for r in late) / n if n else math.nan)
+        total.append(sum(r["episodic_return"] * r["episodes"] for r in mine))
+    return tail_ret, total
 
 
 def write_search_table(folder: Path) -> Path:
@@ -413,4 +433,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 __all__ = ["FIG3_GAMMAS", "MinigridArgs", "collect", "gather", "label", "main", "parse_gamma", "plot_fig3", "run_config",
-           "run_one", "search_row", "write_search_table"]
+           "run_one", "search_row", "series", "tail_returns", "train_or_reuse", "write_search_table"]

@@ -1,0 +1,340 @@
+"""`farc minigrid-far`: PPO vs RND vs FARCuriosity on MiniGrid MultiRoom (the paper's comparison).
+
+Every configuration is one `farc train` run of the `minigrid` preset with its seeds packed in one
+process, on the JAX MultiRoom with MiniGrid's level generator. RND and FAR see the one-hot view
+through dense target and predictor nets (docs/minigrid.md, "RND and FARCuriosity"); FAR's keys are
+the shared target's features. `--rhos` adds FAR runs at other fragmentation thresholds (the
+sensitivity check); `--set key=value` changes any trainer setting of every run (e.g.
+`--set ppo.ent_coef=0.001 env.num_levels=100`). Runs live in `<out>/runs/<label>/`; a finished run is
+reused, an interrupted one resumes. After every command the results of all runs found are gathered
+into
+
+* `<out>/curves.csv`: label,method,rho,seed,step,episodic_return,first_obs_intrinsic,n_modules,
+  fragmentations,recalls (one row per metric line and seed);
+* `<out>/minigrid_far.png`, in the form of the paper's Fig. 5: the first observation's intrinsic
+  reward divided by its mean over training (the forgetting signal: it rises when the curiosity
+  forgets the start of an episode), the extrinsic return, and FAR's live modules and recalls;
+* `<out>/summary.csv` and `<out>/summary.md`: per configuration the final return (the mean over the
+  last 10% of the steps, per seed), its IQM over seeds with a 95% bootstrap CI, the first
+  observation's normalized reward over the last quarter, FAR's fragmentations and recalls, and
+  FAR's relative improvement over RND;
+* `<out>/config.json`: the experiment's settings, every run's trainer config and wall time.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import tyro
+
+from ..config import ConfigError, TrainConfig, override, preset, replace
+from ..log import read_jsonl, save_config
+from . import minigrid
+from .report import iqm, relative_improvement, stratified_bootstrap_ci
+
+METHODS = ("ppo", "rnd", "far")
+CURVE_FIELDS = ("label", "method", "rho", "seed", "step", "episodic_return", "first_obs_intrinsic", "n_modules",
+                "fragmentations", "recalls")
+TAIL = 0.1
+"""Final return: the mean episodic return over the last 10% of a run's steps."""
+LATE = 0.25
+"""The first observation's normalized reward is summarized over the last quarter of training."""
+
+
+@dataclass(frozen=True)
+class MinigridFarArgs:
+    methods: tuple[str, ...] = METHODS
+    """Methods to run (ppo, rnd, far); FAR at the preset's rho (10, the paper's)."""
+    rhos: tuple[float, ...] = ()
+    """More FAR runs at these fragmentation thresholds (the sensitivity check, e.g. 5 20)."""
+    steps: int = 10_000_000
+    """Env steps per seed."""
+    seeds: int = 5
+    """Seeds packed in one process."""
+    seed: int = 0
+    """Base seed."""
+    env_id: str = "MiniGrid-MultiRoom-N6-v0"
+    """MiniGrid MultiRoom id (N2-S4, N4-S5 or N6)."""
+    levels: int = 20_000
+    """Levels in the JAX MultiRoom's bank."""
+    num_envs: int = 0
+    """Envs per seed (0: the preset's 16)."""
+    set: tuple[str, ...] = ()
+    """Trainer settings for every run, as key=value (dotted keys of `farc train`, e.g. ppo.ent_coef=0.001)."""
+    out: str = "results/minigrid_far"
+    """Output folder."""
+    restart: bool = False
+    """Discard existing runs of the chosen configurations."""
+    gather_only: bool = False
+    """Only rewrite curves.csv, the figure, summary.* and config.json."""
+    progress: bool = False
+    """Draw a progress bar (set on a terminal)."""
+
+
+def label(method: str, rho: float | None = None) -> str:
+    """Run folder name: ppo, rnd, far (preset rho) or far_rho<rho>."""
+    return method if rho is None else f"far_rho{rho:g}"
+
+
+def configurations(args: MinigridFarArgs) -> list[tuple[str, str, float | None]]:
+    """(label, method, rho or None) of every run the arguments ask for, in run order."""
+    bad = [m for m in args.methods if m not in METHODS]
+    if bad:
+        raise ConfigError(f"--methods takes {', '.join(METHODS)}; got {', '.join(bad)}.")
+    out = [(label(m), m, None) for m in args.methods]
+    out += [(label("far", r), "far", float(r)) for r in args.rhos if label("far", r) not in {c[0] for c in out}]
+    return out
+
+
+def parse_set(items: tuple[str, ...]) -> list[tuple[str, object]]:
+    """key=value pairs; a value is read as JSON (numbers, true / false, lists), else kept as text."""
+    import json
+
+    pairs = []
+    for item in items:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise ConfigError(f"--set takes key=value, got {item!r}.")
+        try:
+            parsed = json.loads(value.strip())
+        except json.JSONDecodeError:
+            parsed = value.strip()
+        pairs.append((key.strip(), parsed))
+    return pairs
+
+
+def run_config(args: MinigridFarArgs, method: str, rho: float | None) -> TrainConfig:
+    """The trainer config of one configuration."""
+    cfg = preset("minigrid")
+    cfg = replace(
+        cfg,
+        method=method,
+        env=replace(cfg.env, game=args.env_id, num_envs=args.num_envs or cfg.env.num_envs, minigrid_backend="jax",
+                    num_levels=args.levels),
+        num_seeds=args.seeds,
+        seed=args.seed,
+        total_frames=args.steps,
+        run_dir=str(Path(args.out) / "runs"),
+        name=label(method, rho),
+    )
+    for key, value in parse_set(args.set):
+        cfg = override(cfg, key, value)
+    if rho is not None:
+        cfg = replace(cfg, far=replace(cfg.far, rho=rho))
+    return cfg.validate()
+
+
+# ----------------------------------------------------------------------------------------------
+# Gathering results
+# ----------------------------------------------------------------------------------------------
+
+
+def collect(out: Path) -> tuple[list[dict], dict]:
+    """Rows of curves.csv and per-run info (config, wall time) of every run under `out/runs/`."""
+    import json
+
+    rows, runs = [], {}
+    folder = out / "runs"
+    if not folder.is_dir():
+        return rows, runs
+    for run_dir in sorted(folder.iterdir()):
+        if not (run_dir / "metrics.jsonl").exists() or not (run_dir / "config.json").exists():
+            continue
+        cfg = json.loads((run_dir / "config.json").read_text())
+        method, rho = cfg["method"], cfg["far"]["rho"] if cfg["method"] == "far" else None
+        done = run_dir / "done.json"
+        info = json.loads(done.read_text()) if done.exists() else {}
+        metrics = read_jsonl(run_dir / "metrics.jsonl")
+        if not metrics:
+            continue
+        runs[run_dir.name] = {"run_dir": str(run_dir), "method": method, "rho": rho, "finished": done.exists(),
+                              "wall_s": info.get("wall_s"), "steps": max(r["step"] for r in metrics), "metrics": metrics}
+        for r in metrics:
+            rows.append({"label": run_dir.name, "method": method, "rho": rho, **{k: r.get(k) for k in CURVE_FIELDS[3:]}})
+    return rows, runs
+
+
+def _ordered(labels) -> list[str]:
+    rank = {"ppo": 0, "rnd": 1, "far": 2}
+    return sorted(labels, key=lambda s: (rank.get(s, 3), s))
+
+
+def summarize(runs: dict, reps: int = 2000, seed: int = 0) -> list[dict]:
+    """One row per configuration: final returns per seed, their mean and IQM with a 95% bootstrap
+    CI (seeds resampled), the first observation's reward over the last quarter divided by its mean
+    over training (mean over seeds), FAR's events, and FAR's relative improvement over RND."""
+    rows = []
+    for name in _ordered(runs):
+        info = runs[name]
+        metrics = info["metrics"]
+        finals, _ = minigrid.tail_returns(metrics, TAIL)
+        finite = [v for v in finals if math.isfinite(v)]
+        point, lo, hi = stratified_bootstrap_ci({"env": finite}, iqm, reps=reps, seed=seed) if finite else (math.nan,) * 3
+        late = []
+        top = info["steps"]
+        for sd in sorted({r["seed"] for r in metrics}):
+            v = np.asarray([r["first_obs_intrinsic"] for r in metrics if r["seed"] == sd and r["first_obs_intrinsic"] is not None])
+            s = np.asarray([r["step"] for r in metrics if r["seed"] == sd and r["first_obs_intrinsic"] is not None])
+            if len(v) and np.mean(v) > 0:
+                late.append(float(np.mean(v[s > (1 - LATE) * top]) / np.mean(v)))
+        per_seed = lambda key: [sum(r[key] or 0 for r in metrics if r["seed"] == sd)  # noqa: E731
+                                for sd in sorted({r["seed"] for r in metrics})]
+        last_modules = {}
+        for r in metrics:
+            if r["n_modules"] is not None:
+                last_modules[r["seed"]] = r["n_modules"]
+        rows.append({
+            "label": name, "method": info["method"], "rho": info["rho"], "seeds": len(finals), "steps_per_seed": top,
+            "finished": info["finished"], "wall_s": None if info["wall_s"] is None else round(info["wall_s"]),
+            "final_return_mean": float(np.mean(finite)) if finite else math.nan,
+            "final_return_iqm": point, "iqm_ci_low": lo, "iqm_ci_high": hi,
+            "final_return_per_seed": " ".join(f"{v:.4f}" for v in finals),
+            "first_obs_late_over_mean": float(np.mean(late)) if late else math.nan,
+            "fragmentations_per_seed": " ".join(f"{v:g}" for v in per_seed("fragmentations")) if info["method"] == "far" else "",
+            "recalls_per_seed": " ".join(f"{v:g}" for v in per_seed("recalls")) if info["method"] == "far" else "",
+            "live_modules_per_seed": " ".join(f"{last_modules[k]:g}" for k in sorted(last_modules)) if info["method"] == "far" else "",
+        })
+    rnd = next((r for r in rows if r["label"] == "rnd"), None)
+    for r in rows:
+        r["relative_improvement_over_rnd"] = (relative_improvement(r["final_return_mean"], rnd["final_return_mean"])
+                                              if r["method"] == "far" and rnd else math.nan)
+    return rows
+
+
+def write_curves(path: Path, rows: list[dict]) -> None:
+    tmp = path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=CURVE_FIELDS)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: "" if r[k] is None else r[k] for k in CURVE_FIELDS})
+    tmp.replace(path)
+
+
+def write_summary(out: Path, rows: list[dict], env_id: str) -> Path:
+    with open(out / "summary.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+    def num(v, d=4):
+        return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{d}f}"
+
+    lines = [f"# PPO vs RND vs FARCuriosity on {env_id}", "",
+             f"Final return: mean episodic return over the last {TAIL:.0%} of the steps, per seed. IQM over seeds with a 95% "
+             "percentile bootstrap CI (seeds resampled). First obs.: the first observation's intrinsic reward over the last "
+             f"{LATE:.0%} of training divided by its mean over training (mean over seeds; above 1: it rose, the curiosity "
+             "forgot the start). Relative improvement: (R_FAR - R_RND) / R_RND of the mean final returns.", "",
+             "| run | seeds x steps | final return, mean | IQM [95% CI] | per seed | first obs. late / mean | "
+             "fragmentations per seed | recalls per seed | live modules | vs RND | wall s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        rel = r["relative_improvement_over_rnd"]
+        lines.append(
+            f"| {r['label']} | {r['seeds']} x {r['steps_per_seed']:,} | {num(r['final_return_mean'])} | "
+            f"{num(r['final_return_iqm'])} [{num(r['iqm_ci_low'])}, {num(r['iqm_ci_high'])}] | {r['final_return_per_seed']} | "
+            f"{num(r['first_obs_late_over_mean'], 2)} | {r['fragmentations_per_seed']} | {r['recalls_per_seed']} | "
+            f"{r['live_modules_per_seed']} | {num(rel * 100, 1) + '%' if math.isfinite(rel) else '–'} | "
+            f"{'' if r['wall_s'] is None else r['wall_s']} |")
+    md = out / "summary.md"
+    md.write_text("\n".join(lines) + "\n")
+    return md
+
+
+def plot(path: Path, rows: list[dict], env_id: str, smooth: int = 5) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = _ordered({r["label"] for r in rows})
+    base = {"ppo": "tab:gray", "rnd": "tab:red", "far": "tab:blue"}
+    others = iter(["tab:green", "tab:purple", "tab:olive", "tab:cyan", "tab:brown"])
+    colors = {lb: base.get(lb) or next(others, "k") for lb in labels}
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    for lb in labels:
+        method = next(r["method"] for r in rows if r["label"] == lb)
+        c = colors[lb]
+        panels = [(axes[1], "episodic_return", False)]
+        if method != "ppo":
+            panels.append((axes[0], "first_obs_intrinsic", True))
+        for ax, key, scale in panels:
+            x, m, lo, hi = minigrid.series(rows, lb, key, smooth, by="label", scale_by_mean=scale)
+            ax.plot(x, m, color=c, label=lb)
+            ax.fill_between(x, lo, hi, color=c, alpha=0.2, linewidth=0)
+        if method == "far":
+            x, m, lo, hi = minigrid.series(rows, lb, "n_modules", 1, by="label")
+            axes[2].plot(x, m, color=c, label=f"{lb}: live modules")
+            steps = sorted({r["step"] for r in rows if r["label"] == lb})
+            rec = np.asarray([np.mean([r["recalls"] or 0 for r in rows if r["label"] == lb and r["step"] == s]) for s in steps])
+            axes[2].plot(steps, np.cumsum(rec), color=c, linestyle="--", label=f"{lb}: recalls (cumulative)")
+    axes[0].set_title("intrinsic reward of the first observation / its mean")
+    axes[0].axhline(1.0, color="k", linewidth=0.5)
+    axes[1].set_title(f"extrinsic return, {env_id}")
+    axes[2].set_title("FARCuriosity: modules and recalls (mean over seeds)")
+    axes[2].set_yscale("symlog")
+    for ax in axes:
+        ax.set_xlabel("env steps per seed")
+        ax.grid(alpha=0.3)
+        if ax.lines:
+            ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def gather(args: MinigridFarArgs, log=print) -> list[dict]:
+    """Write curves.csv, the figure, summary.* and config.json from every run under `args.out`;
+    returns the summary rows."""
+    out = Path(args.out)
+    rows, runs = collect(out)
+    if not rows:
+        log(f"no runs under {out / 'runs'} yet.")
+        return []
+    write_curves(out / "curves.csv", rows)
+    plot(out / "minigrid_far.png", rows, args.env_id)
+    summary = summarize(runs)
+    md = write_summary(out, summary, args.env_id)
+    import json
+
+    save_config(out, {
+        "experiment": "PPO vs RND vs FARCuriosity on MiniGrid MultiRoom (docs/minigrid.md)",
+        "arguments": dataclasses.asdict(args),
+        "runs": {k: {kk: v for kk, v in info.items() if kk != "metrics"}
+                 | {"trainer_config": json.loads((Path(info["run_dir"]) / "config.json").read_text())}
+                 for k, info in runs.items()},
+    })
+    log(f"wrote {out / 'curves.csv'}, {out / 'minigrid_far.png'}, {md}, {out / 'config.json'}")
+    log(md.read_text())
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .. import envs
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = tyro.cli(MinigridFarArgs, args=argv, prog="farc minigrid-far", description=__doc__.split("\n\n")[0])
+    if sys.stdout.isatty():
+        args = dataclasses.replace(args, progress=True)
+    try:
+        todo = configurations(args)
+        cfgs = [(name, run_config(args, m, rho)) for name, m, rho in todo]  # every config checked before the first run
+        envs.check(cfgs[0][1].env)
+        if not args.gather_only:
+            for name, cfg in cfgs:
+                minigrid.train_or_reuse(cfg, name, args.restart, args.progress,
+                                        f"{args.seeds} seeds x {args.steps:,} steps on {args.env_id}")
+        gather(args)
+    except ConfigError as e:
+        print(f"farc minigrid-far: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+__all__ = ["MinigridFarArgs", "collect", "configurations", "gather", "label", "main", "parse_set", "run_config", "summarize"]
