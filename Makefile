@@ -14,7 +14,7 @@ RUNS   ?= runs/smoke
 GAMMA  ?= 0.9995
 RUN    ?=
 
-.PHONY: install test toy toy-bench rooms bench bench-ltm sweep report atari minigrid minigrid-fig3 heterogeneity probe clean
+.PHONY: install test toy toy-bench rooms bench bench-ltm sweep report atari minigrid minigrid-fig3 minigrid-far heterogeneity probe clean
 
 install: $(STAMP)
 
@@ -56,6 +56,9 @@ minigrid: $(STAMP)
 
 minigrid-fig3: $(STAMP)
 	$(PY) -m farc_jax.cli minigrid --fig3 $(ARGS)
+
+minigrid-far: $(STAMP)
+	$(PY) -m farc_jax.cli minigrid-far $(ARGS)
 
 heterogeneity: $(STAMP)
 	$(PY) -m farc_jax.cli heterogeneity $(ARGS)

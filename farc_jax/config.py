@@ -422,9 +422,10 @@ def _minigrid() -> TrainConfig:
             vf_coef=0.5, gamma_ext=0.99, gamma_int=0.99, int_episodic=False, ext_adv_coef=2.0, int_adv_coef=0.2,
         ),
         count=CountConfig(gamma=1.0, table_size=1 << 21),
-        # RND and FAR on the one-hot view (dense nets, docs/minigrid.md); an LTM of 128 slots.
+        # RND and FAR on the one-hot view (dense nets, docs/minigrid.md). An LTM of 32 slots: runs
+        # of 1M steps made 4-9 modules per seed, and 128 slots (610 MB for 5 seeds) slowed FAR down.
         rnd=RNDConfig(width=64),
-        far=FARConfig(capacity=128),
+        far=FARConfig(capacity=32),
         total_frames=10_000_000,
         iters_per_call=8,
         log_every=2,

@@ -59,8 +59,12 @@ class MinigridFarArgs:
     """Seeds packed in one process."""
     seed: int = 0
     """Base seed."""
-    env_id: str = "MiniGrid-MultiRoom-N6-v0"
-    """MiniGrid MultiRoom id (N2-S4, N4-S5 or N6)."""
+    env_id: str = "MiniGrid-MultiRoom-N4-S5-v0"
+    """MiniGrid MultiRoom id (N2-S4, N4-S5 or N6). N4-S5 by default: on N6's 20,000 levels not even
+    the count agent learns within 10M steps (docs/minigrid.md, "Search")."""
+    int_adv_coef: float = 1.0
+    """Weight of the intrinsic advantage (RND's 1; the `minigrid` preset's 0.2 is tuned for counts,
+    whose bonus starts at 1, while RND's normalized reward is about 0.02 here)."""
     levels: int = 20_000
     """Levels in the JAX MultiRoom's bank."""
     num_envs: int = 0
@@ -117,6 +121,7 @@ def run_config(args: MinigridFarArgs, method: str, rho: float | None) -> TrainCo
         method=method,
         env=replace(cfg.env, game=args.env_id, num_envs=args.num_envs or cfg.env.num_envs, minigrid_backend="jax",
                     num_levels=args.levels),
+        ppo=replace(cfg.ppo, int_adv_coef=args.int_adv_coef),
         num_seeds=args.seeds,
         seed=args.seed,
         total_frames=args.steps,
