@@ -77,12 +77,19 @@ def _flatten(d: dict, prefix: str = "") -> dict:
     return out
 
 
+UNUSED_GROUPS = {"ppo": ("rnd", "far", "count"), "count": ("rnd", "far"), "rnd": ("far", "count"), "far": ("count",)}
+"""Config groups a method never reads: they may differ between a run and its continuation (a
+preset that gains RND settings for MiniGrid leaves its count runs resumable)."""
+
+
 def config_change(saved: TrainConfig, new: TrainConfig) -> str | None:
     """None if a run saved with `saved` may continue with `new`; else a sentence naming the first
-    field that differs (`run_dir` and `name`, where the run lives, are not compared)."""
+    field that differs (`run_dir` and `name`, where the run lives, are not compared, nor the groups
+    the run's method does not use, `UNUSED_GROUPS`)."""
     a, b = _flatten(to_dict(saved)), _flatten(to_dict(new))
     skip = RESUMABLE_CHANGES + ("run_dir", "name")
-    changed = [k for k in a if a[k] != b.get(k) and k not in skip]
+    unused = UNUSED_GROUPS.get(saved.method, ()) if saved.method == new.method else ()
+    changed = [k for k in a if a[k] != b.get(k) and k not in skip and k.split(".")[0] not in unused]
     if not changed:
         return None
     k = changed[0]

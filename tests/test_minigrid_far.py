@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from farc_jax.commands import minigrid_far
+from farc_jax.commands import minigrid, minigrid_far
 from farc_jax.commands.report import iqm
 from farc_jax.config import ConfigError
 
@@ -51,10 +51,10 @@ def test_bad_arguments_stop_with_one_sentence():
     with pytest.raises(ConfigError, match="--methods"):
         minigrid_far.configurations(minigrid_far.MinigridFarArgs(methods=("rnd", "count")))
     with pytest.raises(ConfigError, match="key=value"):
-        minigrid_far.parse_set(("ppo.ent_coef",))
+        minigrid.parse_set(("ppo.ent_coef",))
     with pytest.raises(ConfigError, match="no field"):
         minigrid_far.run_config(minigrid_far.MinigridFarArgs(set=("ppo.entcoef=0.1",)), "rnd", None)
-    assert minigrid_far.parse_set(("ppo.int_episodic=true", "ppo.policy=grid-lstm", "far.rho=5")) == [
+    assert minigrid.parse_set(("ppo.int_episodic=true", "ppo.policy=grid-lstm", "far.rho=5")) == [
         ("ppo.int_episodic", True), ("ppo.policy", "grid-lstm"), ("far.rho", 5)]
     names = [c[0] for c in minigrid_far.configurations(minigrid_far.MinigridFarArgs(methods=("rnd", "far"), rhos=(5.0, 20)))]
     assert names == ["rnd", "far", "far_rho5", "far_rho20"]

@@ -94,6 +94,10 @@ def test_minigrid_config_errors():
     with pytest.raises(ConfigError, match="--gamma"):
         minigrid.parse_gamma("0")
     assert minigrid.parse_gamma("1") == "1.0" and minigrid.parse_gamma("PPO") == "ppo"
+    tuned = minigrid.run_config(minigrid.MinigridArgs(set=("ppo.ent_coef=0.001", "env.num_levels=100")), "0.999")
+    assert tuned.ppo.ent_coef == 0.001 and tuned.env.num_levels == 100 and tuned.count.gamma == 0.999
+    with pytest.raises(ConfigError, match="no field"):
+        minigrid.run_config(minigrid.MinigridArgs(set=("ppo.entcoef=0.001",)), "ppo")
 
 
 def test_farc_minigrid_writes_curves_figure_and_config(tmp_path, capsys):

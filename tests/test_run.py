@@ -116,6 +116,21 @@ def test_a_config_saved_before_a_field_existed_keeps_its_old_behaviour(tmp_path)
     assert run.config_change(saved, replace(cfg, ppo=replace(cfg.ppo, bootstrap_truncation=False))) is None
 
 
+def test_config_change_ignores_only_the_groups_the_method_does_not_use():
+    cfg = _cfg("ppo")
+    other_rnd = replace(cfg, rnd=replace(cfg.rnd, width=7), far=replace(cfg.far, rho=3.0))
+    assert run.config_change(cfg, other_rnd) is None  # ppo reads neither
+    count = replace(cfg, method="count")
+    assert run.config_change(count, replace(count, rnd=other_rnd.rnd)) is None
+    assert "count.gamma" in run.config_change(count, replace(count, count=replace(cfg.count, gamma=0.5)))
+    rnd_cfg = replace(cfg, method="rnd")
+    assert run.config_change(rnd_cfg, replace(rnd_cfg, far=other_rnd.far)) is None
+    assert "rnd.width" in run.config_change(rnd_cfg, replace(rnd_cfg, rnd=other_rnd.rnd))
+    far_cfg = replace(cfg, method="far")
+    assert "far.rho" in run.config_change(far_cfg, replace(far_cfg, far=other_rnd.far))
+    assert "method" in run.config_change(cfg, replace(other_rnd, method="rnd"))
+
+
 # ----------------------------------------------------------------------------------------------
 # The hang watchdog
 # ----------------------------------------------------------------------------------------------

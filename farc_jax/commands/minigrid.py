@@ -32,7 +32,7 @@ from typing import Literal
 import numpy as np
 import tyro
 
-from ..config import ConfigError, TrainConfig, preset, replace, to_dict
+from ..config import ConfigError, TrainConfig, override, preset, replace, to_dict
 from ..log import read_jsonl, save_config
 
 FIG3_GAMMAS = ("0.999", "0.9995", "1.0", "ppo")
@@ -59,8 +59,25 @@ def parse_gamma(text: str) -> str:
     return repr(g)
 
 
+def parse_set(items: tuple[str, ...]) -> list[tuple[str, object]]:
+    """key=value pairs; a value is read as JSON (numbers, true / false, lists), else kept as text."""
+    import json
+
+    pairs = []
+    for item in items:
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise ConfigError(f"--set takes key=value, got {item!r}.")
+        try:
+            parsed = json.loads(value.strip())
+        except json.JSONDecodeError:
+            parsed = value.strip()
+        pairs.append((key.strip(), parsed))
+    return pairs
+
+
 def run_config(args: MinigridArgs, gamma: str) -> TrainConfig:
-    """The trainer config of one configuration."""
+    """The trainer config of one configuration (`--set` applied last)."""
     cfg = preset(args.preset)
     cfg = replace(
         cfg,
@@ -74,6 +91,8 @@ def run_config(args: MinigridArgs, gamma: str) -> TrainConfig:
         run_dir=str(Path(args.out) / "runs"),
         name=label(gamma),
     )
+    for key, value in parse_set(args.set):
+        cfg = override(cfg, key, value)
     return cfg.validate()
 
 
@@ -251,7 +270,7 @@ def gather(args: MinigridArgs, log=print) -> None:
         "experiment": "paper Sec. 3.4 / Fig. 3: decaying visit counts on MiniGrid MultiRoom",
         "env_id": args.env_id, "backend": args.backend, "num_levels": args.levels if args.backend == "jax" else None,
         "steps_per_seed": args.steps, "seeds": args.seeds, "base_seed": args.seed,
-        "preset": args.preset, "num_envs": example.env.num_envs, "gamma_unit": "one training iteration (rollout + PPO update)",
+        "preset": args.preset, "set": list(args.set), "num_envs": example.env.num_envs, "gamma_unit": "one training iteration (rollout + PPO update)",
         "shortest_path_return": top, "trainer_config_gamma_1": to_dict(example), "runs": runs,
     })
     log(f"wrote {out / 'curves.csv'}, {out / 'fig3.png'}, {out / 'config.json'}")
@@ -401,6 +420,9 @@ class MinigridArgs:
     """Compute and draw the shortest-path return of the backend's levels."""
     progress: bool = False
     """Draw a progress bar (set on a terminal)."""
+    set: tuple[str, ...] = ()
+    """Trainer settings for every configuration, as key=value, applied last (dotted keys of `farc
+    train`, e.g. ppo.ent_coef=0.001)."""
     search_table: str = ""
     """Train nothing: summarize the run directories under this folder (a search, e.g.
     runs/minigrid_search) into its search.csv and search.md."""
@@ -432,5 +454,5 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["FIG3_GAMMAS", "MinigridArgs", "collect", "gather", "label", "main", "parse_gamma", "plot_fig3", "run_config",
+__all__ = ["FIG3_GAMMAS", "MinigridArgs", "collect", "gather", "label", "main", "parse_gamma", "parse_set", "plot_fig3", "run_config",
            "run_one", "search_row", "series", "tail_returns", "train_or_reuse", "write_search_table"]

@@ -96,23 +96,6 @@ def configurations(args: MinigridFarArgs) -> list[tuple[str, str, float | None]]
     return out
 
 
-def parse_set(items: tuple[str, ...]) -> list[tuple[str, object]]:
-    """key=value pairs; a value is read as JSON (numbers, true / false, lists), else kept as text."""
-    import json
-
-    pairs = []
-    for item in items:
-        key, eq, value = item.partition("=")
-        if not eq or not key.strip():
-            raise ConfigError(f"--set takes key=value, got {item!r}.")
-        try:
-            parsed = json.loads(value.strip())
-        except json.JSONDecodeError:
-            parsed = value.strip()
-        pairs.append((key.strip(), parsed))
-    return pairs
-
-
 def run_config(args: MinigridFarArgs, method: str, rho: float | None) -> TrainConfig:
     """The trainer config of one configuration."""
     cfg = preset("minigrid")
@@ -128,7 +111,7 @@ def run_config(args: MinigridFarArgs, method: str, rho: float | None) -> TrainCo
         run_dir=str(Path(args.out) / "runs"),
         name=label(method, rho),
     )
-    for key, value in parse_set(args.set):
+    for key, value in minigrid.parse_set(args.set):
         cfg = override(cfg, key, value)
     if rho is not None:
         cfg = replace(cfg, far=replace(cfg.far, rho=rho))
@@ -342,4 +325,4 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["MinigridFarArgs", "collect", "configurations", "gather", "label", "main", "parse_set", "run_config", "summarize"]
+__all__ = ["MinigridFarArgs", "collect", "configurations", "gather", "label", "main", "run_config", "summarize"]
