@@ -264,8 +264,9 @@ def gather(args: MinigridArgs, log=print) -> None:
         return
     write_curves(out / "curves.csv", rows)
     top = ceiling(args) if args.ceiling else None
-    plot_fig3(out / "fig3.png", rows, top, f"{args.env_id} ({args.backend})")
     example = run_config(args, "1.0")
+    where = f"{args.backend}, {example.env.num_levels:,} levels" if args.backend == "jax" else args.backend
+    plot_fig3(out / "fig3.png", rows, top, f"{args.env_id} ({where})")
     save_config(out, {
         "experiment": "paper Sec. 3.4 / Fig. 3: decaying visit counts on MiniGrid MultiRoom",
         "env_id": args.env_id, "backend": args.backend, "num_levels": args.levels if args.backend == "jax" else None,
