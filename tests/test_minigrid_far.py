@@ -64,25 +64,25 @@ def test_farc_minigrid_far_writes_curves_figure_summary_and_config(tmp_path, cap
     tiny = ["rollout_len=8", "ppo.hidden=16", "ppo.num_minibatches=2", "ppo.num_epochs=1", "rnd.width=16",
             "rnd.init_norm_rollouts=1", "far.capacity=8", "iters_per_call=2", "log_every=1"]
     args = ["--steps", "128", "--seeds", "2", "--num-envs", "4", "--env-id", "MiniGrid-MultiRoom-N2-S4-v0",
-            "--levels", "16", "--out", str(tmp_path), "--methods", "rnd", "--rhos", "2", "--set", *tiny]
+            "--levels", "16", "--out", str(tmp_path), "--methods", "ppo", "--rhos", "2", "--set", *tiny]
     assert minigrid_far.main(args) == 0
     out = capsys.readouterr().out
     assert "PPO vs RND vs FARCuriosity" in out
     with open(tmp_path / "curves.csv") as f:
         rows = list(csv.DictReader(f))
     assert tuple(rows[0]) == minigrid_far.CURVE_FIELDS
-    assert {r["label"] for r in rows} == {"rnd", "far_rho2"}
+    assert {r["label"] for r in rows} == {"ppo", "far_rho2"}
     assert {r["seed"] for r in rows} == {"0", "1"}
     assert all(r["n_modules"] != "" for r in rows if r["method"] == "far")
-    assert all(r["n_modules"] == "1" for r in rows if r["method"] == "rnd")
+    assert all(r["first_obs_intrinsic"] == "" and r["n_modules"] == "" for r in rows if r["method"] == "ppo")
     with open(tmp_path / "summary.csv") as f:
         summary = {r["label"]: r for r in csv.DictReader(f)}
-    assert list(summary) == ["rnd", "far_rho2"]
-    assert summary["far_rho2"]["rho"] == "2.0" and summary["rnd"]["rho"] == ""
+    assert list(summary) == ["ppo", "far_rho2"]
+    assert summary["far_rho2"]["rho"] == "2.0" and summary["ppo"]["rho"] == ""
     assert (tmp_path / "minigrid_far.png").stat().st_size > 10_000
     conf = json.loads((tmp_path / "config.json").read_text())
     assert conf["runs"]["far_rho2"]["trainer_config"]["far"]["rho"] == 2.0
-    assert conf["runs"]["rnd"]["trainer_config"]["env"]["num_levels"] == 16
+    assert conf["runs"]["ppo"]["trainer_config"]["env"]["num_levels"] == 16
     # A finished configuration is reused, not retrained.
     assert minigrid_far.main(args) == 0
-    assert "rnd: already done" in capsys.readouterr().out
+    assert "far_rho2: already done" in capsys.readouterr().out

@@ -102,7 +102,7 @@ def test_minigrid_config_errors():
 
 def test_farc_minigrid_writes_curves_figure_and_config(tmp_path, capsys):
     args = ["--steps", "256", "--seeds", "2", "--num-envs", "4", "--env-id", "MiniGrid-MultiRoom-N2-S4-v0",
-            "--out", str(tmp_path), "--no-ceiling"]
+            "--out", str(tmp_path), "--no-ceiling", "--set", "rollout_len=8", "count.table_size=4096", "iters_per_call=2"]
     assert minigrid.main(args + ["--gamma", "0.999"]) == 0
     assert minigrid.main(args + ["--gamma", "ppo"]) == 0
     # A finished configuration is reused, not retrained.
@@ -119,6 +119,7 @@ def test_farc_minigrid_writes_curves_figure_and_config(tmp_path, capsys):
     assert set(conf["runs"]) == {"0.999", "ppo"} and conf["runs"]["ppo"]["finished"]
     run_conf = json.loads((tmp_path / "runs" / "count_g0.999" / "config.json").read_text())
     assert run_conf["count"]["gamma"] == 0.999 and run_conf["method"] == "count"
+    assert run_conf["rollout_len"] == 8 and conf["set"][0] == "rollout_len=8"
     # Other settings for an existing run are refused rather than mixed.
     assert minigrid.main([a if a != "4" else "8" for a in args] + ["--gamma", "ppo"]) == 2
     assert "other settings" in capsys.readouterr().err
