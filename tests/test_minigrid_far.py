@@ -37,6 +37,8 @@ def test_summary_scores_the_last_tenth_and_the_late_first_observation_reward():
     assert rows["rnd"]["final_return_iqm"] == pytest.approx(iqm([0.2, 0.4, 0.6]))
     assert 0.2 <= rows["rnd"]["iqm_ci_low"] < rows["rnd"]["iqm_ci_high"] <= 0.6
     assert rows["rnd"]["first_obs_late_over_mean"] == pytest.approx(1.0)
+    # Over training: the mean over a seed's 10 lines (9 at 0, the last at 0.2, 0.4, 0.6), then over seeds.
+    assert rows["rnd"]["return_over_training"] == pytest.approx(np.mean([0.02, 0.04, 0.06]))
     # seed 0: late mean 2.0 over a mean of (7 * 1 + 3 * 2) / 10 = 1.3; seed 1: 1.0.
     assert rows["far"]["first_obs_late_over_mean"] == pytest.approx((2.0 / 1.3 + 1.0) / 2)
     assert rows["far"]["final_return_mean"] == pytest.approx(0.5)

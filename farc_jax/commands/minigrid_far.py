@@ -15,7 +15,8 @@ into
   reward divided by its mean over training (the forgetting signal: it rises when the curiosity
   forgets the start of an episode), the extrinsic return, and FAR's live modules and recalls;
 * `<out>/summary.csv` and `<out>/summary.md`: per configuration the final return (the mean over the
-  last 10% of the steps, per seed), its IQM over seeds with a 95% bootstrap CI, the first
+  last 10% of the steps, per seed), its IQM over seeds with a 95% bootstrap CI, the return
+  averaged over the run's steps (the area under the curve: how soon it learned), the first
   observation's normalized reward over the last quarter, FAR's fragmentations and recalls, and
   FAR's relative improvement over RND;
 * `<out>/config.json`: the experiment's settings, every run's trainer config and wall time.
@@ -162,6 +163,10 @@ def summarize(runs: dict, reps: int = 2000, seed: int = 0) -> list[dict]:
         info = runs[name]
         metrics = info["metrics"]
         finals, _ = minigrid.tail_returns(metrics, TAIL)
+        # How soon it learned: the return averaged over the metric lines (equal steps each), the area
+        # under the return curve over the run's length.
+        whole = [float(np.mean([r["episodic_return"] for r in metrics if r["seed"] == sd and r["episodes"]] or [np.nan]))
+                 for sd in sorted({r["seed"] for r in metrics})]
         finite = [v for v in finals if math.isfinite(v)]
         point, lo, hi = stratified_bootstrap_ci({"env": finite}, iqm, reps=reps, seed=seed) if finite else (math.nan,) * 3
         late = []
@@ -183,6 +188,8 @@ def summarize(runs: dict, reps: int = 2000, seed: int = 0) -> list[dict]:
             "final_return_mean": float(np.mean(finite)) if finite else math.nan,
             "final_return_iqm": point, "iqm_ci_low": lo, "iqm_ci_high": hi,
             "final_return_per_seed": " ".join(f"{v:.4f}" for v in finals),
+            "return_over_training": float(np.nanmean(whole)),
+            "return_over_training_per_seed": " ".join(f"{v:.4f}" for v in whole),
             "first_obs_late_over_mean": float(np.mean(late)) if late else math.nan,
             "fragmentations_per_seed": " ".join(f"{v:g}" for v in per_seed("fragmentations")) if info["method"] == "far" else "",
             "recalls_per_seed": " ".join(f"{v:g}" for v in per_seed("recalls")) if info["method"] == "far" else "",
@@ -218,15 +225,17 @@ def write_summary(out: Path, rows: list[dict], env_id: str) -> Path:
              f"Final return: mean episodic return over the last {TAIL:.0%} of the steps, per seed. IQM over seeds with a 95% "
              "percentile bootstrap CI (seeds resampled). First obs.: the first observation's intrinsic reward over the last "
              f"{LATE:.0%} of training divided by its mean over training (mean over seeds; above 1: it rose, the curiosity "
-             "forgot the start). Relative improvement: (R_FAR - R_RND) / R_RND of the mean final returns.", "",
-             "| run | seeds x steps | final return, mean | IQM [95% CI] | per seed | first obs. late / mean | "
+             "forgot the start). Over training: the return averaged over the metric lines, i.e. over the steps (the area "
+             "under the return curve over its length: how soon it learned), mean over seeds. Relative improvement: (R_FAR - R_RND) / R_RND of the mean final returns.", "",
+             "| run | seeds x steps | final return, mean | IQM [95% CI] | per seed | over training | first obs. late / mean | "
              "fragmentations per seed | recalls per seed | live modules | vs RND | wall s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         rel = r["relative_improvement_over_rnd"]
         lines.append(
             f"| {r['label']} | {r['seeds']} x {r['steps_per_seed']:,} | {num(r['final_return_mean'])} | "
             f"{num(r['final_return_iqm'])} [{num(r['iqm_ci_low'])}, {num(r['iqm_ci_high'])}] | {r['final_return_per_seed']} | "
+            f"{num(r['return_over_training'])} | "
             f"{num(r['first_obs_late_over_mean'], 2)} | {r['fragmentations_per_seed']} | {r['recalls_per_seed']} | "
             f"{r['live_modules_per_seed']} | {num(rel * 100, 1) + '%' if math.isfinite(rel) else '–'} | "
             f"{'' if r['wall_s'] is None else r['wall_s']} |")
