@@ -423,7 +423,8 @@ def _minigrid() -> TrainConfig:
         ),
         count=CountConfig(gamma=1.0, table_size=1 << 21),
         # RND and FAR on the one-hot view (dense nets, docs/minigrid.md). An LTM of 32 slots: runs
-        # of 1M steps made 4-9 modules per seed, and 128 slots (610 MB for 5 seeds) slowed FAR down.
+        # of 1M steps on N4-S5 made 4-9 modules per seed; 128 slots (610 MB for 5 seeds) cost FAR 18%
+        # more time per iteration (docs/perf.md, section 8).
         rnd=RNDConfig(width=64),
         far=FARConfig(capacity=32),
         total_frames=10_000_000,
