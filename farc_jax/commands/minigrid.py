@@ -166,13 +166,14 @@ def _other_gammas(out: Path) -> list[str]:
     return found
 
 
-def write_curves(path: Path, rows: list[dict]) -> None:
+def write_curves(path: Path, rows: list[dict], fields: tuple[str, ...] = CURVE_FIELDS) -> None:
+    """`rows` as a CSV of `fields` (None written empty), replaced in one step."""
     tmp = path.with_suffix(".csv.tmp")
     with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=CURVE_FIELDS)
+        w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()
         for r in rows:
-            w.writerow({k: "" if r[k] is None else r[k] for k in CURVE_FIELDS})
+            w.writerow({k: "" if r[k] is None else r[k] for k in fields})
     tmp.replace(path)
 
 

@@ -202,16 +202,6 @@ def summarize(runs: dict, reps: int = 2000, seed: int = 0) -> list[dict]:
     return rows
 
 
-def write_curves(path: Path, rows: list[dict]) -> None:
-    tmp = path.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=CURVE_FIELDS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: "" if r[k] is None else r[k] for k in CURVE_FIELDS})
-    tmp.replace(path)
-
-
 def write_summary(out: Path, rows: list[dict], env_id: str) -> Path:
     with open(out / "summary.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -294,7 +284,7 @@ def gather(args: MinigridFarArgs, log=print) -> list[dict]:
     if not rows:
         log(f"no runs under {out / 'runs'} yet.")
         return []
-    write_curves(out / "curves.csv", rows)
+    minigrid.write_curves(out / "curves.csv", rows, CURVE_FIELDS)
     plot(out / "minigrid_far.png", rows, args.env_id)
     summary = summarize(runs)
     md = write_summary(out, summary, args.env_id)
