@@ -61,8 +61,6 @@ def parse_gamma(text: str) -> str:
 
 def parse_set(items: tuple[str, ...]) -> list[tuple[str, object]]:
     """key=value pairs; a value is read as JSON (numbers, true / false, lists), else kept as text."""
-    import json
-
     pairs = []
     for item in items:
         key, eq, value = item.partition("=")

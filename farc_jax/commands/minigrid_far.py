@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import json
 import math
 import sys
 from dataclasses import dataclass
@@ -126,8 +127,6 @@ def run_config(args: MinigridFarArgs, method: str, rho: float | None) -> TrainCo
 
 def collect(out: Path) -> tuple[list[dict], dict]:
     """Rows of curves.csv and per-run info (config, wall time) of every run under `out/runs/`."""
-    import json
-
     rows, runs = [], {}
     folder = out / "runs"
     if not folder.is_dir():
@@ -288,8 +287,6 @@ def gather(args: MinigridFarArgs, log=print) -> list[dict]:
     plot(out / "minigrid_far.png", rows, args.env_id)
     summary = summarize(runs)
     md = write_summary(out, summary, args.env_id)
-    import json
-
     save_config(out, {
         "experiment": "PPO vs RND vs FARCuriosity on MiniGrid MultiRoom (docs/minigrid.md)",
         "arguments": dataclasses.asdict(args),
