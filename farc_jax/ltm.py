@@ -80,7 +80,13 @@ def atari_spec(
 ) -> ModuleSpec:
     """RND's conv predictor (nets.AtariPredictor) on [B, 84, 84, 1] inputs, Adam with optional clipping."""
     model = nets.AtariPredictor(channels=tuple(channels), width=width)
-    dummy = jnp.zeros((1, 84, 84, 1), jnp.float32)
+    return _predictor_spec(model, (84, 84, 1), lr, max_grad_norm, storage_dtype)
+
+
+def _predictor_spec(model, input_shape: tuple[int, ...], lr: float, max_grad_norm: float, storage_dtype: str) -> ModuleSpec:
+    """A module of `model` on [B, *input_shape] inputs, trained with Adam after an optional
+    gradient-norm clip."""
+    dummy = jnp.zeros((1,) + input_shape, jnp.float32)
     opt = optax.adam(lr)
     if max_grad_norm > 0:
         opt = optax.chain(optax.clip_by_global_norm(max_grad_norm), opt)
@@ -90,12 +96,7 @@ def atari_spec(
 def grid_spec(width: int = 64, lr: float = 1e-4, max_grad_norm: float = 0.0, storage_dtype: str = "float32") -> ModuleSpec:
     """RND's predictor on MiniGrid (nets.GridPredictor) on [B, 980] one-hot views, Adam with optional
     clipping."""
-    model = nets.GridPredictor(width=width)
-    dummy = jnp.zeros((1, nets.GRID_INPUT), jnp.float32)
-    opt = optax.adam(lr)
-    if max_grad_norm > 0:
-        opt = optax.chain(optax.clip_by_global_norm(max_grad_norm), opt)
-    return ModuleSpec(init=lambda k: model.init(k, dummy), apply=model.apply, optimizer=opt, storage_dtype=storage_dtype)
+    return _predictor_spec(nets.GridPredictor(width=width), (nets.GRID_INPUT,), lr, max_grad_norm, storage_dtype)
 
 
 @struct.dataclass
