@@ -101,6 +101,10 @@ class EnvConfig:
     num_levels: int = 20_000
     """MiniGrid jax backend: levels generated once per run (MiniGrid's generator, about 1 ms each);
     every reset draws one of them uniformly."""
+    room_colours: bool = False
+    """MiniGrid jax backend: tile the floor of room k with MiniGrid's Floor of colour k mod 6 (red,
+    green, blue, purple, yellow, grey), so that rooms look different: a heterogeneous MultiRoom
+    (docs/minigrid.md). Dynamics and rewards are MultiRoom's."""
     episodic_life: bool = True
     """End an episode for the agent at every life loss (the score keeps counting)."""
     reward_clip: bool = True
@@ -292,7 +296,10 @@ class TrainConfig:
             _check(self.env.minigrid_backend in ("jax", "envpool"),
                    f"env.minigrid_backend must be jax or envpool, got {self.env.minigrid_backend!r}.")
             _check(self.env.num_levels >= 1, f"env.num_levels must be at least 1, got {self.env.num_levels}.")
+            _check(not self.env.room_colours or self.env.minigrid_backend == "jax",
+                   "env.room_colours needs env.minigrid_backend jax (envpool's levels cannot be painted).")
         else:
+            _check(not self.env.room_colours, "env.room_colours is for MiniGrid (env.suite minigrid).")
             _check(not self.ppo.policy.startswith("grid"),
                    f"ppo.policy {self.ppo.policy} is for MiniGrid (env.suite minigrid).")
         if self.method == "count":

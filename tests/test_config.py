@@ -40,11 +40,19 @@ def test_unknown_preset():
         (lambda c: replace(c, rollout_len=0), "rollout_len must be positive"),
         (lambda c: replace(c, env=replace(c.env, num_envs=6)), "not divisible by num_minibatches"),
         (lambda c: replace(c, far=replace(c.far, capacity=2)), "smaller than num_envs"),
+        (lambda c: replace(c, env=replace(c.env, room_colours=True)), "room_colours is for MiniGrid"),
     ],
 )
 def test_bad_train_config(change, message):
     with pytest.raises(ConfigError, match=message):
         change(preset("small")).validate()
+
+
+def test_room_colours_need_the_jax_minigrid_backend():
+    cfg = preset("minigrid-test")
+    replace(cfg, env=replace(cfg.env, room_colours=True)).validate()
+    with pytest.raises(ConfigError, match="room_colours needs env.minigrid_backend jax"):
+        replace(cfg, env=replace(cfg.env, room_colours=True, minigrid_backend="envpool")).validate()
 
 
 def test_bad_toy_config():

@@ -16,16 +16,19 @@ move = jax.jit(mr.move, static_argnums=5)
 observe = jax.jit(mr.observe)
 
 
-def replay(env_id, num_levels, steps, seed):
+def replay(env_id, num_levels, steps, seed, room_colours=False):
     """Play every bank level in both envs (even levels: the shortest path, odd ones: random actions)
     until the episode ends; returns counts of compared steps, goals and truncations."""
-    bank = mr.make_bank(env_id, num_levels, seed)
+    bank = mr.make_bank(env_id, num_levels, seed, room_colours)
     ref = mr.minigrid_env(env_id)
     assert bank.max_steps == ref.max_steps
     rng = np.random.default_rng(seed)
     compared = goals = truncations = 0
     for k in range(num_levels):
         obs, _ = ref.reset(seed=int(bank.seeds[k]))
+        if room_colours:
+            mr.paint_rooms(ref)
+            obs = ref.gen_obs()
         cells, pos = jnp.asarray(bank.cells[k : k + 1]), jnp.asarray(bank.pos[k : k + 1])
         d, t = jnp.asarray(bank.dir[k : k + 1]), jnp.zeros(1, jnp.int32)
         np.testing.assert_array_equal(np.asarray(observe(cells, pos, d))[0], obs["image"])
@@ -52,6 +55,37 @@ def test_steps_observations_and_rewards_equal_minigrid(env_id):
     assert compared > 16 * 10
     if env_id.endswith("N6-v0"):
         assert truncations >= 1  # random play runs into the 120-step limit
+
+
+def test_room_colours_paint_each_room_and_step_like_minigrid_on_floors():
+    """The heterogeneous variant: MiniGrid's own env with the same Floor tiles placed gives the same
+    views, moves and rewards, and each room's floor has its own colour."""
+    env_id = "MiniGrid-MultiRoom-N4-S5-v0"
+    compared, goals, _ = replay(env_id, num_levels=8, steps=130, seed=2, room_colours=True)
+    assert goals >= 4 and compared > 8 * 10
+    bank = mr.make_bank(env_id, 8, seed=2, room_colours=True)
+    ref = mr.minigrid_env(env_id)
+    for k in range(8):
+        ref.reset(seed=int(bank.seeds[k]))
+        cells = bank.cells[k]
+        assert not ((cells[..., 0] == mr.EMPTY) & _inside_rooms(ref.rooms, cells.shape[:2])).any()
+        for i, room in enumerate(ref.rooms):
+            (x0, y0), (w, h) = room.top, room.size
+            inner = cells[x0 + 1 : x0 + w - 1, y0 + 1 : y0 + h - 1]
+            floor = inner[..., 0] == mr.FLOOR
+            assert floor.sum() >= (w - 2) * (h - 2) - 1  # all but the goal
+            assert (inner[floor][:, 1] == i % 6).all()
+    plain = mr.make_bank(env_id, 8, seed=2)
+    np.testing.assert_array_equal(plain.pos, bank.pos)  # same levels, painted
+    assert not (plain.cells[..., 0] == mr.FLOOR).any()
+
+
+def _inside_rooms(rooms, shape):
+    inside = np.zeros(shape, bool)
+    for room in rooms:
+        (x0, y0), (w, h) = room.top, room.size
+        inside[x0 + 1 : x0 + w - 1, y0 + 1 : y0 + h - 1] = True
+    return inside
 
 
 def test_every_level_is_solvable_unlike_envpool():

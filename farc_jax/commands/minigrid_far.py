@@ -64,6 +64,9 @@ class MinigridFarArgs:
     env_id: str = "MiniGrid-MultiRoom-N4-S5-v0"
     """MiniGrid MultiRoom id (N2-S4, N4-S5 or N6). N4-S5 by default: on N6's 20,000 levels not even
     the count agent learns within 10M steps (docs/minigrid.md, "Search")."""
+    room_colours: bool = False
+    """Paint each room's floor its own colour (env.room_colours: the heterogeneous MultiRoom, where
+    rooms look different to the curiosity; docs/minigrid.md)."""
     int_adv_coef: float = 1.0
     """Weight of the intrinsic advantage (RND's 1; the `minigrid` preset's 0.2 is tuned for counts,
     whose bonus starts at 1, while RND's normalized reward is about 0.02 here)."""
@@ -88,6 +91,11 @@ def label(method: str, rho: float | None = None) -> str:
     return method if rho is None else f"far_rho{rho:g}"
 
 
+def env_name(args: MinigridFarArgs) -> str:
+    """The env as titles and logs name it: the id, and the painted rooms if asked."""
+    return args.env_id + (", coloured rooms" if args.room_colours else "")
+
+
 def configurations(args: MinigridFarArgs) -> list[tuple[str, str, float | None]]:
     """(label, method, rho or None) of every run the arguments ask for, in run order."""
     bad = [m for m in args.methods if m not in METHODS]
@@ -105,7 +113,7 @@ def run_config(args: MinigridFarArgs, method: str, rho: float | None) -> TrainCo
         cfg,
         method=method,
         env=replace(cfg.env, game=args.env_id, num_envs=args.num_envs or cfg.env.num_envs, minigrid_backend="jax",
-                    num_levels=args.levels),
+                    num_levels=args.levels, room_colours=args.room_colours),
         ppo=replace(cfg.ppo, int_adv_coef=args.int_adv_coef),
         num_seeds=args.seeds,
         seed=args.seed,
@@ -284,9 +292,9 @@ def gather(args: MinigridFarArgs, log=print) -> list[dict]:
         log(f"no runs under {out / 'runs'} yet.")
         return []
     minigrid.write_curves(out / "curves.csv", rows, CURVE_FIELDS)
-    plot(out / "minigrid_far.png", rows, args.env_id)
+    plot(out / "minigrid_far.png", rows, env_name(args))
     summary = summarize(runs)
-    md = write_summary(out, summary, args.env_id)
+    md = write_summary(out, summary, env_name(args))
     save_config(out, {
         "experiment": "PPO vs RND vs FARCuriosity on MiniGrid MultiRoom (docs/minigrid.md)",
         "arguments": dataclasses.asdict(args),
@@ -313,7 +321,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.gather_only:
             for name, cfg in cfgs:
                 minigrid.train_or_reuse(cfg, name, args.restart, args.progress,
-                                        f"{args.seeds} seeds x {args.steps:,} steps on {args.env_id}")
+                                        f"{args.seeds} seeds x {args.steps:,} steps on {env_name(args)}")
         gather(args)
     except ConfigError as e:
         print(f"farc minigrid-far: {e}", file=sys.stderr)
@@ -321,4 +329,4 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["MinigridFarArgs", "collect", "configurations", "gather", "label", "main", "run_config", "summarize"]
+__all__ = ["MinigridFarArgs", "collect", "configurations", "env_name", "gather", "label", "main", "run_config", "summarize"]

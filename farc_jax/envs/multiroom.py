@@ -12,6 +12,9 @@ tests/test_multiroom.py):
 * actions: 0 left, 1 right, 2 forward, 3 pickup, 4 drop, 5 toggle, 6 done (3, 4, 6 do nothing:
   there is nothing to pick up); forward enters an empty cell, an open door or the goal; toggle
   opens or closes the door in front;
+* with `room_colours`, the floor of room k is tiled with MiniGrid's `Floor` of colour k mod 6
+  (red, green, blue, purple, yellow, grey; `paint_rooms`): an object the agent walks over and sees
+  through, seen as (3, colour, 0), so that each room looks different (a heterogeneous MultiRoom);
 * reward 1 - 0.9 t / max_steps on entering the goal at step t (t = 1 on the first step), which ends
   the episode; truncation at t = max_steps (20 x rooms: 40 for N2-S4, 120 for N4-S5 and N6);
 * observation: the 7 x 7 x 3 egocentric view (agent at column 3 of the last row, looking up the
@@ -41,7 +44,7 @@ OBS_SHAPE = (7, 7, 3)
 NUM_ACTIONS = 7
 VIEW = 7
 
-EMPTY, WALL, DOOR, GOAL = 1, 2, 4, 8  # MiniGrid's OBJECT_TO_IDX
+EMPTY, WALL, FLOOR, DOOR, GOAL = 1, 2, 3, 4, 8  # MiniGrid's OBJECT_TO_IDX
 GREY = 5  # COLOR_TO_IDX["grey"]: the colour of walls
 OPEN, CLOSED = 0, 1  # door states
 _DIR_VEC = np.array([(1, 0), (0, 1), (-1, 0), (0, -1)], np.int32)  # MiniGrid's DIR_TO_VEC
@@ -74,6 +77,7 @@ class LevelBank:
     dir: np.ndarray
     max_steps: int
     seeds: np.ndarray
+    room_colours: bool = False
 
     def __len__(self) -> int:
         return len(self.dir)
@@ -90,8 +94,25 @@ def minigrid_env(env_id: str):
     return gym.make(env_id).unwrapped
 
 
-def make_bank(env_id: str, num_levels: int, seed: int) -> LevelBank:
-    """Run MiniGrid's generator `num_levels` times (host; about 1 ms per N6 level).
+def paint_rooms(env) -> None:
+    """Tile every empty cell inside room k of a freshly generated MultiRoom `env` with MiniGrid's
+    `Floor` of colour k mod 6 (COLOR_TO_IDX order: red, green, blue, purple, yellow, grey). Walls,
+    doors and the goal stay; the agent stands on its room's floor."""
+    from minigrid.core.constants import IDX_TO_COLOR
+    from minigrid.core.world_object import Floor
+
+    for k, room in enumerate(env.rooms):
+        (x0, y0), (w, h) = room.top, room.size
+        colour = IDX_TO_COLOR[k % len(IDX_TO_COLOR)]
+        for x in range(x0 + 1, x0 + w - 1):
+            for y in range(y0 + 1, y0 + h - 1):
+                if env.grid.get(x, y) is None:
+                    env.grid.set(x, y, Floor(colour))
+
+
+def make_bank(env_id: str, num_levels: int, seed: int, room_colours: bool = False) -> LevelBank:
+    """Run MiniGrid's generator `num_levels` times (host; about 1 ms per N6 level), with each room's
+    floor painted in its own colour if `room_colours` (`paint_rooms`).
 
     Level k uses the reset seed `seed * 1_000_003 + k`, so a level can be rebuilt with the
     `minigrid` package alone (the tests do)."""
@@ -104,10 +125,12 @@ def make_bank(env_id: str, num_levels: int, seed: int) -> LevelBank:
     dirs = np.empty(num_levels, np.int32)
     for k, s in enumerate(seeds):
         env.reset(seed=int(s))
+        if room_colours:
+            paint_rooms(env)
         cells[k] = env.grid.encode()
         pos[k] = env.agent_pos
         dirs[k] = env.agent_dir
-    return LevelBank(env_id, cells, pos, dirs, int(env.max_steps), seeds)
+    return LevelBank(env_id, cells, pos, dirs, int(env.max_steps), seeds, bool(room_colours))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -196,7 +219,7 @@ def move(cells, pos, d, t, actions, max_steps):
     cell = cells[e, fx, fy]  # [E, 3]
     obj, state = cell[:, 0], cell[:, 2]
     door = obj == DOOR
-    enter = (actions == 2) & ((obj == EMPTY) | (obj == GOAL) | (door & (state == OPEN)))
+    enter = (actions == 2) & ((obj == EMPTY) | (obj == FLOOR) | (obj == GOAL) | (door & (state == OPEN)))
     goal = (actions == 2) & (obj == GOAL)
     toggle = (actions == 5) & door
     new_state = jnp.where(toggle, jnp.where(state == OPEN, CLOSED, OPEN), state).astype(jnp.uint8)
@@ -274,9 +297,9 @@ def _reset_all(key, bank_cells, bank_pos, bank_dir, num_envs):
     return state, observe(cells, pos, d)
 
 
-def make_pool(env_id: str, num_envs: int, seed: int, num_levels: int) -> MultiRoomPool:
+def make_pool(env_id: str, num_envs: int, seed: int, num_levels: int, room_colours: bool = False) -> MultiRoomPool:
     """Build the bank (MiniGrid's generator, host) and the pool of `num_envs` (S x N) envs."""
-    bank = make_bank(env_id, num_levels, seed)
+    bank = make_bank(env_id, num_levels, seed, room_colours)
     return MultiRoomPool(env_id=env_id, num_envs=num_envs, bank=bank, seed=int(seed))
 
 
@@ -305,4 +328,5 @@ def oracle_return(bank: LevelBank, num_levels: int = 500) -> float:
 
 
 __all__ = ["GridState", "LevelBank", "MULTIROOM", "MultiRoomPool", "check_env", "level_state", "make_bank",
-           "make_pool", "minigrid_env", "move", "observe", "oracle_return", "view_coords", "visibility"]
+           "make_pool", "minigrid_env", "move", "observe", "oracle_return", "paint_rooms", "view_coords",
+           "visibility"]
