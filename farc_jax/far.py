@@ -229,12 +229,10 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
         live=put(ltm.live, jnp.ones((N,), bool)),
     )
     fragmented = frag_slot < C
-    ltm = jax.lax.cond(
-        jnp.any(fragmented),
-        lambda l: ltm_lib.fresh_modules(spec, l, frag_slot, fragmented, rng),
-        lambda l: l,
-        ltm,
-    )
+    # Only the N new modules' inits sit in a conditional; the write is unconditional (nothing is
+    # written without a fragmentation), so XLA updates the LTM in place instead of copying it.
+    copies = ltm_lib.fresh_copies(spec, N, rng, draw=jnp.any(fragmented))
+    ltm = ltm_lib.fresh_modules(spec, ltm, frag_slot, fragmented, rng, copies)
     decision = Decision(event=event, src=src, dst=dst, scored=scored, start_slot=start)
     return ltm, FARState(slot=slot, events=events), decision
 
@@ -397,16 +395,19 @@ def score_and_decide(
     ltm, state, decision = decide(cfg, spec, ltm, state, surprisal, targets, rng)
     seg = event_segments(decision)
 
-    def rescore_segment(k, err, active):
-        params, _ = ltm_lib.gather(spec, ltm, segment_slots(decision, seg, k))
+    def rescore_segment(k, c, active):
+        err, l = c
+        params, _ = ltm_lib.gather(spec, l, segment_slots(decision, seg, k))
 
         def predict(err):
             pred = jax.vmap(spec.apply, in_axes=(0, 1), out_axes=1)(params, inputs)
             return jnp.where(seg == k, prediction_error(targets, pred), err)
 
-        return jax.lax.cond(active, predict, lambda e: e, err)
+        # The LTM leaves with a dependency on these reads, so that the predictor update after them
+        # changes it in place (`ltm.after_reads`).
+        return jax.lax.cond(active, predict, lambda e: e, err), ltm_lib.after_reads(l, params)
 
-    err = _over_later_segments(rescore_segment, err0, seg, cfg.events_per_rollout)
+    err, ltm = _over_later_segments(rescore_segment, (err0, ltm), seg, cfg.events_per_rollout)
     filter_state, filtered = forward_filter(filter_state, err, gamma)
     ltm = update_reward_stats(ltm, start, filtered, seg == 0)
     # The loop carries only the reward statistics, not the LTM's params.

@@ -6,7 +6,8 @@ The operations here are pure and branchless, so the LTM lives on the accelerator
 
 * `gather` / `scatter`: the N modules that N envs use, as `[N, ...]` copies (duplicates allowed).
 * `allocate_lru`: slots for several simultaneous fragmentations, least recently used first.
-* `fresh_modules`: fresh random predictor, optimizer state and statistics in chosen slots.
+* `fresh_modules`: fresh random predictor, optimizer state and statistics in chosen slots
+  (`fresh_copies` draws the modules).
 * `best_key`: best cosine similarity between features and the valid stored keys.
 
 A `ModuleSpec` makes all of this generic over the predictor (tiny MLPs in tests, RND's conv
@@ -273,6 +274,18 @@ def scatter(
     return ltm.replace(params=jax.tree.map(put, ltm.params, params), opt_state=jax.tree.map(put, ltm.opt_state, opt_state))
 
 
+def after_reads(ltm: LTM, params: Params) -> LTM:
+    """`ltm`, unchanged, made to depend on `params` [N, ...] gathered from it: they are written to no
+    slot (index `capacity`, dropped). XLA updates the LTM in place only after the reads it can order
+    first; a gather whose result reaches the later update by no data path (a rescoring's, which
+    flows into rewards) made it keep a copy of every module's params instead (1.8 GB per iteration
+    at 800 small Atari modules, docs/perf.md)."""
+    n = jax.tree.leaves(params)[0].shape[0]
+    nowhere = jnp.full((n,), ltm.capacity, jnp.int32)
+    put = lambda dst, src: dst.at[nowhere].set(src.astype(dst.dtype), mode="drop")  # noqa: E731
+    return ltm.replace(params=jax.tree.map(put, ltm.params, params))
+
+
 def allocate_lru(ltm: LTM, want: jax.Array, protected: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Slots for the envs with `want` [N] true, never a `protected` [C] slot.
 
@@ -291,17 +304,36 @@ def allocate_lru(ltm: LTM, want: jax.Array, protected: jax.Array) -> tuple[jax.A
     return slots.astype(jnp.int32), ok
 
 
-def fresh_modules(spec: ModuleSpec, ltm: LTM, slots: jax.Array, ok: jax.Array, rng: jax.Array) -> LTM:
+def fresh_copies(spec: ModuleSpec, n: int, rng: jax.Array, draw: jax.Array | bool = True) -> tuple[Params, Any]:
+    """`n` fresh modules (params, optimizer state) [n, ...] from `rng`, as `fresh_modules(..., rng)`
+    draws them; zeros instead when `draw` is False (a module-sized `lax.cond`: the inits run only
+    when some module is wanted)."""
+    k_init, _ = jax.random.split(rng)
+
+    def init(_):
+        # lax.map, not vmap: on the XLA CPU backend a vmapped orthogonal init (batched QR) compiled into
+        # the same program as the decision scan hangs at run time (jax 0.10.2); one init at a time does not.
+        params = jax.lax.map(spec.init, jax.random.split(k_init, n))
+        return params, jax.vmap(spec.optimizer.init)(params)
+
+    if draw is True:
+        return init(None)
+    zeros = lambda _: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(init, None))  # noqa: E731
+    return jax.lax.cond(draw, init, zeros, None)
+
+
+def fresh_modules(spec: ModuleSpec, ltm: LTM, slots: jax.Array, ok: jax.Array, rng: jax.Array,
+                  copies: tuple[Params, Any] | None = None) -> LTM:
     """Fresh random params, fresh optimizer state, surprisal and reward statistics at `slots[ok]`.
 
     `slots` [N] must be distinct where `ok`; keys, stamps, parent and liveness are left as they are.
+    `copies`: the modules to write, `fresh_copies(spec, N, rng)` if not given. With no `ok`, nothing
+    is written, so a caller may pass zeros (`fresh_copies(..., draw=False)`) and write unconditionally:
+    the LTM then stays out of any conditional, which XLA would copy whole to skip the write.
     """
     n = slots.shape[0]
-    k_init, k_round = jax.random.split(rng)
-    # lax.map, not vmap: on the XLA CPU backend a vmapped orthogonal init (batched QR) compiled into
-    # the same program as the decision scan hangs at run time (jax 0.10.2); one init at a time does not.
-    params = jax.lax.map(spec.init, jax.random.split(k_init, n))
-    opt_state = jax.vmap(spec.optimizer.init)(params)
+    _, k_round = jax.random.split(rng)
+    params, opt_state = fresh_copies(spec, n, rng) if copies is None else copies
     idx = jnp.where(ok, slots, ltm.capacity)
     ltm = scatter(spec, ltm, idx, params, opt_state, k_round)
     z = jnp.zeros((n,), jnp.float32)
@@ -336,10 +368,12 @@ def nbytes(tree: Any) -> int:
 __all__ = [
     "LTM",
     "ModuleSpec",
+    "after_reads",
     "allocate_lru",
     "atari_spec",
     "set_key",
     "best_key",
+    "fresh_copies",
     "fresh_modules",
     "gather",
     "grid_spec",

@@ -81,6 +81,26 @@ def test_fresh_modules_draw_distinct_inits_and_reset_statistics():
     np.testing.assert_array_equal(np.asarray(adam_count), [0, 0, 0, 0])
 
 
+def test_fresh_copies_behind_a_condition_and_after_reads_change_no_value():
+    """The pieces that keep the LTM out of conditionals: with `draw` False the copies are zeros and
+    a write with no `ok` changes nothing; with `draw` True they are `fresh_modules`' own draw; and
+    `after_reads` returns the LTM unchanged."""
+    l = L.init(SPEC, jax.random.PRNGKey(0), 4, 3)
+    l = L.fresh_modules(SPEC, l, jnp.arange(4), jnp.ones(4, bool), jax.random.PRNGKey(1))
+    slots, ok, key = jnp.array([2, 3]), jnp.array([True, False]), jax.random.PRNGKey(5)
+    zeros = jax.jit(lambda k: L.fresh_copies(SPEC, 2, k, draw=jnp.bool_(False)))(key)
+    assert all(not np.asarray(x).any() for x in jax.tree.leaves(zeros))
+    same = L.fresh_modules(SPEC, l, slots, jnp.zeros(2, bool), key, zeros)
+    drawn = jax.jit(lambda k: L.fresh_copies(SPEC, 2, k, draw=jnp.bool_(True)))(key)
+    for a, b in zip(jax.tree.leaves(L.fresh_modules(SPEC, l, slots, ok, key, drawn)),
+                    jax.tree.leaves(L.fresh_modules(SPEC, l, slots, ok, key))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    params, _ = L.gather(SPEC, l, jnp.array([1, 3]))
+    for before in (same, L.after_reads(l, params)):
+        for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(l)):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_best_key_equals_numpy():
     rng = np.random.default_rng(0)
     keys = rng.normal(size=(6, 5)).astype(np.float32)

@@ -156,8 +156,8 @@ def test_search_table_scores_each_configuration_by_its_last_tenth(tmp_path):
         minigrid.write_search_table(tmp_path / "a")
 
 
-def _goal_return(method, steps=800_000):
-    """Extrinsic return collected over training on N4-S5 (6 rooms of size <= 5), per seed."""
+def _goal_return(method, steps=450_000):
+    """Extrinsic return collected over training on N4-S5 (4 rooms of size <= 5), per seed."""
     base = preset("minigrid")
     cfg = replace(
         base,
@@ -178,8 +178,10 @@ def _goal_return(method, steps=800_000):
 
 
 def test_counts_beat_ppo_on_a_small_multiroom():
-    """gamma = 1 against plain PPO, same preset, 800k steps per seed on N4-S5: the goal is six rooms
-    away and 120 steps allow little detour. PPO never reaches it; the count agent does, on every seed."""
+    """gamma = 1 against plain PPO, same preset, 450k steps per seed on N4-S5: the goal is three rooms
+    away and 120 steps allow little detour. PPO never reaches it; the count agent does, on every
+    seed (measured: first goals near 250k steps, a return of 14-30 per seed collected by 410-490k
+    steps, 0 for PPO)."""
     curious = _goal_return("count")
     plain = _goal_return("ppo")
     print(f"return collected over training, count gamma=1: {curious}, PPO: {plain}")

@@ -5,6 +5,9 @@ plain-Python statement of it: the carry the PPO update replays from, the episode
 valid-sample advantage normalization, the forward-filtered reward statistics, that the predictor
 learns, and that packed seeds are independent runs."""
 
+import math
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -297,11 +300,54 @@ def far_trainer(request):
         request.param,
         # Short Atari episodes, so that envs restart; MultiRoom-N2's episodes are at most 40 steps.
         env=replace(base.env, max_episode_steps=10) if request.param == "atari" else base.env,
-        far=replace(base.far, rho=1.0, psi=0.5, cos_skip=1.0, warmup=4),
+        # 10 slots: no LTM axis of the size of another axis (8: the Atari kernels), so that an
+        # LTM-sized copy is recognized by its shape.
+        far=replace(base.far, rho=1.0, psi=0.5, cos_skip=1.0, warmup=4, capacity=10),
     )
     tr, state, _ = run_calls(cfg, 3)  # envs spread over several modules
     yield tr, state
     tr.close()
+
+
+def test_far_training_call_updates_the_ltm_in_place(far_trainer):
+    """The compiled training call duplicates no LTM array: every module's params and optimizer state
+    are updated in place. (A rescoring read that nothing ordered before the predictor update made
+    XLA copy all params every iteration, 1.8 GB at 800 small Atari modules: docs/perf.md.) Copies
+    that change an array's layout, and copies inside fusions (index maps, not buffers), are not
+    duplicates."""
+    tr, state = far_trainer
+    lt = state.agent.curiosity.ltm
+    leaves = [x for x in jax.tree.leaves((lt.params, lt.opt_state)) if x.ndim >= 3]  # [S, C, ...] weights
+    shapes = {tuple(x.shape) for x in leaves} | {tuple(x.shape[1:]) for x in leaves}  # with and without seeds
+    duplicates, copies = _top_level_copies(tr._step.lower(state).compile().as_text())
+    assert copies, "the parse should find XLA's copies (the program has small ones)"
+    copied = sum(math.prod(c) for c in duplicates if c in shapes)
+    params = sum(x.size for x in jax.tree.leaves(lt.params))
+    # What remains: the first layer's kernel (params and Adam moments) copied once per call
+    # between loops that store it in two layouts: 3 x 256 of the Atari test module's 8,196
+    # params. Before the fix every param was copied twice per call (2.0 x params).
+    assert copied < 0.25 * params, (copied, params, [c for c in duplicates if c in shapes])
+
+
+def _top_level_copies(hlo: str) -> tuple[list[tuple[int, ...]], int]:
+    """Shapes of the copies outside fused computations whose result has its operand's layout (a
+    duplicate buffer), and the number of copies outside fusions."""
+    defs, found, fused = {}, [], False
+    inst = re.compile(r"^\s+(?:ROOT )?(%[\w.\-]+) = (\w+\[[\d,]*\](?:\{[\d,]*\})?)\S* (\w[\w\-]*)\(([^)]*)\)")
+    for line in hlo.splitlines():
+        if line and not line[0].isspace():
+            fused = line.startswith("%fused") or line.startswith("fused")
+            continue
+        m = inst.match(line)
+        if not m:
+            continue
+        name, shape, op, args = m.groups()
+        defs[name] = shape
+        if op == "copy" and not fused:
+            found.append((shape, args.split(",")[0].strip()))
+    dup = [tuple(int(d) for d in re.search(r"\[([\d,]*)\]", shape).group(1).split(",") if d)
+           for shape, src in found if defs.get(src) == shape]
+    return dup, len(found)
 
 
 def _errors_under(tr, ltm_state, slots, x, phi):
