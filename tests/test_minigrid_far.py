@@ -60,6 +60,10 @@ def test_bad_arguments_stop_with_one_sentence():
         ("ppo.int_episodic", True), ("ppo.policy", "grid-lstm"), ("far.rho", 5)]
     names = [c[0] for c in minigrid_far.configurations(minigrid_far.MinigridFarArgs(methods=("rnd", "far"), rhos=(5.0, 20)))]
     assert names == ["rnd", "far", "far_rho5", "far_rho20"]
+    coloured = minigrid_far.MinigridFarArgs(room_colours=True)
+    assert minigrid_far.run_config(coloured, "far", 5.0).env.room_colours
+    assert not minigrid_far.run_config(minigrid_far.MinigridFarArgs(), "far", 5.0).env.room_colours
+    assert minigrid_far.env_name(coloured).endswith("coloured rooms")
 
 
 def test_farc_minigrid_far_writes_curves_figure_summary_and_config(tmp_path, capsys):

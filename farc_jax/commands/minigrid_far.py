@@ -5,7 +5,8 @@ process, on the JAX MultiRoom with MiniGrid's level generator. RND and FAR see t
 through dense target and predictor nets (docs/minigrid.md, "RND and FARCuriosity"); FAR's keys are
 the shared target's features. `--rhos` adds FAR runs at other fragmentation thresholds (the
 sensitivity check); `--set key=value` changes any trainer setting of every run (e.g.
-`--set ppo.ent_coef=0.001 env.num_levels=100`). Runs live in `<out>/runs/<label>/`; a finished run is
+`--set ppo.ent_coef=0.001 env.num_levels=100`); `--room-colours` paints each room's floor in its own
+colour (the heterogeneous MultiRoom, `env.room_colours`). Runs live in `<out>/runs/<label>/`; a finished run is
 reused, an interrupted one resumes. After every command the results of all runs found are gathered
 into
 
