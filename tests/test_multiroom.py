@@ -68,24 +68,16 @@ def test_room_colours_paint_each_room_and_step_like_minigrid_on_floors():
     for k in range(8):
         ref.reset(seed=int(bank.seeds[k]))
         cells = bank.cells[k]
-        assert not ((cells[..., 0] == mr.EMPTY) & _inside_rooms(ref.rooms, cells.shape[:2])).any()
         for i, room in enumerate(ref.rooms):
             (x0, y0), (w, h) = room.top, room.size
             inner = cells[x0 + 1 : x0 + w - 1, y0 + 1 : y0 + h - 1]
+            assert not (inner[..., 0] == mr.EMPTY).any()
             floor = inner[..., 0] == mr.FLOOR
             assert floor.sum() >= (w - 2) * (h - 2) - 1  # all but the goal
             assert (inner[floor][:, 1] == i % 6).all()
     plain = mr.make_bank(env_id, 8, seed=2)
     np.testing.assert_array_equal(plain.pos, bank.pos)  # same levels, painted
     assert not (plain.cells[..., 0] == mr.FLOOR).any()
-
-
-def _inside_rooms(rooms, shape):
-    inside = np.zeros(shape, bool)
-    for room in rooms:
-        (x0, y0), (w, h) = room.top, room.size
-        inside[x0 + 1 : x0 + w - 1, y0 + 1 : y0 + h - 1] = True
-    return inside
 
 
 def test_every_level_is_solvable_unlike_envpool():
