@@ -317,7 +317,7 @@ class FARCuriosity(_TargetCuriosity):
 
     def summary(self, state, scored):
         counted = far.summary(state.ltm, scored.aux)
-        return {k: counted[k] for k in ("n_modules", "fragmentations", "recalls")}
+        return counted
 
 
 @struct.dataclass

@@ -24,6 +24,10 @@ from .rnd import prediction_error, sample_indices
 from .stats import RunningMeanStd, forward_filter
 
 NONE, FRAGMENT, RECALL = 0, 1, 2
+TESTED, COS_BLOCKED, FIRES = 1, 2, 4
+"""Bits of `Decision.gate`: the fragmentation test was made (the env could have an event, no
+recall, fresh, its module warm with std >= min_std); the best key's similarity was >= cos_skip (the
+cosine gate blocks); the test fired against rho. A fragmentation wants `TESTED | FIRES`."""
 _HIGHEST = jax.lax.Precision.HIGHEST
 
 
@@ -53,6 +57,12 @@ class Decision:
     """[T, N] bool: sample (t, n) was scored by the start slot and precedes env n's first event."""
     start_slot: jax.Array
     """[N] int32 each env's slot at the start of the call."""
+    gate: jax.Array
+    """[T, N] int8 bits `TESTED | COS_BLOCKED | FIRES` of the fragmentation test at step t (0: not
+    tested). Diagnostics only: which condition let a fragmentation through or held it back."""
+    stat: jax.Array
+    """[T, N] float32 the test's statistic where tested (z-score, or s / mean for the ratio test;
+    the test fires when it is >= rho), else -inf."""
 
 
 def _same_slot(slots: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -159,7 +169,12 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
         mu_k = meta["mean"][slot]
         std_k = jnp.sqrt(meta["m2"][slot] / jnp.maximum(n_k, 1.0))
         fires = jnp.where(cfg.zscore, (s - mu_k) / jnp.maximum(std_k, 1e-30) >= cfg.rho, s >= cfg.rho * mu_k)
-        want = can & ~recall & fresh & (n_k >= cfg.warmup) & (std_k >= cfg.min_std) & (best < cfg.cos_skip) & fires
+        tested = can & ~recall & fresh & (n_k >= cfg.warmup) & (std_k >= cfg.min_std)
+        cos_blocked = best >= cfg.cos_skip
+        want = tested & ~cos_blocked & fires
+        gate = jnp.where(tested, TESTED + COS_BLOCKED * cos_blocked + FIRES * fires, 0).astype(jnp.int8)
+        stat = jnp.where(cfg.zscore, (s - mu_k) / jnp.maximum(std_k, 1e-30), s / jnp.maximum(mu_k, 1e-30))
+        stat = jnp.where(tested, stat, -jnp.inf)
 
         def allocate(_):
             protected = start_prot | alloc_prot | _onehot_mask(C, slot) | _onehot_mask(C, jnp.where(recall, best_slot, C))
@@ -206,7 +221,7 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
         alloc_prot = alloc_prot | _onehot_mask(C, idx)
         frag_slot = jnp.where(frag, new_slot, frag_slot)
         event = jnp.where(recall, RECALL, jnp.where(frag, FRAGMENT, NONE)).astype(jnp.int8)
-        out = (event, slot, after, contributes)
+        out = (event, slot, after, contributes, gate, stat)
         carry = (meta, after, events + has_event.astype(events.dtype), contributes, alloc_prot, frag_slot,
                  new_key, new_parent, new_created)
         return carry, out
@@ -216,7 +231,7 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
     minus1 = jnp.full((N,), -1, jnp.int32)
     carry0 = (meta0, start, events0, jnp.ones((N,), bool), jnp.zeros((C,), bool), jnp.full((N,), C, jnp.int32),
               jnp.zeros((N, F), jnp.float32), minus1, minus1)
-    (meta, slot, events, _, _, frag_slot, new_key, new_parent, new_created), (event, src, dst, scored) = jax.lax.scan(
+    (meta, slot, events, _, _, frag_slot, new_key, new_parent, new_created), (event, src, dst, scored, gate, stat) = jax.lax.scan(
         step, carry0, (surprisal, u_all, sim0)
     )
     put = lambda x, v: x.at[frag_slot].set(v, mode="drop")  # noqa: E731
@@ -233,7 +248,7 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
     # written without a fragmentation), so XLA updates the LTM in place instead of copying it.
     copies = ltm_lib.fresh_copies(spec, N, rng, draw=jnp.any(fragmented))
     ltm = ltm_lib.fresh_modules(spec, ltm, frag_slot, fragmented, rng, copies)
-    decision = Decision(event=event, src=src, dst=dst, scored=scored, start_slot=start)
+    decision = Decision(event=event, src=src, dst=dst, scored=scored, start_slot=start, gate=gate, stat=stat)
     return ltm, FARState(slot=slot, events=events), decision
 
 
@@ -492,20 +507,31 @@ def update_reward_stats(ltm: LTM, slots: jax.Array, values: jax.Array, mask: jax
 
 
 def summary(ltm: LTM, decision: Decision) -> dict[str, Any]:
-    """Per-rollout counters for logging: fragmentations, recalls, live modules."""
+    """Per-rollout counters for logging: fragmentations, recalls, live modules, and the test's
+    gates: samples tested, samples whose test fired, fired samples the cosine gate held back, and
+    the largest statistic of a tested sample (-inf if none was tested)."""
+    gate = decision.gate
+    fired = (gate & FIRES) != 0
     return {
         "fragmentations": jnp.sum(decision.event == FRAGMENT),
         "recalls": jnp.sum(decision.event == RECALL),
         "n_modules": ltm_lib.n_live(ltm),
+        "frag_tested": jnp.sum((gate & TESTED) != 0),
+        "frag_fired": jnp.sum(fired),
+        "frag_cos_blocked": jnp.sum(fired & ((gate & COS_BLOCKED) != 0)),
+        "frag_stat_max": jnp.max(decision.stat),
     }
 
 
 __all__ = [
+    "COS_BLOCKED",
     "Decision",
     "FARState",
+    "FIRES",
     "FRAGMENT",
     "NONE",
     "RECALL",
+    "TESTED",
     "decide",
     "init_state",
     "prediction_errors",

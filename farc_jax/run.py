@@ -180,6 +180,10 @@ class MetricAccumulator:
             }
             if np.all(np.isfinite(m["table_load"])):
                 row["table_load"] = _finite(m["table_load"][s])
+            if not np.isnan(m["frag_tested"][s]):  # FAR: the fragmentation test's gates
+                for k in ("frag_tested", "frag_fired", "frag_cos_blocked"):
+                    row[k] = _count(m[k][s])
+                row["frag_stat_max"] = _finite(m["frag_stat_max"][s])
             for k in LOSS_KEYS:
                 row[k] = _finite(m[k][s])
             rows.append(row)

@@ -133,6 +133,10 @@ class Metrics:
     n_modules: jax.Array = _metric("last", "live curiosity modules at the end")
     fragmentations: jax.Array = _metric("sum", "FAR fragmentations")
     recalls: jax.Array = _metric("sum", "FAR recalls")
+    frag_tested: jax.Array = _metric("sum", "FAR samples the fragmentation test was made on")
+    frag_fired: jax.Array = _metric("sum", "FAR tested samples whose test fired against rho")
+    frag_cos_blocked: jax.Array = _metric("sum", "FAR fired samples the cosine gate (cos_skip) held back")
+    frag_stat_max: jax.Array = _metric("max", "FAR largest test statistic of a tested sample")
     table_load: jax.Array = _metric("last", "share of the count table's slots in use")
 
     @classmethod
@@ -155,7 +159,7 @@ class Metrics:
     def reduce(self, axis: int = 0, xp=jnp) -> "Metrics":
         """Combine over `axis` (iterations) by each field's reduction; `xp` is jnp or np."""
         ops = {"sum": lambda v: xp.sum(v, axis=axis), "mean": lambda v: xp.mean(v, axis=axis),
-               "last": lambda v: xp.take(v, -1, axis=axis)}
+               "max": lambda v: xp.max(v, axis=axis), "last": lambda v: xp.take(v, -1, axis=axis)}
         return type(self)(**{f.name: ops[f.metadata["reduce"]](getattr(self, f.name)) for f in dataclasses.fields(self)})
 
     def __getitem__(self, name: str):

@@ -100,7 +100,7 @@ def decide(cfg, ltm: RefLTM, slots: list[int], events: list[int], surprisal, phi
     """Run the decisions of one call on `ltm` (mutated in place).
 
     surprisal: [T][N]; phi: [T][N][F]. Returns (slots, events, records, margin) where records[t][n] =
-    (event, src, dst, scored) and margin is the smallest distance of any compared value to its
+    (event, src, dst, scored, gate, stat) and margin is the smallest distance of any compared value to its
     threshold (ties of the best key included).
     """
     T, N = len(surprisal), len(slots)
@@ -116,6 +116,7 @@ def decide(cfg, ltm: RefLTM, slots: list[int], events: list[int], surprisal, phi
     for t in range(T):
         s = [float(v) for v in surprisal[t]]
         recall, want, best_slot = [False] * N, [False] * N, [-1] * N
+        gate, stat = [0] * N, [-math.inf] * N
         for n in range(N):
             best, bslot, gap = best_key(ltm, phi[t][n])
             best_slot[n] = bslot
@@ -135,14 +136,21 @@ def decide(cfg, ltm: RefLTM, slots: list[int], events: list[int], surprisal, phi
                 continue
             if std > 0.0:
                 margin = min(margin, abs(std - cfg.min_std) / max(std, cfg.min_std))
-            if std < cfg.min_std or best >= cfg.cos_skip:
+            if std < cfg.min_std:
                 continue
+            # Tested: the cosine gate and the test, each recorded (gate bits 1 tested, 2 cosine
+            # gate blocks, 4 fires); a fragmentation wants the test to fire and the gate to pass.
+            blocked = best >= cfg.cos_skip
             if cfg.test == "ratio":
                 lhs, rhs = s[n], cfg.rho * mod.mean
+                stat[n] = s[n] / max(mod.mean, 1e-30)
             else:
                 lhs, rhs = (s[n] - mod.mean) / std, cfg.rho
+                stat[n] = lhs
             margin = min(margin, abs(lhs - rhs) / max(1.0, abs(rhs)))
-            want[n] = lhs >= rhs
+            fires = lhs >= rhs
+            gate[n] = 1 + 2 * blocked + 4 * fires
+            want[n] = fires and not blocked
 
         protected = set(start) | allocated | set(slots) | {best_slot[n] for n in range(N) if recall[n]}
         new, frag = allocate_lru([ltm.slots[c].last_used for c in range(ltm.capacity)], want, protected)
@@ -183,7 +191,8 @@ def decide(cfg, ltm: RefLTM, slots: list[int], events: list[int], surprisal, phi
             ltm.slots[after[n]].last_used = ltm.clock
         records.append(
             [
-                (RECALL if recall[n] else FRAGMENT if frag[n] else NONE, slots[n], after[n], contributes[n])
+                (RECALL if recall[n] else FRAGMENT if frag[n] else NONE, slots[n], after[n], contributes[n], gate[n],
+                 stat[n])
                 for n in range(N)
             ]
         )

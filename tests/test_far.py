@@ -118,11 +118,13 @@ def run_and_compare(cfg, capacity, N, T, calls, seed, reset_events, use_initial_
         l, state, d = decide(l, state, s, phi, jax.random.PRNGKey(1000 + call))
         r_slots, r_events, records, margin = ref.decide(cfg, r_before, r_slots, r_events, s, phi, reset_events)
         assume(margin > 1e-4)  # a float32 tie at a threshold is not a disagreement
-        rec = np.asarray(records)  # [T, N, 4]
+        rec = np.asarray(records)  # [T, N, 6]
         np.testing.assert_array_equal(np.asarray(d.event), rec[..., 0])
         np.testing.assert_array_equal(np.asarray(d.src), rec[..., 1])
         np.testing.assert_array_equal(np.asarray(d.dst), rec[..., 2])
         np.testing.assert_array_equal(np.asarray(d.scored), rec[..., 3].astype(bool))
+        np.testing.assert_array_equal(np.asarray(d.gate), rec[..., 4])
+        np.testing.assert_allclose(np.asarray(d.stat), rec[..., 5], rtol=1e-3, atol=1e-3)  # -inf where untested
         np.testing.assert_array_equal(np.asarray(state.slot), r_slots)
         np.testing.assert_array_equal(np.asarray(state.events), r_events)
         assert_same_ltm(l, r_before)
@@ -170,7 +172,7 @@ def test_streams_exercise_every_event_kind():
             live_before = {c for c, x in r.slots.items() if x.live}
             slots, events, records, _ = ref.decide(cfg, r, slots, events, s, phi)
             for row in records:
-                for ev, _, dst, _ in row:
+                for ev, _, dst, *_ in row:
                     kinds.add(ev)
                     evictions += ev == ref.FRAGMENT and dst in live_before
     assert kinds == {ref.NONE, ref.FRAGMENT, ref.RECALL}

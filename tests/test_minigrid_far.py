@@ -15,7 +15,8 @@ from farc_jax.config import ConfigError
 
 def _line(seed, step, ret, eps, first, **kw):
     return {"seed": seed, "step": step, "episodic_return": ret, "episodes": eps, "first_obs_intrinsic": first,
-            "n_modules": kw.get("modules"), "fragmentations": kw.get("frag"), "recalls": kw.get("rec")}
+            "n_modules": kw.get("modules"), "fragmentations": kw.get("frag"), "recalls": kw.get("rec"),
+            **({"frag_fired": kw["fired"], "frag_cos_blocked": kw["blocked"]} if "fired" in kw else {})}
 
 
 def test_summary_scores_the_last_tenth_and_the_late_first_observation_reward():
@@ -26,7 +27,8 @@ def test_summary_scores_the_last_tenth_and_the_late_first_observation_reward():
     far = []
     for s, late in ((0, 2.0), (1, 1.0)):
         for t in steps:
-            far.append(_line(s, t, 0.5 if t == 1000 else 0.0, 1, late if t > 750 else 1.0, modules=3, frag=1, rec=2))
+            far.append(_line(s, t, 0.5 if t == 1000 else 0.0, 1, late if t > 750 else 1.0, modules=3, frag=1, rec=2,
+                             fired=3 + s, blocked=s))
     runs = {
         "rnd": {"method": "rnd", "rho": None, "finished": True, "wall_s": 10.0, "steps": 1000, "metrics": rnd},
         "far": {"method": "far", "rho": 10.0, "finished": False, "wall_s": None, "steps": 1000, "metrics": far},
@@ -45,6 +47,8 @@ def test_summary_scores_the_last_tenth_and_the_late_first_observation_reward():
     assert rows["far"]["relative_improvement_over_rnd"] == pytest.approx((0.5 - 0.4) / 0.4)
     assert rows["far"]["fragmentations_per_seed"] == "10 10" and rows["far"]["recalls_per_seed"] == "20 20"
     assert rows["far"]["live_modules_per_seed"] == "3 3"
+    assert rows["far"]["fired_per_seed"] == "30 40" and rows["far"]["cos_blocked_per_seed"] == "0 10"
+    assert rows["rnd"]["fired_per_seed"] == ""  # no gates logged
     assert np.isnan(rows["rnd"]["relative_improvement_over_rnd"])
     assert [r["label"] for r in minigrid_far.summarize(runs, reps=10)] == ["rnd", "far"]
 
@@ -79,7 +83,7 @@ def test_farc_minigrid_far_writes_curves_figure_summary_and_config(tmp_path, cap
     assert tuple(rows[0]) == minigrid_far.CURVE_FIELDS
     assert {r["label"] for r in rows} == {"ppo", "far_rho2"}
     assert {r["seed"] for r in rows} == {"0", "1"}
-    assert all(r["n_modules"] != "" for r in rows if r["method"] == "far")
+    assert all(r["n_modules"] != "" and r["frag_tested"] != "" for r in rows if r["method"] == "far")
     assert all(r["first_obs_intrinsic"] == "" and r["n_modules"] == "" for r in rows if r["method"] == "ppo")
     with open(tmp_path / "summary.csv") as f:
         summary = {r["label"]: r for r in csv.DictReader(f)}

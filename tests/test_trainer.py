@@ -79,6 +79,7 @@ def test_rnd_metrics_finite_and_predictor_learns(rnd_run):
     for m in out:
         _finite_losses(m, "rnd")
         assert m["n_modules"][0] == 1
+        assert np.isnan(m["frag_tested"][0])  # FAR's gates only
     # Observation statistics were initialized from random steps and keep merging rollouts.
     assert tr.curiosity.obs_norm_steps == tr.cfg.rnd.init_norm_rollouts * tr.T
     assert float(state.agent.obs_rms.count[0]) > tr.curiosity.obs_norm_steps * tr.N
@@ -93,6 +94,11 @@ def test_far_metrics_finite_with_fragmentations_and_recalls(far_run):
     recalls = sum(float(m["recalls"][0]) for m in out)
     assert frags > 0
     assert recalls > 0
+    # The test's gates: every fragmentation was a tested sample whose test fired and passed the
+    # cosine gate (a fired one may still find no free slot).
+    tested, fired, blocked = (sum(float(m[k][0]) for m in out) for k in ("frag_tested", "frag_fired", "frag_cos_blocked"))
+    assert tested >= fired >= blocked >= 0 and fired - blocked >= frags
+    assert all(float(m["frag_stat_max"][0]) >= tr.cfg.far.rho for m in out if float(m["fragmentations"][0]) > 0)
     assert out[-1]["n_modules"][0] > 1
     assert out[-1]["n_modules"][0] <= tr.cfg.far.capacity
 
@@ -228,7 +234,7 @@ def test_init_is_a_function_of_the_keys():
 
 def test_metrics_reduce_by_their_declared_reduction():
     rng = np.random.default_rng(0)
-    values = {k: rng.normal(size=(5, 2)).astype(np.float32) for k in ("episodes", "policy_loss", "n_modules")}
+    values = {k: rng.normal(size=(5, 2)).astype(np.float32) for k in ("episodes", "policy_loss", "n_modules", "frag_stat_max")}
     m = trainer.Metrics.make(**values)
     assert np.isnan(np.asarray(m.recalls)) and np.isnan(np.asarray(m["table_load"]))  # not given: NaN
     m = jax.tree.map(lambda v: np.broadcast_to(v, (5, 2)), m)  # as the trainer's vmap and scan give them
@@ -238,6 +244,7 @@ def test_metrics_reduce_by_their_declared_reduction():
     np.testing.assert_allclose(r.episodes, values["episodes"].sum(0), rtol=1e-6)
     np.testing.assert_allclose(r.policy_loss, values["policy_loss"].mean(0), rtol=1e-6)
     np.testing.assert_array_equal(r.n_modules, values["n_modules"][-1])
-    assert {trainer.Metrics.reduction(k) for k in trainer.Metrics.names()} == {"sum", "mean", "last"}
+    np.testing.assert_array_equal(r.frag_stat_max, values["frag_stat_max"].max(0))
+    assert {trainer.Metrics.reduction(k) for k in trainer.Metrics.names()} == {"sum", "mean", "max", "last"}
     with pytest.raises(TypeError, match="unknown metrics"):
         trainer.Metrics.make(retrun=1.0)

@@ -400,6 +400,7 @@ def test_far_reward_statistics_equal_a_numpy_forward_filter(far_trainer):
     np.testing.assert_array_equal(event, records[..., 0])
     np.testing.assert_array_equal(np.asarray(dec.src), records[..., 1])
     np.testing.assert_array_equal(dst, records[..., 2])
+    np.testing.assert_array_equal(np.asarray(dec.gate), records[..., 4])
     np.testing.assert_array_equal(np.asarray(_seed0(learned.curiosity.far.slot)), r_slots)
     for name in ("live", "key_valid", "last_used", "parent", "created", "count"):
         np.testing.assert_array_equal(np.asarray(getattr(decided, name)),

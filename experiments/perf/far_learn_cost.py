@@ -21,7 +21,8 @@ state = curiosity.FARCurState(
 )
 slots = jnp.arange(N, dtype=jnp.int32) % 4
 dec = far.Decision(event=jnp.zeros((T, N), jnp.int8), src=jnp.zeros((T, N), jnp.int32), dst=jnp.zeros((T, N), jnp.int32),
-                   scored=jnp.ones((T, N), bool), start_slot=slots)
+                   scored=jnp.ones((T, N), bool), start_slot=slots, gate=jnp.zeros((T, N), jnp.int8),
+                   stat=jnp.full((T, N), -jnp.inf))
 scored = curiosity.Scored(jnp.zeros((T, N)), jnp.zeros((T, N)), dec)
 learn = jax.jit(cur.learn, donate_argnums=(0,))
 t = time.perf_counter(); state, m = learn(state, x, phi, scored, jax.random.PRNGKey(1)); jax.block_until_ready(m)

@@ -11,7 +11,8 @@ reused, an interrupted one resumes. After every command the results of all runs 
 into
 
 * `<out>/curves.csv`: label,method,rho,seed,step,episodic_return,first_obs_intrinsic,n_modules,
-  fragmentations,recalls (one row per metric line and seed);
+  fragmentations,recalls and FAR's test gates frag_tested,frag_fired,frag_cos_blocked,frag_stat_max
+  (one row per metric line and seed; the gates are empty for runs logged before they existed);
 * `<out>/minigrid_far.png`, in the form of the paper's Fig. 5: the first observation's intrinsic
   reward divided by its mean over training (the forgetting signal: it rises when the curiosity
   forgets the start of an episode), the extrinsic return, and FAR's live modules and recalls;
@@ -43,7 +44,7 @@ from .report import iqm, relative_improvement, stratified_bootstrap_ci
 
 METHODS = ("ppo", "rnd", "far")
 CURVE_FIELDS = ("label", "method", "rho", "seed", "step", "episodic_return", "first_obs_intrinsic", "n_modules",
-                "fragmentations", "recalls")
+                "fragmentations", "recalls", "frag_tested", "frag_fired", "frag_cos_blocked", "frag_stat_max")
 TAIL = 0.1
 """Final return: the mean episodic return over the last 10% of a run's steps."""
 LATE = 0.25
@@ -184,8 +185,9 @@ def summarize(runs: dict, reps: int = 2000, seed: int = 0) -> list[dict]:
             s = np.asarray([r["step"] for r in metrics if r["seed"] == sd and r["first_obs_intrinsic"] is not None])
             if len(v) and np.mean(v) > 0:
                 late.append(float(np.mean(v[s > (1 - LATE) * top]) / np.mean(v)))
-        per_seed = lambda key: [sum(r[key] or 0 for r in metrics if r["seed"] == sd)  # noqa: E731
+        per_seed = lambda key: [sum(r.get(key) or 0 for r in metrics if r["seed"] == sd)  # noqa: E731
                                 for sd in sorted({r["seed"] for r in metrics})]
+        gated = info["method"] == "far" and any(r.get("frag_fired") is not None for r in metrics)
         last_modules = {}
         for r in metrics:
             if r["n_modules"] is not None:
@@ -202,6 +204,9 @@ def summarize(runs: dict, reps: int = 2000, seed: int = 0) -> list[dict]:
             "fragmentations_per_seed": " ".join(f"{v:g}" for v in per_seed("fragmentations")) if info["method"] == "far" else "",
             "recalls_per_seed": " ".join(f"{v:g}" for v in per_seed("recalls")) if info["method"] == "far" else "",
             "live_modules_per_seed": " ".join(f"{last_modules[k]:g}" for k in sorted(last_modules)) if info["method"] == "far" else "",
+            # The fragmentation test's gates (runs logged before they existed: empty).
+            "fired_per_seed": " ".join(f"{v:g}" for v in per_seed("frag_fired")) if gated else "",
+            "cos_blocked_per_seed": " ".join(f"{v:g}" for v in per_seed("frag_cos_blocked")) if gated else "",
         })
     rnd = next((r for r in rows if r["label"] == "rnd"), None)
     for r in rows:
@@ -225,9 +230,12 @@ def write_summary(out: Path, rows: list[dict], env_id: str) -> Path:
              f"{LATE:.0%} of training divided by its mean over training (mean over seeds; above 1: it rose, the curiosity "
              "forgot the start). Over training: the return averaged over the metric lines, i.e. over the steps (the area "
              "under the return curve over its length: how soon it learned), mean over seeds. Relative improvement: (R_FAR - R_RND) / R_RND of the mean final returns.", "",
+             "Test fired: samples whose fragmentation test passed rho; of them, held by the cosine gate: those whose "
+             "features were within cos_skip of a stored key (no fragmentation).", "",
              "| run | seeds x steps | final return, mean | IQM [95% CI] | per seed | over training | first obs. late / mean | "
-             "fragmentations per seed | recalls per seed | live modules | vs RND | wall s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "fragmentations per seed | recalls per seed | live modules | test fired per seed | held by cosine gate | "
+             "vs RND | wall s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         rel = r["relative_improvement_over_rnd"]
         lines.append(
@@ -235,7 +243,8 @@ def write_summary(out: Path, rows: list[dict], env_id: str) -> Path:
             f"{num(r['final_return_iqm'])} [{num(r['iqm_ci_low'])}, {num(r['iqm_ci_high'])}] | {r['final_return_per_seed']} | "
             f"{num(r['return_over_training'])} | "
             f"{num(r['first_obs_late_over_mean'], 2)} | {r['fragmentations_per_seed']} | {r['recalls_per_seed']} | "
-            f"{r['live_modules_per_seed']} | {num(rel * 100, 1) + '%' if math.isfinite(rel) else '–'} | "
+            f"{r['live_modules_per_seed']} | {r['fired_per_seed']} | {r['cos_blocked_per_seed']} | "
+            f"{num(rel * 100, 1) + '%' if math.isfinite(rel) else '–'} | "
             f"{'' if r['wall_s'] is None else r['wall_s']} |")
     md = out / "summary.md"
     md.write_text("\n".join(lines) + "\n")
