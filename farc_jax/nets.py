@@ -156,24 +156,30 @@ class PatchConv(nn.Module):
         *lead, h, w, c = x.shape
         kernel = self.param("kernel", _ORTHO, (k, k, c, self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
-        ho, wo = (h - k) // s + 1, (w - k) // s + 1
         if jax.default_backend() != "cpu":
             # Accelerators have fast convolutions (cuDNN): use the real one there.
             y = jax.lax.conv_general_dilated(
                 x.reshape((-1, h, w, c)), kernel, (s, s), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
             )
             return y.reshape(tuple(lead) + y.shape[1:]) + bias
-        # Space to depth: [.., H/s, W/s, s, s, C]; a k x k patch is (k/s) x (k/s) neighbouring blocks.
-        hb, wb = ho - 1 + k // s, wo - 1 + k // s
-        x = x[..., : hb * s, : wb * s, :].reshape(tuple(lead) + (hb, s, wb, s, c))
-        x = jnp.moveaxis(x, -4, -3)  # [.., hb, wb, s, s, C]
-        blocks = [x[..., i : i + ho, j : j + wo, :, :, :] for i in range(k // s) for j in range(k // s)]
-        patches = jnp.stack(blocks, axis=-4)  # [.., ho, wo, (k/s)^2, s, s, C]
-        patches = patches.reshape(tuple(lead) + (ho, wo, k // s, k // s, s, s, c))
-        # Reorder to (bi, si, bj, sj, C) = (kh, kw, C), matching the HWIO kernel.
-        patches = jnp.moveaxis(patches, -3, -4)  # [.., ho, wo, bi, si, bj, sj, C]
-        patches = patches.reshape(tuple(lead) + (ho, wo, k * k * c))
-        return patches @ kernel.reshape(k * k * c, self.features) + bias
+        return patches(x, k, s) @ kernel.reshape(k * k * c, self.features) + bias
+
+
+def patches(x: jnp.ndarray, k: int, s: int) -> jnp.ndarray:
+    """[..., H, W, C] -> [..., Ho, Wo, k*k*C]: the k x k patches at stride s (VALID), ordered
+    (kh, kw, C) like an HWIO kernel; by reshapes and slices (`PatchConv`'s CPU path)."""
+    *lead, h, w, c = x.shape
+    ho, wo = (h - k) // s + 1, (w - k) // s + 1
+    # Space to depth: [.., H/s, W/s, s, s, C]; a k x k patch is (k/s) x (k/s) neighbouring blocks.
+    hb, wb = ho - 1 + k // s, wo - 1 + k // s
+    x = x[..., : hb * s, : wb * s, :].reshape(tuple(lead) + (hb, s, wb, s, c))
+    x = jnp.moveaxis(x, -4, -3)  # [.., hb, wb, s, s, C]
+    blocks = [x[..., i : i + ho, j : j + wo, :, :, :] for i in range(k // s) for j in range(k // s)]
+    p = jnp.stack(blocks, axis=-4)  # [.., ho, wo, (k/s)^2, s, s, C]
+    p = p.reshape(tuple(lead) + (ho, wo, k // s, k // s, s, s, c))
+    # Reorder to (bi, si, bj, sj, C) = (kh, kw, C), matching the HWIO kernel.
+    p = jnp.moveaxis(p, -3, -4)  # [.., ho, wo, bi, si, bj, sj, C]
+    return p.reshape(tuple(lead) + (ho, wo, k * k * c))
 
 
 def _conv(c: int, k: int, s: int) -> nn.Module:
