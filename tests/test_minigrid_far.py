@@ -53,6 +53,23 @@ def test_summary_scores_the_last_tenth_and_the_late_first_observation_reward():
     assert [r["label"] for r in minigrid_far.summarize(runs, reps=10)] == ["rnd", "far"]
 
 
+def test_gate_windows_sum_each_window_over_seeds():
+    def line(seed, step, tested, fired, blocked, frag, stat):
+        return {"seed": seed, "step": step, "frag_tested": tested, "frag_fired": fired, "frag_cos_blocked": blocked,
+                "fragmentations": frag, "recalls": 0, "frag_stat_max": stat}
+
+    far = [line(s, t, 10, 3, 1, 1, 2.0 + t / 100 + s) for s in (0, 1) for t in (100, 200, 300, 400)]
+    old = [{"seed": 0, "step": 100, "fragmentations": 1, "recalls": 0}]  # logged before the gates existed
+    runs = {"far": {"method": "far", "rho": 10.0, "steps": 400, "metrics": far},
+            "far_rho5": {"method": "far", "rho": 5.0, "steps": 100, "metrics": old},
+            "rnd": {"method": "rnd", "rho": None, "steps": 400, "metrics": far}}
+    g = minigrid_far.gate_windows(runs, (150, 300, 1000))
+    assert [(r["label"], r["steps_from"], r["steps_to"]) for r in g] == [("far", 0, 150), ("far", 150, 300), ("far", 300, 400)]
+    # Window 150-300 holds the lines at 200 and 300 of both seeds: 4 lines.
+    assert (g[1]["tested"], g[1]["fired"], g[1]["cos_blocked"], g[1]["fragmentations"], g[1]["seeds"]) == (40, 12, 4, 4, 2)
+    assert g[1]["stat_max"] == 2.0 + 3 + 1 and g[0]["tested"] == 20 and g[2]["stat_max"] == 2.0 + 4 + 1
+
+
 def test_bad_arguments_stop_with_one_sentence():
     with pytest.raises(ConfigError, match="--methods"):
         minigrid_far.configurations(minigrid_far.MinigridFarArgs(methods=("rnd", "count")))
@@ -90,6 +107,9 @@ def test_farc_minigrid_far_writes_curves_figure_summary_and_config(tmp_path, cap
     assert list(summary) == ["ppo", "far_rho2"]
     assert summary["far_rho2"]["rho"] == "2.0" and summary["ppo"]["rho"] == ""
     assert (tmp_path / "minigrid_far.png").stat().st_size > 10_000
+    with open(tmp_path / "gates.csv") as f:
+        gates = list(csv.DictReader(f))
+    assert [g["label"] for g in gates] == ["far_rho2"] and int(gates[0]["tested"]) > 0
     conf = json.loads((tmp_path / "config.json").read_text())
     assert conf["runs"]["far_rho2"]["trainer_config"]["far"]["rho"] == 2.0
     assert conf["runs"]["ppo"]["trainer_config"]["env"]["num_levels"] == 16

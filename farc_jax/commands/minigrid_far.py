@@ -21,6 +21,8 @@ into
   averaged over the run's steps (the area under the curve: how soon it learned), the first
   observation's normalized reward over the last quarter, FAR's fragmentations and recalls, and
   FAR's relative improvement over RND;
+* `<out>/gates.csv` (FAR runs that log them): FAR's fragmentation test per window of training
+  (`--gate-edges`), summed over seeds: samples tested, fired, held by the cosine gate, events;
 * `<out>/config.json`: the experiment's settings, every run's trainer config and wall time.
 """
 
@@ -84,6 +86,8 @@ class MinigridFarArgs:
     """Discard existing runs of the chosen configurations."""
     gather_only: bool = False
     """Only rewrite curves.csv, the figure, summary.* and config.json."""
+    gate_edges: tuple[int, ...] = (100_000, 500_000)
+    """Step edges of the windows of gates.csv (FAR's fragmentation test per window of training)."""
     progress: bool = False
     """Draw a progress bar (set on a terminal)."""
 
@@ -215,7 +219,35 @@ def summarize(runs: dict, reps: int = 2000, seed: int = 0) -> list[dict]:
     return rows
 
 
-def write_summary(out: Path, rows: list[dict], env_id: str) -> Path:
+GATE_FIELDS = ("label", "rho", "window", "steps_from", "steps_to", "seeds", "tested", "fired", "cos_blocked",
+               "fragmentations", "recalls", "stat_max")
+
+
+def gate_windows(runs: dict, edges: tuple[int, ...]) -> list[dict]:
+    """FAR's fragmentation test per window of training, summed over seeds: samples tested, fired
+    (passed rho), held by the cosine gate, fragmentations, recalls, and the largest statistic. A
+    metric line counts in the window holding its step (the events since the previous line). Runs
+    logged before the gates existed are left out."""
+    out = []
+    for name in _ordered(runs):
+        info = runs[name]
+        metrics = [r for r in info["metrics"] if r.get("frag_tested") is not None]
+        if info["method"] != "far" or not metrics:
+            continue
+        bounds = [0, *sorted(e for e in edges if e < info["steps"]), info["steps"]]
+        for i, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:])):
+            rs = [r for r in metrics if lo < r["step"] <= hi]
+            stats = [r["frag_stat_max"] for r in rs if r.get("frag_stat_max") is not None]
+            out.append({"label": name, "rho": info["rho"], "window": i, "steps_from": lo, "steps_to": hi,
+                        "seeds": len({r["seed"] for r in rs}),
+                        **{k: sum(r.get(f) or 0 for r in rs) for k, f in (
+                            ("tested", "frag_tested"), ("fired", "frag_fired"), ("cos_blocked", "frag_cos_blocked"),
+                            ("fragmentations", "fragmentations"), ("recalls", "recalls"))},
+                        "stat_max": max(stats) if stats else math.nan})
+    return out
+
+
+def write_summary(out: Path, rows: list[dict], env_id: str, gates: list[dict] = ()) -> Path:
     with open(out / "summary.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
@@ -246,6 +278,19 @@ def write_summary(out: Path, rows: list[dict], env_id: str) -> Path:
             f"{r['live_modules_per_seed']} | {r['fired_per_seed']} | {r['cos_blocked_per_seed']} | "
             f"{num(rel * 100, 1) + '%' if math.isfinite(rel) else '–'} | "
             f"{'' if r['wall_s'] is None else r['wall_s']} |")
+    if gates:
+        with open(out / "gates.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=GATE_FIELDS)
+            w.writeheader()
+            w.writerows(gates)
+        lines += ["", "FAR's fragmentation test per window of training, all seeds summed (gates.csv): samples tested, "
+                  "fired (statistic >= rho), of those held by the cosine gate (cos_skip), fragmentations, recalls, and "
+                  "the largest statistic of a tested sample.", "",
+                  "| run | steps | tested | fired | held by cosine gate | fragmentations | recalls | largest statistic |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for g in gates:
+            lines.append(f"| {g['label']} | {g['steps_from']:,}-{g['steps_to']:,} | {g['tested']:g} | {g['fired']:g} | "
+                         f"{g['cos_blocked']:g} | {g['fragmentations']:g} | {g['recalls']:g} | {num(g['stat_max'], 1)} |")
     md = out / "summary.md"
     md.write_text("\n".join(lines) + "\n")
     return md
@@ -304,7 +349,7 @@ def gather(args: MinigridFarArgs, log=print) -> list[dict]:
     minigrid.write_curves(out / "curves.csv", rows, CURVE_FIELDS)
     plot(out / "minigrid_far.png", rows, env_name(args))
     summary = summarize(runs)
-    md = write_summary(out, summary, env_name(args))
+    md = write_summary(out, summary, env_name(args), gate_windows(runs, args.gate_edges))
     save_config(out, {
         "experiment": "PPO vs RND vs FARCuriosity on MiniGrid MultiRoom (docs/minigrid.md)",
         "arguments": dataclasses.asdict(args),
@@ -339,4 +384,5 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["MinigridFarArgs", "collect", "configurations", "env_name", "gather", "label", "main", "run_config", "summarize"]
+__all__ = ["MinigridFarArgs", "collect", "configurations", "env_name", "gate_windows", "gather", "label", "main", "run_config",
+           "summarize"]
