@@ -289,8 +289,8 @@ def write_summary(out: Path, rows: list[dict], env_id: str, gates: list[dict] = 
                   "| run | steps | tested | fired | held by cosine gate | fragmentations | recalls | largest statistic |",
                   "|---|---|---|---|---|---|---|---|"]
         for g in gates:
-            lines.append(f"| {g['label']} | {g['steps_from']:,}-{g['steps_to']:,} | {g['tested']:g} | {g['fired']:g} | "
-                         f"{g['cos_blocked']:g} | {g['fragmentations']:g} | {g['recalls']:g} | {num(g['stat_max'], 1)} |")
+            lines.append(f"| {g['label']} | {g['steps_from']:,}-{g['steps_to']:,} | {g['tested']:,.0f} | {g['fired']:,.0f} | "
+                         f"{g['cos_blocked']:,.0f} | {g['fragmentations']:,.0f} | {g['recalls']:,.0f} | {num(g['stat_max'], 1)} |")
     md = out / "summary.md"
     md.write_text("\n".join(lines) + "\n")
     return md
