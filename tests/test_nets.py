@@ -26,6 +26,11 @@ def test_patch_conv_equals_flax_conv(h, c, o, k, s):
     params = conv.init(jax.random.PRNGKey(0), x)
     params = {"params": {"kernel": params["params"]["kernel"], "bias": jax.random.normal(jax.random.PRNGKey(2), (o,))}}
     np.testing.assert_allclose(PatchConv(o, k, s).apply(params, x), conv.apply(params, x), rtol=1e-4, atol=1e-4)
+    # ... and so is its gradient, for the kernel and the input (block_conv for k >= 2 s, else patches).
+    g = jax.random.normal(jax.random.PRNGKey(3), conv.apply(params, x).shape)
+    grads = [jax.grad(lambda p, x: jnp.sum(net.apply(p, x) * g), argnums=(0, 1))(params, x) for net in (PatchConv(o, k, s), conv)]
+    for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
 def test_patch_conv_accelerator_path_gives_the_same_result(monkeypatch):

@@ -3,16 +3,16 @@
     python experiments/perf/policy_layers.py [--frames 256] [--reps 7]
 
 One PPO minibatch of the bench's full-net setting is 256 frames (2 envs x 128 steps). For each
-layer of `nets.NatureCNNPolicy` (three `PatchConv`s, the fc 512 layer, the heads) this times, at
-that layer's input shape:
+layer of `nets.NatureCNNPolicy` (three `PatchConv`s as the CPU runs them, the fc 512 layer, the
+heads) this times, at that layer's input shape:
 
   fwd        the layer alone, forward;
   fwd+bwd    value_and_grad of sum(layer(x) * g) with respect to its params and, for every layer
              but the first (whose input is data), its input: what the PPO step pays for the layer;
-  patches    for a convolution, only the patch extraction (forward) and its transpose (the
-             input gradient's scatter of patch gradients back to the image);
-  matmul     the layer's matrix products alone on an already-extracted patch matrix: forward,
-             kernel gradient (patches^T @ dy) and input-patch gradient (dy @ kernel^T).
+  patches    for a convolution, the patch formulation's patch extraction alone (forward) and its
+             transpose (the input gradient's scatter of patch gradients back to the image);
+  matmul     the patch formulation's matrix products alone on an already-extracted patch matrix:
+             forward, kernel gradient (patches^T @ dy) and input-patch gradient (dy @ kernel^T).
 
 and the whole policy's fwd+bwd for reference. FLOPs are counted by hand (2 M K N per product).
 Minimum over `--reps` calls after a warm-up; run it with nothing else on the machine.
@@ -111,11 +111,11 @@ def main() -> None:
     carry = pol.initial_carry(2)
     pp = pol.init(jax.random.PRNGKey(0), carry, obs, first)
 
-    def pol_loss(p):
+    def pol_loss(p, obs):
         _, logits, ve, vi = pol.apply(p, carry, obs, first)
         return jnp.sum(logits) + jnp.sum(ve) + jnp.sum(vi)
 
-    whole = timed(jax.jit(jax.value_and_grad(pol_loss)), pp, reps=reps)
+    whole = timed(jax.jit(jax.value_and_grad(pol_loss)), pp, obs, reps=reps)
     total_flop = sum(r["gflop_fwd_bwd"] for r in rows)
     a_mm = jnp.asarray(rng.normal(size=(2048, 2048)), jnp.float32)
     peak_s = timed(jax.jit(lambda a: a @ a), a_mm, reps=reps)
