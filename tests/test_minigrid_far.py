@@ -60,11 +60,15 @@ def test_gate_windows_sum_each_window_over_seeds():
 
     far = [line(s, t, 10, 3, 1, 1, 2.0 + t / 100 + s) for s in (0, 1) for t in (100, 200, 300, 400)]
     old = [{"seed": 0, "step": 100, "fragmentations": 1, "recalls": 0}]  # logged before the gates existed
+    resumed = old + [line(0, 400, 5, 1, 1, 0, 3.0)]  # ... and resumed after: only its last window counts
     runs = {"far": {"method": "far", "rho": 10.0, "steps": 400, "metrics": far},
             "far_rho5": {"method": "far", "rho": 5.0, "steps": 100, "metrics": old},
+            "far_rho7": {"method": "far", "rho": 7.0, "steps": 400, "metrics": resumed},
             "rnd": {"method": "rnd", "rho": None, "steps": 400, "metrics": far}}
     g = minigrid_far.gate_windows(runs, (150, 300, 1000))
-    assert [(r["label"], r["steps_from"], r["steps_to"]) for r in g] == [("far", 0, 150), ("far", 150, 300), ("far", 300, 400)]
+    assert [(r["label"], r["steps_from"], r["steps_to"]) for r in g] == [
+        ("far", 0, 150), ("far", 150, 300), ("far", 300, 400), ("far_rho7", 300, 400)]
+    assert (g[3]["tested"], g[3]["fragmentations"], g[3]["seeds"]) == (5, 0, 1)
     # Window 150-300 holds the lines at 200 and 300 of both seeds: 4 lines.
     assert (g[1]["tested"], g[1]["fired"], g[1]["cos_blocked"], g[1]["fragmentations"], g[1]["seeds"]) == (40, 12, 4, 4, 2)
     assert g[1]["stat_max"] == 2.0 + 3 + 1 and g[0]["tested"] == 20 and g[2]["stat_max"] == 2.0 + 4 + 1

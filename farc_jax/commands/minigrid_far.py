@@ -226,8 +226,8 @@ GATE_FIELDS = ("label", "rho", "window", "steps_from", "steps_to", "seeds", "tes
 def gate_windows(runs: dict, edges: tuple[int, ...]) -> list[dict]:
     """FAR's fragmentation test per window of training, summed over seeds: samples tested, fired
     (passed rho), held by the cosine gate, fragmentations, recalls, and the largest statistic. A
-    metric line counts in the window holding its step (the events since the previous line). Runs
-    logged before the gates existed are left out."""
+    metric line counts in the window holding its step (the events since the previous line). Lines
+    logged before the gates existed are left out, and so are windows without a gated line."""
     out = []
     for name in _ordered(runs):
         info = runs[name]
@@ -237,6 +237,8 @@ def gate_windows(runs: dict, edges: tuple[int, ...]) -> list[dict]:
         bounds = [0, *sorted(e for e in edges if e < info["steps"]), info["steps"]]
         for i, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:])):
             rs = [r for r in metrics if lo < r["step"] <= hi]
+            if not rs:  # nothing logged with gates here (a run resumed after they existed)
+                continue
             stats = [r["frag_stat_max"] for r in rs if r.get("frag_stat_max") is not None]
             out.append({"label": name, "rho": info["rho"], "window": i, "steps_from": lo, "steps_to": hi,
                         "seeds": len({r["seed"] for r in rs}),
