@@ -168,13 +168,13 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
         n_k = meta["count"][slot]
         mu_k = meta["mean"][slot]
         std_k = jnp.sqrt(meta["m2"][slot] / jnp.maximum(n_k, 1.0))
-        fires = jnp.where(cfg.zscore, (s - mu_k) / jnp.maximum(std_k, 1e-30) >= cfg.rho, s >= cfg.rho * mu_k)
+        z = (s - mu_k) / jnp.maximum(std_k, 1e-30)
+        fires = jnp.where(cfg.zscore, z >= cfg.rho, s >= cfg.rho * mu_k)
         tested = can & ~recall & fresh & (n_k >= cfg.warmup) & (std_k >= cfg.min_std)
         cos_blocked = best >= cfg.cos_skip
         want = tested & ~cos_blocked & fires
         gate = jnp.where(tested, TESTED + COS_BLOCKED * cos_blocked + FIRES * fires, 0).astype(jnp.int8)
-        stat = jnp.where(cfg.zscore, (s - mu_k) / jnp.maximum(std_k, 1e-30), s / jnp.maximum(mu_k, 1e-30))
-        stat = jnp.where(tested, stat, -jnp.inf)
+        stat = jnp.where(tested, jnp.where(cfg.zscore, z, s / jnp.maximum(mu_k, 1e-30)), -jnp.inf)
 
         def allocate(_):
             protected = start_prot | alloc_prot | _onehot_mask(C, slot) | _onehot_mask(C, jnp.where(recall, best_slot, C))
