@@ -162,7 +162,28 @@ class PatchConv(nn.Module):
                 x.reshape((-1, h, w, c)), kernel, (s, s), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
             )
             return y.reshape(tuple(lead) + y.shape[1:]) + bias
-        return patches(x, k, s) @ kernel.reshape(k * k * c, self.features) + bias
+        return patch_matmul(patches(x, k, s), kernel.reshape(k * k * c, self.features)) + bias
+
+
+@jax.custom_vjp
+def patch_matmul(p: jnp.ndarray, w: jnp.ndarray) -> jnp.ndarray:
+    """`p @ w` for patches p [..., K] and a kernel w [K, F], with the kernel gradient computed as
+    `(dy^T @ p)^T` over all leading axes: the same products as autodiff's `p^T @ dy`, in the form
+    XLA:CPU runs faster here (docs/perf.md section 11)."""
+    return p @ w
+
+
+def _patch_matmul_fwd(p, w):
+    return p @ w, (p, w)
+
+
+def _patch_matmul_bwd(res, dy):
+    p, w = res
+    dw = (dy.reshape(-1, dy.shape[-1]).T @ p.reshape(-1, p.shape[-1])).T
+    return dy @ w.T, dw
+
+
+patch_matmul.defvjp(_patch_matmul_fwd, _patch_matmul_bwd)
 
 
 def patches(x: jnp.ndarray, k: int, s: int) -> jnp.ndarray:
