@@ -6,7 +6,7 @@ module; its features are also the keys used by FARCuriosity's recall.
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import flax.linen as nn
 import jax
@@ -153,6 +153,12 @@ class PatchConv(nn.Module):
     @nn.compact
     def __call__(self, x):
         k, s = self.kernel, self.stride
+        if isinstance(x, FramePatches):  # the first layer's patches, taken before the call
+            c = x.channels
+            kernel = self.param("kernel", _ORTHO, (k, k, c, self.features))
+            bias = self.param("bias", nn.initializers.zeros, (self.features,))
+            p = x.patches.astype(jnp.float32) / 255.0
+            return patch_matmul(p, kernel.reshape(k * k * c, self.features)) + bias
         *lead, h, w, c = x.shape
         kernel = self.param("kernel", _ORTHO, (k, k, c, self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
@@ -203,6 +209,36 @@ def patches(x: jnp.ndarray, k: int, s: int) -> jnp.ndarray:
     return p.reshape(tuple(lead) + (ho, wo, k * k * c))
 
 
+class FramePatches(NamedTuple):
+    """The first convolution's patches of uint8 frames, taken once (`frame_patches`) and passed to
+    a policy in place of its observations: `patches` [..., Ho, Wo, k*k*stack] uint8."""
+
+    patches: jnp.ndarray
+
+    @property
+    def channels(self) -> int:
+        return self.patches.shape[-1] // (FIRST_CONV[0] ** 2)
+
+
+FIRST_CONV = (8, 4)
+"""Kernel and stride of the Atari policies' first convolution."""
+
+
+def frame_patches(obs: jnp.ndarray) -> FramePatches | jnp.ndarray:
+    """[..., stack, 84, 84] uint8 frames -> their first-layer patches (`FramePatches`), on the CPU
+    only. The PPO update passes these to the policy: each of its epochs x minibatches then takes its
+    rows instead of gathering the patches from the frames again (docs/perf.md section 11). Elsewhere
+    (accelerators use a real convolution) the frames are returned unchanged."""
+    if jax.default_backend() != "cpu":
+        return obs
+    k, s = FIRST_CONV
+    return FramePatches(patches(jnp.moveaxis(obs, -3, -1), k, s))
+
+
+def _frames_or_patches(obs):
+    return obs if isinstance(obs, FramePatches) else _frames(obs)
+
+
 def _conv(c: int, k: int, s: int) -> nn.Module:
     return PatchConv(c, k, s)
 
@@ -234,7 +270,7 @@ class NatureCNNPolicy(nn.Module):
 
     @nn.compact
     def __call__(self, carry, obs, first):
-        x = _frames(obs)
+        x = _frames_or_patches(obs)
         for c, k, s in ((32, 8, 4), (64, 4, 2), (64, 3, 1)):
             x = nn.relu(_conv(c, k, s)(x))
         x = x.reshape(x.shape[:-3] + (-1,))
@@ -285,7 +321,7 @@ class LSTMPolicy(nn.Module):
 
     @nn.compact
     def __call__(self, carry, obs, first):
-        x = _frames(obs)
+        x = _frames_or_patches(obs)
         for c, k, s in ((16, 8, 4), (32, 4, 2)):
             x = nn.relu(_conv(c, k, s)(x))
         x = x.reshape(x.shape[:-3] + (-1,))
@@ -392,6 +428,13 @@ class GridLSTMPolicy(nn.Module):
 
 GRID_POLICIES = ("grid", "grid-lstm")
 """Policies on MiniGrid's view (the others take Atari frames)."""
+
+
+def update_inputs(kind: str, obs: jnp.ndarray):
+    """What the PPO update gives a `kind` policy (PPOConfig.policy) for a rollout's observations
+    [T, N, ...]: the first layer's patches for the Atari policies (`frame_patches`, CPU only), the
+    observations themselves otherwise. Same outputs and gradients either way."""
+    return frame_patches(obs) if kind in ("cnn", "lstm") else obs
 
 
 def make_policy(kind: str, num_actions: int, hidden: int) -> nn.Module:

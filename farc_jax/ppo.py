@@ -43,7 +43,7 @@ def gae(
 class Batch(NamedTuple):
     """One rollout laid out for the update: leading axes [T, N] (carry: [N, ...])."""
 
-    obs: jax.Array
+    obs: Any  # [T, N, ...] observations, or what `nets.update_inputs` made of them (a pytree)
     first: jax.Array
     actions: jax.Array
     logp: jax.Array
@@ -145,7 +145,7 @@ def update(
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
 
     def take(b: Batch, idx: jax.Array) -> Batch:
-        timed = {k: jnp.take(v, idx, axis=1) for k, v in b._asdict().items() if k != "carry"}
+        timed = {k: jax.tree.map(lambda a: jnp.take(a, idx, axis=1), v) for k, v in b._asdict().items() if k != "carry"}
         return Batch(**timed, carry=jax.tree.map(lambda c: jnp.take(c, idx, axis=0), b.carry))
 
     def minibatch(carry, idx):
