@@ -1,5 +1,6 @@
-"""Nets: the patch convolution and the RND nets built on it equal flax's convolution; the MiniGrid
-conv + LSTM policy resets at episode starts."""
+"""Nets: the patch convolution and the RND nets built on it equal flax's convolution; the Atari
+policies give the same outputs and gradients on the update's first-layer patches as on frames; the
+MiniGrid conv + LSTM policy resets at episode starts."""
 
 import flax.linen as nn
 import jax
@@ -42,6 +43,50 @@ def test_patch_conv_accelerator_path_gives_the_same_result(monkeypatch):
     y_cpu = conv.apply(params, x)
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     np.testing.assert_allclose(conv.apply(params, x), y_cpu, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("kind", ["cnn", "lstm"])
+def test_policy_on_update_inputs_equals_policy_on_frames(kind):
+    """The PPO update gives the Atari policies their first layer's patches (`nets.update_inputs`):
+    the outputs and every parameter's gradient are those of the policy on the frames."""
+    rng = np.random.default_rng(0)
+    obs = jnp.asarray(rng.integers(0, 256, (5, 3, 4, 84, 84), dtype=np.uint8))
+    first = jnp.asarray(rng.random((5, 3)) < 0.2)
+    policy = nets.make_policy(kind, 6, 32)
+    carry = policy.initial_carry(3)
+    params = policy.init(jax.random.PRNGKey(0), carry, obs, first)
+    inputs = nets.update_inputs(kind, obs)
+    assert isinstance(inputs, nets.FramePatches) and inputs.patches.dtype == jnp.uint8
+    assert inputs.patches.shape == (5, 3, 20, 20, 8 * 8 * 4)
+
+    def loss(p, o):
+        _, logits, v_ext, v_int = policy.apply(p, carry, o, first)
+        return jnp.sum(jnp.sin(logits)) + jnp.sum(v_ext**2) + jnp.sum(v_int)
+
+    for a, b in zip(jax.tree.leaves(policy.apply(params, carry, obs, first)),
+                    jax.tree.leaves(policy.apply(params, carry, inputs, first))):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    for a, b in zip(jax.tree.leaves(jax.grad(loss)(params, obs)), jax.tree.leaves(jax.grad(loss)(params, inputs))):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+def test_update_inputs_leave_other_observations_and_accelerators_alone(monkeypatch):
+    grid = jnp.zeros((2, 3, 7, 7, 3), jnp.uint8)
+    assert nets.update_inputs("grid-lstm", grid) is grid
+    frames = jnp.zeros((2, 3, 4, 84, 84), jnp.uint8)
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert nets.update_inputs("cnn", frames) is frames
+
+
+def test_patch_matmul_gradients_equal_autodiff_of_the_product():
+    p = jax.random.normal(jax.random.PRNGKey(0), (2, 7, 5, 12))
+    w = jax.random.normal(jax.random.PRNGKey(1), (12, 3))
+    g = jax.random.normal(jax.random.PRNGKey(2), (2, 7, 5, 3))
+    ours = jax.grad(lambda p, w: jnp.sum(nets.patch_matmul(p, w) * g), argnums=(0, 1))(p, w)
+    ref = jax.grad(lambda p, w: jnp.sum((p @ w) * g), argnums=(0, 1))(p, w)
+    np.testing.assert_allclose(nets.patch_matmul(p, w), p @ w, rtol=1e-6)
+    for a, b in zip(ours, ref):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
 class _ConvTorso(nn.Module):
