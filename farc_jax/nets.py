@@ -143,7 +143,8 @@ class PatchConv(nn.Module):
     the kernel gradient of a real convolution slowly, and 10-50x slower inside a loop; a matrix
     product and slices are fast everywhere. Needs `k % s == 0` and input sides divisible by `s`
     (true for the Atari torsos: 84 -> 20 -> 9 -> 7 with 8/4, 4/2, 3/1). On GPU/TPU it calls the
-    real convolution (`lax.conv_general_dilated`) with the same parameters.
+    real convolution (`lax.conv_general_dilated`) with the same parameters. The input may also be
+    the patches themselves (`FramePatches`, the PPO update's first layer).
     """
 
     features: int
@@ -154,6 +155,8 @@ class PatchConv(nn.Module):
     def __call__(self, x):
         k, s = self.kernel, self.stride
         if isinstance(x, FramePatches):  # the first layer's patches, taken before the call
+            if (k, s) != FIRST_CONV:
+                raise ValueError(f"FramePatches are the {FIRST_CONV} layer's patches, not a {(k, s)} layer's.")
             c = x.channels
             kernel = self.param("kernel", _ORTHO, (k, k, c, self.features))
             bias = self.param("bias", nn.initializers.zeros, (self.features,))
@@ -434,7 +437,7 @@ def update_inputs(kind: str, obs: jnp.ndarray):
     """What the PPO update gives a `kind` policy (PPOConfig.policy) for a rollout's observations
     [T, N, ...]: the first layer's patches for the Atari policies (`frame_patches`, CPU only), the
     observations themselves otherwise. Same outputs and gradients either way."""
-    return frame_patches(obs) if kind in ("cnn", "lstm") else obs
+    return obs if kind in GRID_POLICIES else frame_patches(obs)
 
 
 def make_policy(kind: str, num_actions: int, hidden: int) -> nn.Module:
