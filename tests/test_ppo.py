@@ -108,3 +108,36 @@ def test_update_keeps_whole_envs_with_their_carry():
     assert float(aux.value_loss_ext) == 0.0
     # Positive advantages on action 0 push its logit up.
     assert float(new["w"][0]) > float(new["w"][1])
+
+
+def test_update_on_first_layer_patches_equals_update_on_frames():
+    """The trainer gives the update `nets.update_inputs(policy, frames)` (the first layer's patches
+    of the whole rollout): whole epochs of minibatches then reach the same params as on frames."""
+    from farc_jax import nets
+
+    T, N = 4, 4
+    rng = np.random.default_rng(0)
+    obs = jnp.asarray(rng.integers(0, 256, (T, N, 4, 84, 84), dtype=np.uint8))
+    policy = nets.make_policy("cnn", 3, 16)
+    cfg = PPOConfig(num_epochs=2, num_minibatches=2)
+    carry = policy.initial_carry(N)
+    first = jnp.zeros((T, N), bool)
+    params = policy.init(jax.random.PRNGKey(0), carry, obs, first)
+    opt = ppo.make_optimizer(1e-3, 0.5)
+
+    def batch(o):
+        return ppo.Batch(obs=o, first=first, actions=jnp.asarray(rng.integers(0, 3, (T, N))), logp=jnp.full((T, N), -1.1),
+                         advantages=jnp.asarray(np.linspace(-1, 1, T * N).reshape(T, N), jnp.float32),
+                         ret_ext=jnp.ones((T, N)), ret_int=jnp.zeros((T, N)), valid=jnp.ones((T, N), bool), carry=carry)
+
+    rng = np.random.default_rng(1)
+    on_frames = batch(obs)
+    rng = np.random.default_rng(1)
+    on_patches = batch(nets.update_inputs("cnn", obs))
+    assert isinstance(on_patches.obs, nets.FramePatches)
+    outs = [ppo.update(params, opt.init(params), b, jax.random.PRNGKey(3), policy.apply, opt, cfg, True)[0]
+            for b in (on_frames, on_patches)]
+    for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(outs[1])):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+    # The update did move the params (the comparison is not between two untouched copies).
+    assert max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(params))) > 1e-4
