@@ -391,8 +391,9 @@ class Trainer:
             _, _, last_v_ext, last_v_int = self.policy.apply(agent.policy, agent.carry, c["last_obs"][None],
                                                              c["last_first"][None])
             adv, ret_ext, ret_int = advantages(p, traj, c["scored"].reward, last_v_ext[0], last_v_int[0], cur.intrinsic)
-            batch = ppo.Batch(obs=nets.update_inputs(self.cfg.ppo.policy, traj.obs), first=traj.first, actions=traj.action, logp=traj.logp, advantages=adv,
-                              ret_ext=ret_ext, ret_int=ret_int, valid=traj.valid, carry=c["start_carry"])
+            batch = ppo.Batch(obs=nets.update_inputs(self.cfg.ppo.policy, traj.obs), first=traj.first,
+                              actions=traj.action, logp=traj.logp, advantages=adv, ret_ext=ret_ext, ret_int=ret_int,
+                              valid=traj.valid, carry=c["start_carry"])
             return {**c, "batch": batch}
 
         def ppo_epochs(c):

@@ -5,9 +5,9 @@ gradient's matrix product (docs/perf.md section 11).
     python experiments/perf/conv1_variants.py [--rounds 5] [--out results/perf_conv1]
 
 Variants (same parameters, same result up to float rounding; checked against `patch`):
-  patch      nets.PatchConv as the trainer runs it: frames -> float, patches by slices (HWIO order),
-             one matrix product; autodiff's gradient;
-  patch_vjp  the same forward with a custom VJP: dkernel = (dy^T @ patches)^T;
+  patch      nets.PatchConv's patches by slices (HWIO order) from frames -> float, one matrix
+             product, autodiff's gradient (the trainer before `nets.patch_matmul`);
+  patch_vjp  the same forward through `nets.patch_matmul` (a custom VJP: dkernel = (dy^T @ patches)^T);
   phases     the 8x8/4 patches of each of the 4 output parities (even/odd row, even/odd column) are
              non-overlapping 8x8 blocks: 4 transposes of the frames, 4 products, outputs interleaved;
   kmajor     the patch matrix built K-major ([256, M]), so that the kernel gradient is an NN product;
@@ -42,27 +42,8 @@ def patch(obs, w):
     return nets.patches(nets._frames(obs), K, S) @ w.reshape(-1, F)
 
 
-def _vjp_matmul():
-    @jax.custom_vjp
-    def mm(p, w):
-        return p @ w
-
-    def fwd(p, w):
-        return p @ w, (p, w)
-
-    def bwd(res, dy):
-        p, w = res
-        return dy @ w.T, (dy.reshape(-1, F).T @ p.reshape(-1, p.shape[-1])).T
-
-    mm.defvjp(fwd, bwd)
-    return mm
-
-
-_MM = _vjp_matmul()
-
-
 def patch_vjp(obs, w):
-    return _MM(nets.patches(nets._frames(obs), K, S), w.reshape(-1, F))
+    return nets.patch_matmul(nets.patches(nets._frames(obs), K, S), w.reshape(-1, F))
 
 
 def phases(obs, w):

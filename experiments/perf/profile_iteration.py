@@ -138,14 +138,9 @@ def kind_of(ins: dict) -> str:
     op = ins["opcode"]
     if op == "fusion":
         root = ins.get("fused_root", "")
-        if root in ("dot", "convolution"):
-            return "matrix product (fused)"
-        name = ins.get("name", "")
-        if name.startswith("ynn_fusion") or name.startswith("dot"):
+        if root in ("dot", "convolution") or ins["name"].startswith(("ynn_fusion", "dot")):
             return "matrix product (fused)"
         return f"fusion ({root or 'elementwise'})"
-    if op in ("dot", "convolution", "custom-call") and "ynn" in ins.get("name", ""):
-        return "matrix product"
     if op in ("dot", "convolution"):
         return "matrix product"
     if op in ("copy", "transpose"):
