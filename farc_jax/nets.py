@@ -154,24 +154,21 @@ class PatchConv(nn.Module):
     @nn.compact
     def __call__(self, x):
         k, s = self.kernel, self.stride
-        if isinstance(x, FramePatches):  # the first layer's patches, taken before the call
-            if (k, s) != FIRST_CONV:
-                raise ValueError(f"FramePatches are the {FIRST_CONV} layer's patches, not a {(k, s)} layer's.")
-            c = x.channels
-            kernel = self.param("kernel", _ORTHO, (k, k, c, self.features))
-            bias = self.param("bias", nn.initializers.zeros, (self.features,))
-            p = x.patches.astype(jnp.float32) / 255.0
-            return patch_matmul(p, kernel.reshape(k * k * c, self.features)) + bias
-        *lead, h, w, c = x.shape
+        given = isinstance(x, FramePatches)  # the first layer's patches, taken before the call
+        if given and (k, s) != FIRST_CONV:
+            raise ValueError(f"FramePatches are the {FIRST_CONV} layer's patches, not a {(k, s)} layer's.")
+        c = x.channels if given else x.shape[-1]
         kernel = self.param("kernel", _ORTHO, (k, k, c, self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
-        if jax.default_backend() != "cpu":
+        if not given and jax.default_backend() != "cpu":
             # Accelerators have fast convolutions (cuDNN): use the real one there.
+            *lead, h, w, _ = x.shape
             y = jax.lax.conv_general_dilated(
                 x.reshape((-1, h, w, c)), kernel, (s, s), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
             )
             return y.reshape(tuple(lead) + y.shape[1:]) + bias
-        return patch_matmul(patches(x, k, s), kernel.reshape(k * k * c, self.features)) + bias
+        p = x.patches.astype(jnp.float32) / 255.0 if given else patches(x, k, s)
+        return patch_matmul(p, kernel.reshape(k * k * c, self.features)) + bias
 
 
 @jax.custom_vjp
