@@ -123,6 +123,10 @@ class RunCheckpoints:
         """`score_observations` of the run's trainer."""
         return score_observations(self.trainer, state, obs)
 
+    def modules(self, state, obs: np.ndarray) -> dict[str, np.ndarray]:
+        """`module_scores` of the run's trainer (FAR runs)."""
+        return module_scores(self.trainer, state, obs)
+
 
 def score_observations(trainer, state, obs: np.ndarray) -> np.ndarray:
     """[T] intrinsic reward the state's curiosity (seed 0) gives each observation of obs [T, stack,
@@ -130,26 +134,67 @@ def score_observations(trainer, state, obs: np.ndarray) -> np.ndarray:
     predictor and `rew_rms`. FAR: the module recall would pick, i.e. the stored key most similar to
     the observation's features if that similarity is >= psi, else env 0's active module, with that
     module's reward statistics."""
+    import jax.numpy as jnp
+
+    from . import far
+    from .rnd import prediction_error
+
+    agent, x, phi = _curiosity_inputs(trainer, state, obs)
+    if trainer.cfg.method == "rnd":
+        err = prediction_error(phi, trainer.curiosity.spec.apply(agent.curiosity.params, x))
+        return np.asarray(err / jnp.sqrt(agent.curiosity.rew_rms.var + 1e-8))
+    mem = agent.curiosity.ltm
+    _, _, slots = _far_rule(trainer.cfg, agent, phi)
+    err = _errors_by_slot(trainer.curiosity.spec, mem, slots, x, phi)
+    return np.asarray(err / far.reward_std(mem, slots))
+
+
+def module_scores(trainer, state, obs: np.ndarray) -> dict[str, np.ndarray]:
+    """FAR: how every live module of the state's LTM (seed 0) scores obs [T, ...], beside the slot
+    `score_observations` picks for each observation. Returns `slots` [M] (live, ascending),
+    `created` [M] (the LTM clock when each was made), `samples` [M] (surprisal samples it has seen),
+    `scores` [M, T] (its error / its own reward std), `active` (env 0's active slot), `similarity`
+    [T] (the best stored key's cosine) and `chosen` [T] (the rule's slot)."""
+    import jax.numpy as jnp
+
+    from . import far
+
+    if trainer.cfg.method != "far":
+        raise ConfigError(f"a {trainer.cfg.method} run has no module memory (only far runs have).")
+    agent, x, phi = _curiosity_inputs(trainer, state, obs)
+    mem = agent.curiosity.ltm
+    sim, active, chosen = _far_rule(trainer.cfg, agent, phi)
+    slots = np.flatnonzero(np.asarray(mem.live))
+    scores = []
+    for k in slots.tolist():
+        every = jnp.full(chosen.shape, k, jnp.int32)
+        scores.append(np.asarray(_errors_by_slot(trainer.curiosity.spec, mem, every, x, phi) / far.reward_std(mem, every)))
+    return {"slots": slots, "created": np.asarray(mem.created)[slots], "samples": np.asarray(mem.count)[slots],
+            "scores": np.stack(scores), "active": int(active), "similarity": np.asarray(sim), "chosen": np.asarray(chosen)}
+
+
+def _curiosity_inputs(trainer, state, obs: np.ndarray):
+    """Seed 0's agent state and the curiosity's normalized inputs and target features of obs."""
     import jax
     import jax.numpy as jnp
 
-    from . import far, ltm as ltm_lib
-    from .rnd import prediction_error
-
-    cfg, cur = trainer.cfg, trainer.curiosity
-    if cfg.method not in ("rnd", "far"):
-        raise ConfigError(f"a {cfg.method} run has no curiosity to probe (only rnd and far runs have).")
+    if trainer.cfg.method not in ("rnd", "far"):
+        raise ConfigError(f"a {trainer.cfg.method} run has no curiosity to probe (only rnd and far runs have).")
     agent = jax.tree.map(lambda x: x[0], state.agent)
-    x, phi = cur.features(agent.target, agent.obs_rms, jnp.asarray(obs)[:, None])  # [T, 1, ...]
-    x, phi = x[:, 0], phi[:, 0]
-    if cfg.method == "rnd":
-        err = prediction_error(phi, cur.spec.apply(agent.curiosity.params, x))
-        return np.asarray(err / jnp.sqrt(agent.curiosity.rew_rms.var + 1e-8))
-    mem = agent.curiosity.ltm
-    sim, best = ltm_lib.best_key(mem, phi)
-    slots = jnp.where(sim >= cfg.far.psi, best, agent.curiosity.far.slot[0]).astype(jnp.int32)
-    err = _errors_by_slot(cur.spec, mem, slots, x, phi)
-    return np.asarray(err / far.reward_std(mem, slots))
+    x, phi = trainer.curiosity.features(agent.target, agent.obs_rms, jnp.asarray(obs)[:, None])  # [T, 1, ...]
+    return agent, x[:, 0], phi[:, 0]
+
+
+def _far_rule(cfg, agent, phi):
+    """The probe's FAR rule: (best key similarity [T], env 0's active slot, chosen slot [T]); the
+    best key's slot where its similarity is >= psi, else the active slot."""
+    import jax.numpy as jnp
+
+    from . import ltm as ltm_lib
+
+    sim, best = ltm_lib.best_key(agent.curiosity.ltm, phi)
+    active = agent.curiosity.far.slot[0]
+    return sim, active, jnp.where(sim >= cfg.far.psi, best, active).astype(jnp.int32)
 
 
 def _errors_by_slot(spec, mem, slots, x, phi):
@@ -165,4 +210,4 @@ def _errors_by_slot(spec, mem, slots, x, phi):
     return err
 
 
-__all__ = ["RunCheckpoints", "heterogeneity", "kept_checkpoints", "random_frames", "score_observations"]
+__all__ = ["RunCheckpoints", "heterogeneity", "kept_checkpoints", "module_scores", "random_frames", "score_observations"]

@@ -58,6 +58,23 @@ def test_probe_ratios_by_hand():
     np.testing.assert_allclose(probe_ratios(raw)[300][:2], [0.5, 2.0])
 
 
+def test_far_probe_modules_by_hand():
+    """FAR's routing and per-module entries of probe.json from made-up module scores, by hand."""
+    m = {"slots": np.array([0, 3]), "created": np.array([0, 17]), "samples": np.array([40.0, 8.0]),
+         "scores": np.array([[1.0, 2.0, 6.0, 4.0], [3.0, 1.0, 3.0, 2.0]]), "active": 3,
+         "similarity": np.array([0.995, 0.2, 0.4, 0.999]), "chosen": np.array([0, 3, 3, 0])}
+    first = np.array([2.0, 1.0, 3.0, 0.0])
+    out = probe_cmd.far_modules(m, first, psi=0.99)
+    r = out["routing"]
+    assert r["by_key"] == 0.5 and r["active_slot"] == 3 and r["steps_per_slot"] == {"0": 2, "3": 2}
+    assert r["median_similarity"] == pytest.approx(0.6975)
+    a, b = out["modules"]
+    assert (a["slot"], a["created"], a["samples"], b["slot"], b["created"]) == (0, 0, 40.0, 3, 17)
+    assert a["mean_intrinsic_reward"] == pytest.approx(3.25)
+    assert a["mean_ratio_to_first"] == pytest.approx((0.5 + 2.0 + 2.0) / 3)  # the step where first is 0 is left out
+    assert b["mean_ratio_to_first"] == pytest.approx((1.5 + 1.0 + 1.0) / 3)
+
+
 def test_kept_checkpoints_survive_a_resume_and_feed_the_probe(tmp_path):
     """Checkpoints kept at 128 and 384 frames (calls 1 and 3 of 128 frames): the first is written
     before an interruption after call 2, the second after the resume; the rolling checkpoints still
@@ -82,6 +99,17 @@ def test_kept_checkpoints_survive_a_resume_and_feed_the_probe(tmp_path):
     np.testing.assert_allclose(data["checkpoints"][1]["ratio_to_first"], later / first, rtol=1e-6)
     assert not np.allclose(later, first)  # the later curiosity learned
     assert (d / "probe.png").exists()
+    for c in data["checkpoints"]:  # FAR's routing: every step goes to one live module
+        assert sum(c["routing"]["steps_per_slot"].values()) == 12
+        assert set(c["routing"]["steps_per_slot"]) <= {str(m["slot"]) for m in c["modules"]}
+    # Every live module's scores hold the rule's score at the slot the rule chose, step by step.
+    with analysis.RunCheckpoints(d) as ckpts:
+        obs = ckpts.trajectory(ckpts.state(128), 12)
+        state = ckpts.state(384)
+        m, got = ckpts.modules(state, obs), ckpts.score(state, obs)
+    row = np.searchsorted(m["slots"], m["chosen"])
+    np.testing.assert_array_equal(m["slots"][row], m["chosen"])
+    np.testing.assert_allclose(m["scores"][row, np.arange(12)], got, rtol=1e-6)
 
 
 def test_probe_needs_kept_checkpoints(tmp_path, capsys):

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from farc_jax.commands import report
+from farc_jax.commands.probe import far_modules
 from farc_jax.commands.report import (
     final_score,
     heterogeneity,
@@ -152,6 +153,14 @@ def runs_dir(tmp_path):
     report.save_trajectory(root / "Pong_far_s0-1", frames, frames_trained=4096)
     report.save_probe(root / "Pong_far_s0-1", "Pong", "far", 0, 20_000_000,
                       {f: [1.0 / (i + 1)] * 10 for i, f in enumerate([20_000_000, 60_000_000, 100_000_000])})
+    # FAR's routing and modules (as `farc probe` adds them) on the 60M checkpoint.
+    path = root / "Pong_far_s0-1" / report.PROBE_FILE
+    probe = json.loads(path.read_text())
+    probe["checkpoints"][1].update(far_modules(
+        {"slots": np.array([0, 2]), "created": np.array([0, 9]), "samples": np.array([10.0, 5.0]),
+         "scores": np.array([[0.5] * 10, [4.0] * 10]), "active": 2, "similarity": np.array([1.0] * 3 + [0.1] * 7),
+         "chosen": np.array([0] * 3 + [2] * 7)}, np.ones(10), psi=0.99))
+    path.write_text(json.dumps(probe))
     # Sensitivity runs on Jamesbond in a sub-folder, with a sweep's _sweep folder beside them.
     sens = root / "sensitivity"
     write_run(sens, "Jamesbond_rnd_s0-1", "Jamesbond", "rnd", [100.0, 200.0], total_frames=8192)
@@ -205,6 +214,7 @@ def test_report_from_synthetic_runs(runs_dir):
     table = rep.sensitivity["Jamesbond"]["table"]
     assert table[(5.0, 0.99)] == pytest.approx([300.0, 310.0]) and table["rnd"] == pytest.approx([100.0, 200.0])
     assert len(rep.probes) == 1
+    assert "| Pong | 0 | 60.0M | 30.0% | 2 | 0: 0.500, 2: 4.000 |" in md
 
     # The paper's numbers stand beside ours.
     pong_row = next(l for l in md.splitlines() if l.startswith("| Pong |") and "±" in l and "14.600 ± 0.000" not in l)

@@ -2,7 +2,8 @@
 policy of the run's earliest kept checkpoint (`--checkpoint-keep-at`); the curiosity of every kept
 checkpoint scores each of its steps (`analysis.RunCheckpoints.score`: RND by its predictor; FAR by the
 module recall would pick: the most similar stored key if its similarity is >= psi, else env 0's
-active module), and each step's score is divided by the earliest checkpoint's.
+active module), and each step's score is divided by the earliest checkpoint's. For FAR it also
+records the rule's routing and how every live module scores the trajectory, on the same scale.
 
 Writes `probe.json` (raw scores and ratios per checkpoint) and `probe.png` into the run directory.
 """
@@ -53,21 +54,49 @@ def probe(run_dir: Path, steps: int, log=print) -> dict:
     if not kept:
         raise ConfigError(f"{run_dir} kept no checkpoints: train it with --checkpoint-keep-at FRAMES ...")
     t0 = time.perf_counter()
-    scores = {}
+    scores, modules = {}, {}
     with analysis.RunCheckpoints(run_dir) as ckpts:
         obs = ckpts.trajectory(ckpts.state(kept[0]), steps)
         log(f"probe: trajectory of {len(obs)} steps from the checkpoint at {kept[0]:,} frames ({time.perf_counter() - t0:.0f} s)")
         for f in kept:
-            scores[f] = ckpts.score(ckpts.state(f), obs)
+            state = ckpts.state(f)
+            scores[f] = ckpts.score(state, obs)
             log(f"probe: checkpoint at {f:,} frames scores it {float(np.mean(scores[f])):.4f} on average")
+            if cfg.method == "far":
+                m = modules[f] = ckpts.modules(state, obs)
+                each = ", ".join(f"{k}: {float(np.mean(v)):.4f}" for k, v in zip(m["slots"].tolist(), m["scores"]))
+                log(f"probe:   {float(np.mean(m['similarity'] >= cfg.far.psi)):.1%} of steps match a stored key (cosine >= psi), "
+                    f"the rest go to env 0's active slot {m['active']}; each live module's mean score: {each}")
     rel = ratios(scores)
-    return {
+    out = {
         "game": cfg.env.game, "method": cfg.method, "seed": cfg.seed, "trajectory_frames": kept[0], "steps": len(obs),
         "rule": "rnd: its predictor / sqrt(rew_rms.var + 1e-8); far: the module of the most similar stored key "
                 "if cosine >= psi, else env 0's active module, / that module's reward std",
         "checkpoints": [{"frames": f, "intrinsic_reward": scores[f].tolist(), "ratio_to_first": rel[f].tolist(),
                          "mean_ratio": float(np.nanmean(rel[f]))} for f in kept],
-        "seconds": round(time.perf_counter() - t0, 1),
+    }
+    for c in out["checkpoints"]:
+        if c["frames"] in modules:
+            c.update(far_modules(modules[c["frames"]], scores[kept[0]], cfg.far.psi))
+    out["seconds"] = round(time.perf_counter() - t0, 1)
+    return out
+
+
+def far_modules(m: dict, first: np.ndarray, psi: float) -> dict:
+    """A FAR checkpoint's routing and modules for probe.json (`m`: `analysis.module_scores`): the
+    share of steps the rule sent by key (similarity >= psi), env 0's active slot, the steps per
+    chosen slot, and per live module its mean score and mean ratio to the earliest checkpoint's
+    rule score (`first`), the scale of `ratio_to_first`."""
+    chosen, counts = np.unique(m["chosen"], return_counts=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.where(first != 0, m["scores"] / first, np.nan)
+    return {
+        "routing": {"by_key": float(np.mean(m["similarity"] >= psi)), "active_slot": int(m["active"]),
+                    "median_similarity": float(np.median(m["similarity"])),
+                    "steps_per_slot": {str(int(k)): int(n) for k, n in zip(chosen, counts)}},
+        "modules": [{"slot": int(k), "created": int(c), "samples": float(n), "mean_intrinsic_reward": float(np.mean(s)),
+                     "mean_ratio_to_first": float(np.nanmean(r))}
+                    for k, c, n, s, r in zip(m["slots"], m["created"], m["samples"], m["scores"], rel)],
     }
 
 

@@ -457,6 +457,26 @@ def plot_probe(ax, probe: dict) -> None:
     ax.legend(fontsize=7)
 
 
+def _probe_modules(probes: list) -> list[str]:
+    """The FAR probes' routing and per-module table (`routing` and `modules` of probe.json), or nothing."""
+    rows = []
+    for p in probes:
+        for c in p.get("checkpoints", []):
+            if "modules" not in c:
+                continue
+            r = c.get("routing", {})
+            each = ", ".join(f"{m['slot']}: {_f(m['mean_ratio_to_first'], 3)}" for m in c["modules"])
+            rows.append([p.get("game", "?"), p.get("seed", "–"), _frames(float(c.get("frames", math.nan))),
+                         _f(100 * r.get("by_key", math.nan), 1) + "%", r.get("active_slot", "–"), each])
+    if not rows:
+        return []
+    return ["FARCuriosity's routing under the probe's rule and every live module's score of the same trajectory, "
+            "as a mean ratio to the earliest checkpoint's score: a module whose ratio stays at or below 1 has not "
+            "forgotten these states, whichever module the rule picks.", ""] + _table(
+        ["game", "seed", "checkpoint frames", "steps matching a key", "env 0's active slot",
+         "mean ratio by module (slot: ratio)"], rows) + [""]
+
+
 def compute(runs: Sequence[SeedRun], refs: dict[str, GameRef], last_episodes: int = 100, reps: int = 2000, seed: int = 0,
             heterogeneity_csv: str | os.PathLike | None = None) -> Report:
     rep = Report()
@@ -708,6 +728,7 @@ def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef
         L += _table(["game", "method", "seed", "trajectory frames", "checkpoint frames", "mean intrinsic reward",
                      "mean ratio to the earliest"], rows) + [""]
         L += ["![checkpoint probe](checkpoint_probe.png)", ""]
+        L += _probe_modules(rep.probes)
     else:
         L += [f"No `{PROBE_FILE}` files found.", ""]
     return L
