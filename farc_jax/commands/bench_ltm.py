@@ -326,7 +326,7 @@ def write_markdown(path: Path, res: dict, cfg: BenchLTMConfig) -> None:
     ]
     for name, x in fid.items():
         lines.append(f"| {name} | {x['first_loss']:.4f} | {x['final_loss']:.4f} | {x['final_vs_float32']:.3f} |")
-    lines += ["", f"Command: `make bench-ltm` (`farc bench-ltm`); raw numbers in `ltm.json`.", ""]
+    lines += ["", "Command: `make bench-ltm` (`farc bench-ltm`); raw numbers in `ltm.json`.", ""]
     path.write_text("\n".join(lines))
 
 
