@@ -370,7 +370,7 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
 
     trainer = Trainer(cfg)
     steps_per_iter = trainer.T * trainer.N
-    start_call = 0
+    start_call, time_before = 0, 0.0
     state = trainer.init()
     if resume:
         start_call, saved, meta = ckpt.restore(checkpoint_tree(state))
@@ -379,6 +379,7 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
         last_iter = int(meta["iteration"])
         rows = [r for r in read_jsonl(metrics_path) if r.get("iteration", 0) <= last_iter] if metrics_path.exists() else []
         metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        time_before = max((float(r.get("time", 0.0)) for r in rows), default=0.0)  # `time` runs on across resumes
         log(f"resumed {run_dir} from the checkpoint at iteration {last_iter} (call {start_call}); "
             "envpool state cannot be saved, so the envs restarted from fresh resets.")
         with open(run_dir / "events.log", "a") as f:
@@ -427,7 +428,7 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
                 iteration = int(state.iteration)
                 n_steps = (done_calls - (steps_last if steps_last is not None else start_call)) * cfg.iters_per_call
                 sps = n_steps * steps_per_iter * cfg.num_seeds / max(now - t_last, 1e-9)
-                rows = acc.rows(cfg, iteration, steps_per_iter, sps, now - t0)
+                rows = acc.rows(cfg, iteration, steps_per_iter, sps, time_before + now - t0)
                 bar.done = done_calls
                 for sink in sinks:
                     sink.write(rows)

@@ -95,6 +95,8 @@ def test_resume_after_a_crash_continues_the_run(tmp_path, monkeypatch, capsys):
     run.train(cfg_b, "test", resume=True, progress=False, log=messages.append)
     assert any("envs restarted" in m for m in messages)
     assert "envs restarted" in (b / "events.log").read_text()
+    times = [r["time"] for r in read_jsonl(b / "metrics.jsonl")]
+    assert times == sorted(times) and times[2] > times[1] > 0  # the resumed session's clock starts at the kept lines'
     rows_b = _rows(b / "metrics.jsonl")
     assert [r["iteration"] for r in rows_b] == [1, 2, 3, 4]
     assert rows_b[:2] == rows_a[:2]
