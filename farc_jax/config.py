@@ -105,6 +105,13 @@ class EnvConfig:
     """MiniGrid jax backend: tile the floor of room k with MiniGrid's Floor of colour k mod 6 (red,
     green, blue, purple, yellow, grey), so that rooms look different: a heterogeneous MultiRoom
     (docs/minigrid.md). Dynamics and rewards are MultiRoom's."""
+    floor_colour: str = ""
+    """MiniGrid jax backend: tile the floor of every room with MiniGrid's Floor of this colour (red,
+    green, blue, purple, yellow or grey; "" = MultiRoom's empty floor). An appearance shift: the
+    levels and dynamics are MultiRoom's, every floor cell of the view looks different (`farc shift`)."""
+    full_action_space: bool = False
+    """Atari: all 18 actions in every game (envpool's full_action_space), so that games can share one
+    policy head (`farc shift` alternates games)."""
     episodic_life: bool = True
     """End an episode for the agent at every life loss (the score keeps counting)."""
     reward_clip: bool = True
@@ -225,6 +232,20 @@ class CountConfig:
 
 
 @dataclass(frozen=True)
+class ShiftConfig:
+    phases: tuple[str, ...] = ()
+    """Phase schedule as NAME:LENGTH, e.g. A:3M B:3M A:2M (frames per seed; k and M suffixes). A is
+    the run's env, B the env with `b`'s changes; the env switches at these step counts (`shift.py`).
+    Empty: no shift."""
+    b: tuple[str, ...] = ()
+    """Phase B's env as changes of the env settings, FIELD=VALUE (e.g. game=Jamesbond, floor_colour=blue)."""
+    probe_size: int = 2048
+    """Observations per probe set, saved at the end of each phase from the current policy."""
+    probe_every: int = 1
+    """Metric lines between two evaluations of the probe sets (1: every line)."""
+
+
+@dataclass(frozen=True)
 class TrainConfig:
     method: Literal["ppo", "rnd", "far", "count"] = "far"
     """Curiosity: none (plain PPO), one RND module, FARCuriosity's LTM of modules, or decaying visit
@@ -239,6 +260,8 @@ class TrainConfig:
     """FARCuriosity settings."""
     count: CountConfig = field(default_factory=CountConfig)
     """Count-based intrinsic reward settings (method count)."""
+    shift: ShiftConfig = field(default_factory=ShiftConfig)
+    """Phase shift: the env changes at fixed step counts, probe sets of each phase (`farc shift`)."""
     rollout_len: int = 128
     """Steps per env per rollout."""
     total_frames: int = 10_000_000
@@ -298,8 +321,15 @@ class TrainConfig:
             _check(self.env.num_levels >= 1, f"env.num_levels must be at least 1, got {self.env.num_levels}.")
             _check(not self.env.room_colours or self.env.minigrid_backend == "jax",
                    "env.room_colours needs env.minigrid_backend jax (envpool's levels cannot be painted).")
+            _check(self.env.floor_colour in ("",) + FLOOR_COLOURS,
+                   f"env.floor_colour must be one of {', '.join(FLOOR_COLOURS)} (or empty), got {self.env.floor_colour!r}.")
+            _check(not self.env.floor_colour or self.env.minigrid_backend == "jax",
+                   "env.floor_colour needs env.minigrid_backend jax (envpool's levels cannot be painted).")
+            _check(not (self.env.floor_colour and self.env.room_colours),
+                   "env.floor_colour and env.room_colours both paint the floor; choose one.")
         else:
             _check(not self.env.room_colours, "env.room_colours is for MiniGrid (env.suite minigrid).")
+            _check(not self.env.floor_colour, "env.floor_colour is for MiniGrid (env.suite minigrid).")
             _check(not self.ppo.policy.startswith("grid"),
                    f"ppo.policy {self.ppo.policy} is for MiniGrid (env.suite minigrid).")
         if self.method == "count":
@@ -309,6 +339,10 @@ class TrainConfig:
             _check(0 < self.count.probe <= self.count.table_size,
                    f"count.probe must be in [1, table_size], got {self.count.probe}.")
         _check(self.total_frames > 0, f"total_frames must be positive, got {self.total_frames}.")
+        if self.shift.phases:
+            from .shift import check_schedule
+
+            check_schedule(self)
         for name, value, lo, hi, lo_open, hi_open in self._ranges():
             check_range(name, value, lo, hi, lo_open, hi_open)
         return self
@@ -325,7 +359,8 @@ class TrainConfig:
             ("ppo.hidden", p.hidden),
             ("rnd.width", r.width), ("far.capacity", f.capacity), ("count.probe", c.probe),
             ("iters_per_call", self.iters_per_call), ("log_every", self.log_every),
-            ("checkpoint_every", self.checkpoint_every),
+            ("checkpoint_every", self.checkpoint_every), ("shift.probe_size", self.shift.probe_size),
+            ("shift.probe_every", self.shift.probe_every),
         ] + [(f"rnd.channels[{i}]", ch) for i, ch in enumerate(r.channels)]
         out = [(name, v, 1, inf, False, False) for name, v in at_least_1]
         out += [
@@ -475,6 +510,8 @@ def _minigrid_test() -> TrainConfig:
 
 
 METHODS = ("ppo", "rnd", "far", "count")
+FLOOR_COLOURS = ("red", "green", "blue", "purple", "yellow", "grey")
+"""MiniGrid's colours (COLOR_TO_IDX order), the values of `env.floor_colour`."""
 
 PRESETS = {"paper": _paper, "rnd": _rnd_paper, "small": _small, "test": _test, "minigrid": _minigrid,
            "minigrid-paper": _minigrid_paper, "minigrid-test": _minigrid_test}
@@ -545,6 +582,7 @@ __all__ = [
     "PPOConfig",
     "PRESETS",
     "RNDConfig",
+    "ShiftConfig",
     "ToyConfig",
     "TrainConfig",
     "check_range",

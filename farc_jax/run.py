@@ -6,7 +6,8 @@
 * `config_change(saved, new)`: the one config-comparison rule (a resumed run may change only
   `RESUMABLE_CHANGES`);
 * `train(cfg, ...)`: the host loop around a `trainer.Trainer`: metric lines to its sinks (JSONL,
-  TensorBoard, a progress bar or heartbeat lines), checkpoints, resume, the non-finite guard.
+  TensorBoard, a progress bar or heartbeat lines), checkpoints, resume, the non-finite guard, and
+  a phase-shift run's switches and probe sets (`shift.Phases`).
 
 Library code raises (`ConfigError` for bad input, `RunStopped` for a run that stopped on a
 non-finite loss); only the commands turn errors into exit codes.
@@ -27,6 +28,7 @@ import numpy as np
 
 from . import envs
 from .config import ConfigError, TrainConfig, to_dict
+from .shift import Phases
 from .trainer import Metrics, Trainer, checkpoint_tree
 
 RESUMABLE_CHANGES = ("total_frames", "log_every", "checkpoint_every", "checkpoint_keep_at", "hang_factor", "hang_floor_s",
@@ -368,7 +370,9 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
     kept = checkpoint.Checkpointer(run_dir / "kept", max_to_keep=None) if cfg.checkpoint_keep_at else None
     save_config(run_dir, cfg, {"preset": preset_name})
 
-    trainer = Trainer(cfg)
+    # A phase-shift run (`shift.py`) has one trainer per phase; the call it starts at picks it.
+    phases = Phases(cfg, run_dir, log) if cfg.shift.phases else None
+    trainer = phases.start(ckpt.latest() if resume else 0) if phases else Trainer(cfg)
     steps_per_iter = trainer.T * trainer.N
     start_call, time_before = 0, 0.0
     state = trainer.init()
@@ -423,12 +427,18 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
                 raise RunStopped(message)
             acc.add(metrics)
             done_calls = call + 1
-            if done_calls % cfg.log_every == 0 or done_calls == trainer.num_calls:
+            phase_end = phases is not None and phases.is_end(done_calls)
+            if phase_end:  # the probe set first, so that the phase's last line scores it too
+                phases.freeze_probe(trainer, state, done_calls)
+            if done_calls % cfg.log_every == 0 or done_calls == trainer.num_calls or phase_end:
                 now = time.time()
                 iteration = int(state.iteration)
                 n_steps = (done_calls - (steps_last if steps_last is not None else start_call)) * cfg.iters_per_call
                 sps = n_steps * steps_per_iter * cfg.num_seeds / max(now - t_last, 1e-9)
                 rows = acc.rows(cfg, iteration, steps_per_iter, sps, time_before + now - t0)
+                if phases is not None:
+                    for row, extra in zip(rows, phases.row_fields(trainer, state, done_calls)):
+                        row.update(extra)
                 bar.done = done_calls
                 for sink in sinks:
                     sink.write(rows)
@@ -439,8 +449,10 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
                 if any(before < f <= frames for f in cfg.checkpoint_keep_at) and frames not in kept.steps():
                     kept.save(frames, checkpoint_tree(state), {"iteration": int(state.iteration), "call": done_calls,
                                                                "frames": frames})
-            if done_calls % cfg.checkpoint_every == 0 or done_calls == trainer.num_calls:
+            if done_calls % cfg.checkpoint_every == 0 or done_calls == trainer.num_calls or phase_end:
                 ckpt.save(done_calls, checkpoint_tree(state), {"iteration": int(state.iteration), "call": done_calls})
+            if phase_end:
+                trainer, state = phases.switch(state, done_calls)
         ckpt.wait()
         final = {"iteration": int(state.iteration), "step": int(state.iteration) * steps_per_iter,
                  "frames": int(state.iteration) * steps_per_iter * cfg.env.frames_per_step,
@@ -454,7 +466,10 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
         ckpt.close()
         if kept is not None:
             kept.close()
-        trainer.close()
+        if phases is not None:
+            phases.close()
+        else:
+            trainer.close()
 
 
 __all__ = ["ABSENT_MEANS", "HANG_EXIT", "RESUMABLE_CHANGES", "Watchdog", "MetricAccumulator", "RunStopped", "check_resumable", "config_change", "run_name",

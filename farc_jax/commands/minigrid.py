@@ -100,10 +100,12 @@ def run_one(args: MinigridArgs, gamma: str, log=print) -> Path:
                           f"{args.seeds} seeds x {args.steps:,} steps on {args.env_id}", log)
 
 
-def train_or_reuse(cfg: TrainConfig, tag: str, restart: bool, progress: bool, what: str, log=print) -> Path:
+def train_or_reuse(cfg: TrainConfig, tag: str, restart: bool, progress: bool, what: str, log=print,
+                   preset_name: str = "minigrid") -> Path:
     """Train `cfg` into its run directory, or reuse a finished run of it, or resume an interrupted
     one; returns the directory. A directory with another config is refused (`run.config_change`);
-    one that stopped before its first checkpoint starts again. `tag` names the run in the log."""
+    one that stopped before its first checkpoint starts again. `tag` names the run in the log;
+    `preset_name` is the preset config.json records."""
     from .. import run
 
     run_dir = run.run_path(cfg)
@@ -121,11 +123,11 @@ def train_or_reuse(cfg: TrainConfig, tag: str, restart: bool, progress: bool, wh
         done.unlink(missing_ok=True)  # a finished run asked for more steps continues from its last checkpoint
         if run.status(run_dir) == "resume":
             log(f"{tag}: resuming {run_dir}.")
-            return run.train(cfg, "minigrid", resume=True, progress=progress, log=log, heartbeat_s=60.0)
+            return run.train(cfg, preset_name, resume=True, progress=progress, log=log, heartbeat_s=60.0)
         shutil.rmtree(run_dir)
     log(f"{tag}: training {what} -> {run_dir}")
     t0 = time.time()
-    out = run.train(cfg, "minigrid", progress=progress, log=log, heartbeat_s=60.0)
+    out = run.train(cfg, preset_name, progress=progress, log=log, heartbeat_s=60.0)
     log(f"{tag}: {time.time() - t0:.0f} s")
     return out
 

@@ -33,7 +33,7 @@ def make_pool(cfg: EnvConfig, num_envs: int, seed: int):
     if cfg.suite == "minigrid" and cfg.minigrid_backend == "jax":
         from . import multiroom
 
-        return multiroom.make_pool(cfg.game, num_envs, seed, cfg.num_levels, cfg.room_colours)
+        return multiroom.make_pool(cfg.game, num_envs, seed, cfg.num_levels, cfg.room_colours, cfg.floor_colour)
     if cfg.suite == "minigrid":
         from . import envpool_minigrid as minigrid
 

@@ -113,6 +113,7 @@ def make_pool(cfg: EnvConfig, num_envs: int, seed: int) -> AtariPool:
         max_episode_steps=cfg.max_episode_steps,
         frame_skip=cfg.frame_skip,
         stack_num=cfg.stack,
+        full_action_space=cfg.full_action_space,
         seed=int(seed) * cfg.num_envs,
     )
     handle, _recv, _send, step = env.xla()

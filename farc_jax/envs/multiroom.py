@@ -15,6 +15,7 @@ tests/test_multiroom.py):
 * with `room_colours`, the floor of room k is tiled with MiniGrid's `Floor` of colour k mod 6
   (red, green, blue, purple, yellow, grey; `paint_rooms`): an object the agent walks over and sees
   through, seen as (3, colour, 0), so that each room looks different (a heterogeneous MultiRoom);
+  with `floor_colour`, every room's floor in that one colour (the appearance shift of `farc shift`);
 * reward 1 - 0.9 t / max_steps on entering the goal at step t (t = 1 on the first step), which ends
   the episode; truncation at t = max_steps (20 x rooms: 40 for N2-S4, 120 for N4-S5 and N6);
 * observation: the 7 x 7 x 3 egocentric view (agent at column 3 of the last row, looking up the
@@ -78,6 +79,7 @@ class LevelBank:
     max_steps: int
     seeds: np.ndarray
     room_colours: bool = False
+    floor_colour: str = ""
 
     def __len__(self) -> int:
         return len(self.dir)
@@ -94,25 +96,25 @@ def minigrid_env(env_id: str):
     return gym.make(env_id).unwrapped
 
 
-def paint_rooms(env) -> None:
+def paint_rooms(env, colour: str | None = None) -> None:
     """Tile every empty cell inside room k of a freshly generated MultiRoom `env` with MiniGrid's
-    `Floor` of colour k mod 6 (COLOR_TO_IDX order: red, green, blue, purple, yellow, grey). Walls,
-    doors and the goal stay; the agent stands on its room's floor."""
+    `Floor` of colour k mod 6 (COLOR_TO_IDX order: red, green, blue, purple, yellow, grey), or of
+    `colour` in every room. Walls, doors and the goal stay; the agent stands on its room's floor."""
     from minigrid.core.constants import IDX_TO_COLOR
     from minigrid.core.world_object import Floor
 
     for k, room in enumerate(env.rooms):
         (x0, y0), (w, h) = room.top, room.size
-        colour = IDX_TO_COLOR[k % len(IDX_TO_COLOR)]
+        colour_k = colour or IDX_TO_COLOR[k % len(IDX_TO_COLOR)]
         for x in range(x0 + 1, x0 + w - 1):
             for y in range(y0 + 1, y0 + h - 1):
                 if env.grid.get(x, y) is None:
-                    env.grid.set(x, y, Floor(colour))
+                    env.grid.set(x, y, Floor(colour_k))
 
 
-def make_bank(env_id: str, num_levels: int, seed: int, room_colours: bool = False) -> LevelBank:
+def make_bank(env_id: str, num_levels: int, seed: int, room_colours: bool = False, floor_colour: str = "") -> LevelBank:
     """Run MiniGrid's generator `num_levels` times (host; about 1 ms per N6 level), with each room's
-    floor painted in its own colour if `room_colours` (`paint_rooms`).
+    floor painted in its own colour if `room_colours`, or every floor in `floor_colour` (`paint_rooms`).
 
     Level k uses the reset seed `seed * 1_000_003 + k`, so a level can be rebuilt with the
     `minigrid` package alone (the tests do)."""
@@ -125,12 +127,12 @@ def make_bank(env_id: str, num_levels: int, seed: int, room_colours: bool = Fals
     dirs = np.empty(num_levels, np.int32)
     for k, s in enumerate(seeds):
         env.reset(seed=int(s))
-        if room_colours:
-            paint_rooms(env)
+        if room_colours or floor_colour:
+            paint_rooms(env, floor_colour or None)
         cells[k] = env.grid.encode()
         pos[k] = env.agent_pos
         dirs[k] = env.agent_dir
-    return LevelBank(env_id, cells, pos, dirs, int(env.max_steps), seeds, bool(room_colours))
+    return LevelBank(env_id, cells, pos, dirs, int(env.max_steps), seeds, bool(room_colours), floor_colour)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -297,9 +299,10 @@ def _reset_all(key, bank_cells, bank_pos, bank_dir, num_envs):
     return state, observe(cells, pos, d)
 
 
-def make_pool(env_id: str, num_envs: int, seed: int, num_levels: int, room_colours: bool = False) -> MultiRoomPool:
+def make_pool(env_id: str, num_envs: int, seed: int, num_levels: int, room_colours: bool = False,
+              floor_colour: str = "") -> MultiRoomPool:
     """Build the bank (MiniGrid's generator, host) and the pool of `num_envs` (S x N) envs."""
-    bank = make_bank(env_id, num_levels, seed, room_colours)
+    bank = make_bank(env_id, num_levels, seed, room_colours, floor_colour)
     return MultiRoomPool(env_id=env_id, num_envs=num_envs, bank=bank, seed=int(seed))
 
 

@@ -1,0 +1,498 @@
+"""`farc shift`: the phase-shift benchmark. The env changes at fixed step counts (A -> B -> A), so
+the curiosity goes a long stretch without A's observations; probe sets frozen at the end of each
+phase show whether it forgets A, and the return to A whether FAR recalls the module that learned A.
+
+Every configuration (ppo, rnd, far, far at other rhos) is one `farc train` run with its seeds
+packed in one process and `shift.phases` set (`shift.py`). MiniGrid (`--suite minigrid`, the
+default): MultiRoom-N4-S5 on 20,000 levels of MiniGrid's generator, B = the same levels with every
+floor painted (`env.floor_colour`), the `minigrid` preset with intrinsic advantage weight 1, 5
+seeds. Atari (`--suite atari`): Riverraid -> Jamesbond -> Riverraid with 18 actions in both
+(`env.full_action_space`), the `small` preset, 1 seed. Runs live in `<out>/runs/<label>/`; a
+finished run is reused, an interrupted one resumes. After every command the results of all runs
+found are gathered into
+
+* `<out>/curves.csv`: one row per metric line and seed: label, method, rho, seed, step, phase, the
+  return, the intrinsic reward, FAR's events and every `probe_<set>_<field>` value;
+* `<out>/summary.csv`, `<out>/summary.md`: per configuration and seed, and as the IQM over seeds with
+  a 95% bootstrap CI, the forgetting ratio (probe-A1 error at the end of B over at the end of A1,
+  frozen statistics), the reward the policy would get on A1's probe on its return over when it
+  left, the rollouts' intrinsic reward at the start of A2 over the end of A1, the steps A2 takes to
+  regain A1's final return, the return per phase, and for FAR the fragmentations within `--window`
+  steps after each switch, the recalls early in A2 and whether A's module is active again;
+* `<out>/shift.png`: probe errors (relative to their value when saved) and the return over steps,
+  phases shaded, one column per configuration (the paper's Fig. 5 form);
+* `<out>/config.json`: the arguments and every run's trainer config and wall time.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import tyro
+
+from ..config import ConfigError, TrainConfig, from_dict, override, preset, replace
+from ..log import read_jsonl, save_config
+from .. import shift
+from . import minigrid
+from .report import iqm, stratified_bootstrap_ci
+
+METHODS = ("ppo", "rnd", "far")
+SUITE_DEFAULTS = {
+    "minigrid": {"game": "MiniGrid-MultiRoom-N4-S5-v0", "phases": ("A:1M", "B:500k", "A:500k"), "b": ("floor_colour=blue",),
+                 "methods": ("ppo", "rnd", "far"), "rhos": (5.0,), "seeds": 5, "probe_size": 2048, "probe_every": 1},
+    "atari": {"game": "Riverraid", "phases": ("A:150k", "B:150k", "A:150k"), "b": ("game=Jamesbond",),
+              "methods": ("rnd", "far"), "rhos": (), "seeds": 1, "probe_size": 1024, "probe_every": 8},
+}
+"""What an empty argument means, per suite (docs/shift.md says why)."""
+TAIL = 0.1
+"""A phase's final return: the mean over its last 10% of metric lines."""
+
+
+@dataclass(frozen=True)
+class ShiftArgs:
+    suite: Literal["minigrid", "atari"] = "minigrid"
+    """MiniGrid MultiRoom (the main result) or Atari (two games alternating)."""
+    phases: tuple[str, ...] = ()
+    """Schedule, NAME:LENGTH in frames per seed (MiniGrid: steps); empty: A:1M B:500k A:500k (MiniGrid),
+    A:150k B:150k A:150k (Atari)."""
+    b: tuple[str, ...] = ()
+    """Phase B as env changes FIELD=VALUE; empty: floor_colour=blue (MiniGrid), game=Jamesbond (Atari)."""
+    game: str = ""
+    """Phase A's env: empty: MiniGrid-MultiRoom-N4-S5-v0 (MiniGrid), Riverraid (Atari)."""
+    methods: tuple[str, ...] = ()
+    """ppo, rnd, far (FAR at the preset's rho 10); empty: ppo rnd far (MiniGrid), rnd far (Atari)."""
+    rhos: tuple[float, ...] = (-1.0,)
+    """More FAR runs at these thresholds; the default -1 means the suite's (MiniGrid: 5; Atari: none)."""
+    seeds: int = 0
+    """Seeds packed in one process; 0: 5 (MiniGrid), 1 (Atari)."""
+    seed: int = 0
+    """Base seed."""
+    probe_size: int = 0
+    """Observations per probe set and seed; 0: 2048 (MiniGrid), 1024 (Atari)."""
+    probe_every: int = 0
+    """Metric lines between probe evaluations (a phase's last line always has one); 0: 1 (MiniGrid),
+    8 (Atari, whose conv predictors make an evaluation cost about an iteration)."""
+    window: int = 100_000
+    """Steps after a switch in which FAR's fragmentations and recalls are counted (and the rollouts'
+    intrinsic reward compared)."""
+    levels: int = 20_000
+    """MiniGrid: levels in the JAX MultiRoom's bank."""
+    set: tuple[str, ...] = ()
+    """Trainer settings for every run, key=value (dotted keys of `farc train`, e.g. ppo.ent_coef=0.001)."""
+    out: str = ""
+    """Output folder; empty: results/shift/<suite>."""
+    restart: bool = False
+    """Discard existing runs of the chosen configurations."""
+    gather_only: bool = False
+    """Only rewrite curves.csv, the figure, summary.* and config.json."""
+    progress: bool = False
+    """Draw a progress bar (set on a terminal)."""
+
+
+def resolved(args: ShiftArgs) -> ShiftArgs:
+    """The arguments with every empty one replaced by its suite's default."""
+    d = SUITE_DEFAULTS[args.suite]
+    return dataclasses.replace(
+        args, phases=args.phases or d["phases"], b=args.b or d["b"], game=args.game or d["game"],
+        methods=args.methods or d["methods"], rhos=d["rhos"] if args.rhos == (-1.0,) else args.rhos,
+        seeds=args.seeds or d["seeds"], out=args.out or f"results/shift/{args.suite}",
+        probe_size=args.probe_size or d["probe_size"], probe_every=args.probe_every or d["probe_every"])
+
+
+def label(method: str, rho: float | None = None) -> str:
+    return method if rho is None else f"far_rho{rho:g}"
+
+
+def configurations(args: ShiftArgs) -> list[tuple[str, str, float | None]]:
+    bad = [m for m in args.methods if m not in METHODS]
+    if bad:
+        raise ConfigError(f"--methods takes {', '.join(METHODS)}; got {', '.join(bad)}.")
+    out = [(label(m), m, None) for m in args.methods]
+    out += [(label("far", r), "far", float(r)) for r in args.rhos if label("far", r) not in {c[0] for c in out}]
+    return out
+
+
+def run_config(args: ShiftArgs, method: str, rho: float | None) -> TrainConfig:
+    """The trainer config of one configuration (args resolved)."""
+    if args.suite == "minigrid":
+        cfg = preset("minigrid")
+        cfg = replace(cfg, env=replace(cfg.env, game=args.game, minigrid_backend="jax", num_levels=args.levels),
+                      ppo=replace(cfg.ppo, int_adv_coef=1.0))
+    else:
+        cfg = preset("small")
+        cfg = replace(cfg, env=replace(cfg.env, game=args.game, full_action_space=True), checkpoint_every=25)
+    cfg = replace(cfg, method=method, num_seeds=args.seeds, seed=args.seed, run_dir=str(Path(args.out) / "runs"),
+                  name=label(method, rho),
+                  shift=replace(cfg.shift, phases=tuple(args.phases), b=tuple(args.b), probe_size=args.probe_size,
+                                      probe_every=args.probe_every))
+    for key, value in minigrid.parse_set(args.set):
+        cfg = override(cfg, key, value)
+    if rho is not None:
+        cfg = replace(cfg, far=replace(cfg.far, rho=rho))
+    shift.parse_phases(cfg.shift.phases)  # the schedule's own errors before the frame count's
+    cfg = replace(cfg, total_frames=shift.schedule_frames(cfg))
+    return cfg.validate()
+
+
+# ----------------------------------------------------------------------------------------------
+# Gathering results
+# ----------------------------------------------------------------------------------------------
+
+BASE_FIELDS = ("label", "method", "rho", "seed", "step", "phase", "episodic_return", "intrinsic_reward",
+               "fragmentations", "recalls", "n_modules")
+
+
+def collect(out: Path) -> dict:
+    """Per run folder under `out/runs/`: its method, rho, config, schedule, wall time and metric lines."""
+    runs = {}
+    folder = out / "runs"
+    if not folder.is_dir():
+        return runs
+    for run_dir in sorted(folder.iterdir()):
+        if not (run_dir / "metrics.jsonl").exists() or not (run_dir / "config.json").exists():
+            continue
+        raw = json.loads((run_dir / "config.json").read_text())
+        raw.pop("preset", None)
+        cfg = from_dict(TrainConfig, raw)
+        metrics = read_jsonl(run_dir / "metrics.jsonl")
+        if not metrics or not cfg.shift.phases:
+            continue
+        done = run_dir / "done.json"
+        info = json.loads(done.read_text()) if done.exists() else {}
+        runs[run_dir.name] = {"run_dir": str(run_dir), "method": cfg.method,
+                              "rho": cfg.far.rho if cfg.method == "far" else None, "finished": done.exists(),
+                              "wall_s": info.get("wall_s"), "phases": shift.schedule(cfg), "metrics": metrics}
+    return runs
+
+
+def _ordered(labels) -> list[str]:
+    rank = {"ppo": 0, "rnd": 1, "far": 2}
+    return sorted(labels, key=lambda s: (rank.get(s, 3), s))
+
+
+def _mean(values) -> float:
+    v = [float(x) for x in values if x is not None and math.isfinite(float(x))]
+    return float(np.mean(v)) if v else math.nan
+
+
+def _at(rows: list[dict], step: int, key: str):
+    """`key` of the row logged at `step` (None if absent)."""
+    return next((r.get(key) for r in rows if r["step"] == step), None)
+
+
+def _ratio(a, b) -> float:
+    return float(a) / float(b) if a is not None and b not in (None, 0) else math.nan
+
+
+def return_phase(phases: list[shift.Phase]) -> tuple[shift.Phase, shift.Phase, shift.Phase] | None:
+    """(the first phase that repeats an earlier one's name, that earlier phase, the phase before the
+    return): A2, A1, B1 in A -> B -> A; None without a return."""
+    for i, p in enumerate(phases):
+        for q in phases[:i]:
+            if q.name == p.name:
+                return p, q, phases[i - 1]
+    return None
+
+
+def regain_steps(rows: list[dict], phase: shift.Phase, target: float, smooth: int = 3) -> float:
+    """Steps into `phase` until the mean return of the last `smooth` lines with episodes reaches
+    `target` (NaN if it never does; 0 when `target` is not positive: nothing to regain)."""
+    if not math.isfinite(target):
+        return math.nan
+    if target <= 0:
+        return 0.0
+    seen = []
+    for r in sorted((r for r in rows if phase.start_step < r["step"] <= phase.end_step), key=lambda r: r["step"]):
+        if r.get("episodic_return") is None:
+            continue
+        seen.append(r["episodic_return"])
+        if np.mean(seen[-smooth:]) >= target:
+            return float(r["step"] - phase.start_step)
+    return math.nan
+
+
+def seed_summary(rows: list[dict], phases: list[shift.Phase], method: str, window: int) -> dict:
+    """The benchmark's numbers for one seed's metric lines (`rows`) of a run with `phases`."""
+    out: dict = {}
+    for p in phases:
+        rs = [r for r in rows if p.start_step < r["step"] <= p.end_step and r.get("episodic_return") is not None]
+        out[f"return_{p.label}"] = _mean(r["episodic_return"] for r in rs)
+        tail = rs[-max(1, math.ceil(TAIL * len(rs))):] if rs else []
+        out[f"final_return_{p.label}"] = _mean(r["episodic_return"] for r in tail)
+    ret = return_phase(phases)
+    if ret is None:
+        return out
+    back, first, between = ret
+    out["regain_steps"] = regain_steps(rows, back, out[f"final_return_{first.label}"])
+    before = [r for r in rows if first.end_step - window < r["step"] <= first.end_step]
+    after = [r for r in rows if back.start_step < r["step"] <= back.start_step + window]
+    out["spike"] = _ratio(_mean(r.get("intrinsic_reward") for r in after) or None,
+                          _mean(r.get("intrinsic_reward") for r in before) or None)
+    if method not in ("rnd", "far"):
+        return out
+    key = f"probe_{first.label}_"
+    out["forgetting"] = _ratio(_at(rows, between.end_step, key + "error"), _at(rows, first.end_step, key + "error"))
+    out["reward_on_return"] = _ratio(_at(rows, between.end_step, key + "reward"), _at(rows, first.end_step, key + "reward"))
+    if method == "far":
+        out["forgetting_saved"] = _ratio(_at(rows, between.end_step, key + "error_saved"),
+                                         _at(rows, first.end_step, key + "error_saved"))
+        for p in phases[1:]:
+            win = [r for r in rows if p.start_step < r["step"] <= p.start_step + window]
+            out[f"frags_after_{p.label}"] = sum(r.get("fragmentations") or 0 for r in win)
+            # The fragmentation test's gates in that window: why it did or did not fragment.
+            for k in ("frag_tested", "frag_fired", "frag_cos_blocked"):
+                out[f"{k[5:]}_after_{p.label}"] = sum(r.get(k) or 0 for r in win)
+            stats = [r["frag_stat_max"] for r in win if r.get("frag_stat_max") is not None]
+            out[f"stat_max_after_{p.label}"] = max(stats) if stats else None
+        out["recalls_early"] = sum(r.get("recalls") or 0 for r in rows if back.start_step < r["step"] <= back.start_step + window)
+        out["recalls_return"] = sum(r.get("recalls") or 0 for r in rows if back.start_step < r["step"] <= back.end_step)
+        out["active_saved_end_between"] = _at(rows, between.end_step, key + "active_saved")
+        early = [r for r in rows if back.start_step < r["step"] <= back.start_step + window]
+        out["active_saved_early"] = early[-1].get(key + "active_saved") if early else None
+        out["active_saved_end"] = _at(rows, back.end_step, key + "active_saved")
+        out["modules_end"] = rows[-1].get("n_modules")
+    return out
+
+
+SUMMARY_STATS = ("forgetting", "reward_on_return", "spike", "regain_steps")
+"""The per-seed numbers summarized as IQM with a bootstrap CI."""
+
+
+def summarize(runs: dict, window: int, reps: int = 2000, seed: int = 0) -> tuple[list[dict], list[dict]]:
+    """(one row per configuration, one row per configuration and seed)."""
+    per_seed, rows = [], []
+    for name in _ordered(runs):
+        info = runs[name]
+        phases = info["phases"]
+        seeds = sorted({r["seed"] for r in info["metrics"]})
+        got = []
+        for sd in seeds:
+            rs = sorted((r for r in info["metrics"] if r["seed"] == sd), key=lambda r: r["step"])
+            s = {"label": name, "method": info["method"], "rho": info["rho"], "seed": sd,
+                 **seed_summary(rs, phases, info["method"], window)}
+            got.append(s)
+            per_seed.append(s)
+        row = {"label": name, "method": info["method"], "rho": info["rho"], "seeds": len(seeds),
+               "phases": " ".join(f"{p.label}:{p.end_step - p.start_step}" for p in phases),
+               "finished": info["finished"], "wall_s": None if info["wall_s"] is None else round(info["wall_s"])}
+        for k in SUMMARY_STATS + tuple(f"return_{p.label}" for p in phases) + tuple(f"final_return_{p.label}" for p in phases):
+            vals = [g.get(k) for g in got]
+            finite = [float(v) for v in vals if v is not None and math.isfinite(float(v))]
+            point, lo, hi = stratified_bootstrap_ci({"env": finite}, iqm, reps=reps, seed=seed) if finite else (math.nan,) * 3
+            row[k] = point
+            row[k + "_ci"] = (lo, hi)
+            row[k + "_per_seed"] = vals
+        for k in ("forgetting_saved", "recalls_early", "recalls_return", "active_saved_end_between",
+                  "active_saved_early", "active_saved_end", "modules_end") + tuple(
+                      f"{k}_after_{p.label}" for p in phases[1:] for k in ("frags", "tested", "fired", "cos_blocked", "stat_max")):
+            if info["method"] == "far":
+                row[k + "_per_seed"] = [g.get(k) for g in got]
+        rows.append(row)
+    return rows, per_seed
+
+
+def _num(v, d: int = 3) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    return f"{v:,.0f}" if d == 0 else f"{v:.{d}f}"
+
+
+def _seeds(vals, d: int = 3) -> str:
+    return " ".join(_num(None if v is None else float(v), d) for v in vals)
+
+
+def write_summary(out: Path, rows: list[dict], per_seed: list[dict], title: str) -> Path:
+    fields = sorted({k for r in per_seed for k in r}, key=lambda k: (k not in ("label", "method", "rho", "seed"), k))
+    with open(out / "summary.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        w.writerows(per_seed)
+    phases = rows[0]["phases"].split() if rows else []
+    labels = [p.split(":")[0] for p in phases]
+    lines = [f"# Phase shift: {title}", "",
+             "Forgetting: the probe-A1 error at the end of the phase before the return (B1) over its value at the end of "
+             "A1, under the observation statistics frozen when the set was saved (RND: its predictor; FAR: the module the "
+             "rule routes to). Reward on return: the normalized intrinsic reward the policy would get on A1's probe at the "
+             "end of B1 over at the end of A1. Spike: the rollouts' mean intrinsic reward in the first window of A2 over "
+             "the last window of A1. Regain: steps of A2 until the return (3-line mean) reaches A1's final return (0: A1's "
+             "final return was 0; – : never). Each: IQM over seeds [95% bootstrap CI], then per seed.", "",
+             "| run | seeds | forgetting | per seed | reward on return | per seed | spike | regain steps | per seed | "
+             + " | ".join(f"return {lb}" for lb in labels) + " | wall s |",
+             "|---|---|---|---|---|---|---|---|---|" + "---|" * len(labels) + "---|"]
+    for r in rows:
+        ci = lambda k, d=3: f"{_num(r[k], d)} [{_num(r[k + '_ci'][0], d)}, {_num(r[k + '_ci'][1], d)}]"  # noqa: E731
+        lines.append(f"| {r['label']} | {r['seeds']} | {ci('forgetting')} | {_seeds(r['forgetting_per_seed'], 2)} | "
+                     f"{ci('reward_on_return')} | {_seeds(r['reward_on_return_per_seed'], 2)} | {ci('spike', 2)} | "
+                     f"{ci('regain_steps', 0)} | {_seeds(r['regain_steps_per_seed'], 0)} | "
+                     + " | ".join(f"{_num(r['return_' + lb])} ({_seeds(r['return_' + lb + '_per_seed'])})" for lb in labels)
+                     + f" | {'' if r['wall_s'] is None else r['wall_s']} |")
+    far_rows = [r for r in rows if r["method"] == "far"]
+    if far_rows:
+        after = [lb for lb in labels[1:]]
+        lines += ["", "FARCuriosity, per seed: fragmentations in the first window of each phase after a switch; "
+                  "recalls in the first window of A2 and in all of it; the forgetting of the module that was active when "
+                  "A1's probe set was saved; and the share of envs whose active module is that one (A's module) at the "
+                  "end of B1, at the end of A2's first window and at the end of A2.", "",
+                  "| run | " + " | ".join(f"fragmentations, start of {lb}" for lb in after)
+                  + " | recalls, start of A2 | recalls, A2 | forgetting of A's module | A's module active: end of B1 / "
+                  "early A2 / end of A2 | modules at the end |",
+                  "|---|" + "---|" * len(after) + "---|---|---|---|---|"]
+        for r in far_rows:
+            act = " / ".join(_seeds(r[k + "_per_seed"], 2) for k in ("active_saved_end_between", "active_saved_early",
+                                                                       "active_saved_end"))
+            lines.append(f"| {r['label']} | " + " | ".join(_seeds(r[f'frags_after_{lb}_per_seed'], 0) for lb in after)
+                         + f" | {_seeds(r['recalls_early_per_seed'], 0)} | {_seeds(r['recalls_return_per_seed'], 0)} | "
+                         f"{_seeds(r['forgetting_saved_per_seed'], 2)} | {act} | {_seeds(r['modules_end_per_seed'], 0)} |")
+        lines += ["", "FAR's fragmentation test in the first window after each switch, per seed: samples tested, fired "
+                  "(statistic >= rho), of those held by the cosine gate (a stored key within cos_skip), and the largest "
+                  "statistic.", "",
+                  "| run | phase | tested | fired | held by cosine gate | largest statistic | fragmentations |",
+                  "|---|---|---|---|---|---|---|"]
+        for r in far_rows:
+            for lb in after:
+                lines.append(f"| {r['label']} | {lb} | {_seeds(r[f'tested_after_{lb}_per_seed'], 0)} | "
+                             f"{_seeds(r[f'fired_after_{lb}_per_seed'], 0)} | {_seeds(r[f'cos_blocked_after_{lb}_per_seed'], 0)} | "
+                             f"{_seeds(r[f'stat_max_after_{lb}_per_seed'], 1)} | {_seeds(r[f'frags_after_{lb}_per_seed'], 0)} |")
+    md = out / "summary.md"
+    md.write_text("\n".join(lines) + "\n")
+    return md
+
+
+def curve_rows(runs: dict) -> tuple[list[dict], tuple[str, ...]]:
+    probe_keys = sorted({k for info in runs.values() for r in info["metrics"] for k in r if k.startswith("probe_")})
+    rows = []
+    for name, info in runs.items():
+        for r in info["metrics"]:
+            rows.append({"label": name, "method": info["method"], "rho": info["rho"],
+                         **{k: r.get(k) for k in BASE_FIELDS[3:] + tuple(probe_keys)}})
+    return rows, BASE_FIELDS + tuple(probe_keys)
+
+
+def plot(path: Path, runs: dict, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = _ordered(runs)
+    fig, axes = plt.subplots(2, len(labels), figsize=(4.2 * len(labels), 7), squeeze=False, sharex="col")
+    shade = {"A": "tab:blue", "B": "tab:orange"}
+    colours = iter(["tab:red", "tab:green", "tab:purple", "tab:brown", "tab:cyan"])
+    probe_colour: dict[str, str] = {}
+    for j, name in enumerate(labels):
+        info = runs[name]
+        rows, phases = info["metrics"], info["phases"]
+        for ax in axes[:, j]:
+            for p in phases:
+                ax.axvspan(p.start_step, p.end_step, color=shade.get(p.name, "grey"), alpha=0.08, linewidth=0)
+            ax.grid(alpha=0.3)
+        seeds = sorted({r["seed"] for r in rows})
+        for p in phases[:-1]:
+            key = f"probe_{p.label}_error"
+            curves = []
+            for sd in seeds:
+                rs = sorted((r for r in rows if r["seed"] == sd and r.get(key) is not None), key=lambda r: r["step"])
+                base = _at(rs, p.end_step, key)
+                if rs and base:
+                    curves.append(([r["step"] for r in rs], [r[key] / base for r in rs]))
+            if not curves:
+                continue
+            c = probe_colour.setdefault(p.label, next(colours, "k"))
+            n = min(len(v) for _, v in curves)
+            v = np.asarray([cv[1][:n] for cv in curves])
+            x = curves[0][0][:n]
+            axes[0, j].plot(x, v.mean(0), color=c, label=f"probe {p.label}")
+            axes[0, j].fill_between(x, v.min(0), v.max(0), color=c, alpha=0.2, linewidth=0)
+            if info["method"] == "far":
+                ks = f"probe_{p.label}_error_saved"
+                vs = [[r[ks] / _at(rows_sd, p.end_step, ks) for r in rows_sd]
+                      for rows_sd in (sorted((r for r in rows if r["seed"] == sd and r.get(ks) is not None), key=lambda r: r["step"])
+                                      for sd in seeds) if rows_sd and _at(rows_sd, p.end_step, ks)]
+                if vs:
+                    m = min(len(a) for a in vs)
+                    axes[0, j].plot(x[:m], np.mean([a[:m] for a in vs], 0), color=c, linestyle="--",
+                                    label=f"probe {p.label}, module active at save")
+        x, m, lo, hi = minigrid.series([{**r, "label": name} for r in rows], name, "episodic_return", 5, by="label")
+        axes[1, j].plot(x, m, color="k")
+        axes[1, j].fill_between(x, lo, hi, color="k", alpha=0.15, linewidth=0)
+        axes[0, j].set_title(f"{name}: probe error / its value when saved")
+        axes[1, j].set_title(f"{name}: episodic return")
+        axes[1, j].set_xlabel("steps per seed (A blue, B orange)")
+        if axes[0, j].lines:
+            axes[0, j].set_yscale("log")
+            axes[0, j].axhline(1.0, color="k", linewidth=0.5)
+            axes[0, j].legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def title_of(args: ShiftArgs) -> str:
+    return f"{args.game}: {' '.join(args.phases)}; B = {', '.join(args.b)}"
+
+
+def gather(args: ShiftArgs, log=print) -> list[dict]:
+    """Write curves.csv, summary.*, the figure and config.json from every run under `args.out`."""
+    out = Path(args.out)
+    runs = collect(out)
+    if not runs:
+        log(f"no runs under {out / 'runs'} yet.")
+        return []
+    rows, fields = curve_rows(runs)
+    minigrid.write_curves(out / "curves.csv", rows, fields)
+    summary, per_seed = summarize(runs, args.window)
+    md = write_summary(out, summary, per_seed, title_of(args))
+    plot(out / "shift.png", runs, title_of(args))
+    save_config(out, {
+        "experiment": "phase-shift benchmark (docs/shift.md)",
+        "arguments": dataclasses.asdict(args),
+        "runs": {k: {"run_dir": v["run_dir"], "method": v["method"], "rho": v["rho"], "finished": v["finished"],
+                     "wall_s": v["wall_s"],
+                     "trainer_config": json.loads((Path(v["run_dir"]) / "config.json").read_text())}
+                 for k, v in runs.items()},
+    })
+    log(f"wrote {out / 'curves.csv'}, {out / 'shift.png'}, {md}, {out / 'config.json'}")
+    log(md.read_text())
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .. import envs
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = tyro.cli(ShiftArgs, args=argv, prog="farc shift", description=__doc__.split("\n\n")[0])
+    if sys.stdout.isatty():
+        args = dataclasses.replace(args, progress=True)
+    try:
+        args = resolved(args)
+        if "JAX_COMPILATION_CACHE_DIR" not in os.environ:  # phase B's step is A's program: compile it once
+            import jax
+
+            jax.config.update("jax_compilation_cache_dir", str(Path(args.out) / ".xla-cache"))
+        cfgs = [(name, run_config(args, m, rho)) for name, m, rho in configurations(args)]  # all checked first
+        for cfg in {shift.phase_env(cfgs[0][1], p.name) for p in shift.schedule(cfgs[0][1])}:
+            envs.check(cfg)
+        if not args.gather_only:
+            for name, cfg in cfgs:
+                minigrid.train_or_reuse(cfg, name, args.restart, args.progress,
+                                        f"{args.seeds} seed(s), {' '.join(args.phases)}, B = {', '.join(args.b)}",
+                                        preset_name="minigrid" if args.suite == "minigrid" else "small")
+        gather(args)
+    except ConfigError as e:
+        print(f"farc shift: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+__all__ = ["ShiftArgs", "collect", "configurations", "gather", "main", "regain_steps", "resolved", "return_phase",
+           "run_config", "seed_summary", "summarize"]

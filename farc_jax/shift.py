@@ -1,0 +1,443 @@
+"""Phase shifts: a run whose environment changes at fixed step counts, and probe sets that measure
+what the curiosity still knows of each phase.
+
+* The schedule (`shift.phases`, e.g. `A:3M B:3M A:2M`): phase A is the run's env (`cfg.env`), phase
+  B the env with `shift.b`'s changes (e.g. `game=Jamesbond`, `floor_colour=blue`). Lengths are
+  frames per seed (MiniGrid: steps), each rounded up to whole jitted calls; `schedule(cfg)` gives
+  every phase's calls, steps and frames, and `total_frames` must be their sum (`farc shift` sets it).
+  The switch is on the step count, never on what the agent does.
+* `Phases`: the run loop's side of it (`run.train`). One `Trainer` per phase name, built on first
+  use and kept, so a return to A reuses A's pool and compiled step. At a switch the pool is swapped
+  on the host and the envs restart from fresh resets (as a resume does); events.log says so.
+* Probe sets: at the end of every phase but the last, `collect` plays the current policy (no
+  learning) for `shift.probe_size` observations of every packed seed and freezes them, with a
+  snapshot of the observation statistics and, for FAR, each env's active module, in
+  `probes/<label>.npz` (label: phase name and occurrence, A1, B1, A2, ...).
+* `evaluate` scores every saved probe set at a metrics line (`probe_<label>_<field>` per seed):
+  - `error`: the raw prediction error under the FROZEN statistics (the running statistics drift in
+    the next phase; that drift must not count as forgetting). RND: its predictor. FAR: the module
+    the rule routes each observation to (the best stored key if its cosine is >= psi, else the
+    active module of the env the observation came from), the routing made with the CURRENT
+    statistics, as FAR would route now;
+  - `reward`: the normalized intrinsic reward the policy would get now (current statistics, the
+    routed module's reward std);
+  - FAR only: `error_saved` (the error of the module each observation's env had active when the
+    set was saved), `route_key` (share routed by a stored key), `route_saved` (share routed to that
+    saved module) and `active_saved` (share of the seed's envs whose active module now is the one
+    most envs had when the set was saved: has recall brought it back?).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .config import ConfigError, EnvConfig, TrainConfig, override, replace
+
+PHASE_NAMES = ("A", "B")
+"""A: the run's env; B: the env with `shift.b`'s changes."""
+
+
+@dataclass(frozen=True)
+class Phase:
+    name: str
+    """A or B."""
+    label: str
+    """Name and occurrence: A1, B1, A2, ..."""
+    start_call: int
+    """First jitted call of the phase (calls count from 0)."""
+    end_call: int
+    """One past its last call."""
+    steps_per_call: int
+    """Agent steps per seed of one call."""
+    frames_per_step: int
+
+    @property
+    def start_step(self) -> int:
+        return self.start_call * self.steps_per_call
+
+    @property
+    def end_step(self) -> int:
+        return self.end_call * self.steps_per_call
+
+    @property
+    def frames(self) -> int:
+        return (self.end_call - self.start_call) * self.steps_per_call * self.frames_per_step
+
+
+_LENGTH = re.compile(r"^(-?[0-9]*\.?[0-9]+)([kKmM]?)$")
+
+
+def parse_length(text: str) -> int:
+    """`3M` -> 3_000_000, `500k` -> 500_000, `2048` -> 2048 (a whole, positive number)."""
+    m = _LENGTH.match(text.strip())
+    if not m:
+        raise ConfigError(f"phase length {text!r} is not a number (e.g. 500k, 3M, 2048).")
+    value = float(m.group(1)) * {"": 1, "k": 1e3, "K": 1e3, "m": 1e6, "M": 1e6}[m.group(2)]
+    if value <= 0 or value != int(value):
+        raise ConfigError(f"phase length {text!r} must be a positive whole number of frames.")
+    return int(value)
+
+
+def parse_phases(items) -> list[tuple[str, int]]:
+    """[(name, frames)] of NAME:LENGTH items (a string of them separated by spaces, or a sequence)."""
+    if isinstance(items, str):
+        items = items.split()
+    out = []
+    for item in items:
+        name, sep, length = item.partition(":")
+        if not sep:
+            raise ConfigError(f"phase {item!r} must be NAME:LENGTH, e.g. A:3M.")
+        if name not in PHASE_NAMES:
+            raise ConfigError(f"unknown phase name {name!r} in {item!r}; phases are {' or '.join(PHASE_NAMES)}.")
+        out.append((name, parse_length(length)))
+    if not out:
+        raise ConfigError("the phase schedule is empty.")
+    if out[0][0] != "A":
+        raise ConfigError(f"the schedule must start with phase A (the run's env), got {out[0][0]}.")
+    return out
+
+
+def _value(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def phase_env(cfg: TrainConfig, name: str) -> EnvConfig:
+    """The env settings of phase `name`: A = `cfg.env`, B = `cfg.env` with `cfg.shift.b`'s changes."""
+    env = cfg.env
+    if name == "A":
+        return env
+    for item in cfg.shift.b:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ConfigError(f"shift.b item {item!r} must be FIELD=VALUE, e.g. game=Jamesbond.")
+        env = override(env, key.removeprefix("env."), _value(value))
+    return env
+
+
+def phase_config(cfg: TrainConfig, name: str) -> TrainConfig:
+    """`cfg` with phase `name`'s env."""
+    return replace(cfg, env=phase_env(cfg, name))
+
+
+def steps_per_call(cfg: TrainConfig) -> int:
+    return cfg.rollout_len * cfg.env.num_envs * cfg.iters_per_call
+
+
+def schedule(cfg: TrainConfig) -> list[Phase]:
+    """Every phase of `cfg.shift.phases`, each rounded up to whole calls (`iters_per_call` iterations
+    of num_envs x rollout_len steps per seed)."""
+    per_call = steps_per_call(cfg)
+    fps = cfg.env.frames_per_step
+    out, call, seen = [], 0, {}
+    for name, frames in parse_phases(cfg.shift.phases):
+        calls = max(1, math.ceil(frames / (per_call * fps)))
+        seen[name] = seen.get(name, 0) + 1
+        out.append(Phase(name, f"{name}{seen[name]}", call, call + calls, per_call, fps))
+        call += calls
+    return out
+
+
+def schedule_frames(cfg: TrainConfig) -> int:
+    """Frames per seed of the whole schedule (what `total_frames` must be)."""
+    phases = schedule(cfg)
+    return phases[-1].end_call * steps_per_call(cfg) * cfg.env.frames_per_step
+
+
+def obs_spec(env: EnvConfig) -> tuple[tuple[int, ...], str]:
+    """(observation shape, what fixes the action count) of an env config, without building it."""
+    if env.suite == "minigrid":
+        return (7, 7, 3), "MiniGrid's 7 actions"
+    return (env.stack, 84, 84), "18 actions" if env.full_action_space else f"{env.game}'s minimal action set"
+
+
+def check_schedule(cfg: TrainConfig) -> None:
+    """Stop with one sentence unless the schedule can run: known phase names, positive lengths, a B
+    that `shift.b` can make, the same observations and actions in every phase, and `total_frames`
+    equal to the schedule's total."""
+    phases = schedule(cfg)
+    a = cfg.env
+    for name in sorted({p.name for p in phases} - {"A"}):
+        b = phase_env(cfg, name)
+        if b.num_envs != a.num_envs:
+            raise ConfigError(f"phase {name} may not change num_envs ({a.num_envs} in A, {b.num_envs} in {name}).")
+        (shape_a, act_a), (shape_b, act_b) = obs_spec(a), obs_spec(b)
+        if shape_a != shape_b or a.suite != b.suite:
+            raise ConfigError(f"phase {name}'s observations are {shape_b} ({b.suite}) but A's are {shape_a} ({a.suite}); "
+                              "every phase must give the policy the same observations.")
+        if a.suite == "atari" and b.game != a.game and not (a.full_action_space and b.full_action_space):
+            raise ConfigError(f"phases A ({a.game}) and {name} ({b.game}) play different games: set "
+                              "env.full_action_space true so that both have the same 18 actions.")
+        replace(cfg, env=b, shift=replace(cfg.shift, phases=())).validate()  # B's own settings
+    want = schedule_frames(cfg)
+    if cfg.total_frames != want:
+        raise ConfigError(f"total_frames is {cfg.total_frames} but the phases {' '.join(cfg.shift.phases)} make "
+                          f"{want} frames per seed (rounded to whole calls); set total_frames {want}.")
+
+
+def phase_at(phases: list[Phase], call: int) -> int:
+    """Index of the phase that call number `call` (from 0) belongs to; the last phase past the end."""
+    for i, p in enumerate(phases):
+        if call < p.end_call:
+            return i
+    return len(phases) - 1
+
+
+# --------------------------------------------------------------------------------------------
+# Probe sets
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ProbeSet:
+    """A phase's frozen observations and the snapshot taken with them (leading axis: packed seeds)."""
+
+    label: str
+    step: int
+    obs: np.ndarray
+    """[S, P, *obs_shape] uint8."""
+    env_index: np.ndarray
+    """[P] the env (of each seed's N) each observation came from."""
+    rms_mean: np.ndarray
+    rms_var: np.ndarray
+    rms_count: np.ndarray
+    active: np.ndarray | None
+    """FAR: [S, P] the module active in each observation's env when the set was saved."""
+
+    def save(self, folder: Path) -> Path:
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / f"{self.label}.npz"
+        tmp = folder / f".{self.label}.tmp.npz"
+        extra = {} if self.active is None else {"active": self.active}
+        np.savez(tmp, label=self.label, step=self.step, obs=self.obs, env_index=self.env_index, rms_mean=self.rms_mean,
+                 rms_var=self.rms_var, rms_count=self.rms_count, **extra)
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load(cls, path: Path) -> "ProbeSet":
+        z = np.load(path)
+        return cls(label=str(z["label"]), step=int(z["step"]), obs=z["obs"], env_index=z["env_index"],
+                   rms_mean=z["rms_mean"], rms_var=z["rms_var"], rms_count=z["rms_count"],
+                   active=z["active"] if "active" in z.files else None)
+
+
+def collect(trainer, state, size: int, label: str, step: int) -> ProbeSet:
+    """`size` observations per packed seed from the state's policy on the trainer's envs (rollouts
+    without learning; the state is not changed, the envs are: call it where they restart next),
+    step-major (every env at step 0, then step 1, ...), with the state's observation statistics and
+    (FAR) each env's active module."""
+    import jax
+
+    roll = jax.jit(trainer._rollout)
+    per = trainer.T * trainer.N
+    chunks, s = [], state
+    for _ in range(math.ceil(size / per)):
+        agent, env, handle, traj, _ = roll(s)
+        s = s.replace(agent=agent, env=env, handle=handle)
+        o = np.asarray(traj.obs)  # [S, T, N, ...]
+        chunks.append(o.reshape((o.shape[0], per) + o.shape[3:]))
+    obs = np.concatenate(chunks, axis=1)[:, :size]
+    env_index = (np.arange(size) % trainer.N).astype(np.int32)
+    rms = jax.device_get(state.agent.obs_rms)
+    active = None
+    if trainer.cfg.method == "far":
+        slots = np.asarray(state.agent.curiosity.far.slot)  # [S, N]
+        active = slots[:, env_index].astype(np.int32)
+    return ProbeSet(label, int(step), obs, env_index, np.asarray(rms.mean), np.asarray(rms.var), np.asarray(rms.count), active)
+
+
+class ProbeScorer:
+    """The jitted pieces of `evaluate` for one trainer (built once per trainer)."""
+
+    def __init__(self, trainer):
+        import jax
+        import jax.numpy as jnp
+
+        from . import far, rnd
+        from . import ltm as ltm_lib
+        from .stats import RunningMeanStd
+
+        self.trainer = trainer
+        cfg, cur = trainer.cfg, trainer.curiosity
+        over = trainer._over_seeds
+
+        def feats(agent, obs, mean, var, count):
+            frozen = RunningMeanStd(mean=mean, var=var, count=count)
+            xf, phif = cur.features(agent.target, frozen, obs[:, None])
+            xc, phic = cur.features(agent.target, agent.obs_rms, obs[:, None])
+            return xf[:, 0], phif[:, 0], xc[:, 0], phic[:, 0]
+
+        def rnd_scores(agent, xf, phif, xc, phic):
+            err_f = rnd.prediction_error(phif, cur.spec.apply(agent.curiosity.params, xf))
+            err_c = rnd.prediction_error(phic, cur.spec.apply(agent.curiosity.params, xc))
+            return err_f, err_c / jnp.sqrt(agent.curiosity.rew_rms.var + 1e-8)
+
+        def route(agent, phic, env_index):
+            mem = agent.curiosity.ltm
+            sim, best = ltm_lib.best_key(mem, phic)
+            by_key = sim >= cfg.far.psi
+            active_now = agent.curiosity.far.slot[env_index]
+            return jnp.where(by_key, best, active_now).astype(jnp.int32), by_key, agent.curiosity.far.slot
+
+        def slot_errors(agent, slot, xf, phif, xc, phic):
+            """Errors of every probe observation under module `slot` (frozen and current inputs), and
+            the reward the policy would get from it."""
+            mem = agent.curiosity.ltm
+            k = slot[None]
+            ef = far.prediction_errors(cur.spec, mem, k, xf[:, None], phif[:, None])[:, 0]
+            ec = far.prediction_errors(cur.spec, mem, k, xc[:, None], phic[:, None])[:, 0]
+            return ef, ec / far.reward_std(mem, k)[0]
+
+        self.feats = jax.jit(over(feats))
+        self.rnd_scores = jax.jit(over(rnd_scores))
+        self.route = jax.jit(over(route))
+        self.slot_errors = jax.jit(over(slot_errors))
+
+    def evaluate(self, state, probe: ProbeSet) -> list[dict]:
+        """One dict of `probe_<label>_<field>` values per packed seed (module docstring)."""
+        import jax.numpy as jnp
+
+        method = self.trainer.cfg.method
+        if method not in ("rnd", "far"):
+            return [{} for _ in range(self.trainer.S)]
+        agent = state.agent
+        obs = jnp.asarray(probe.obs)
+        xf, phif, xc, phic = self.feats(agent, obs, jnp.asarray(probe.rms_mean), jnp.asarray(probe.rms_var),
+                                        jnp.asarray(probe.rms_count))
+        p = f"probe_{probe.label}_"
+        if method == "rnd":
+            err, rew = (np.asarray(v, np.float64) for v in self.rnd_scores(agent, xf, phif, xc, phic))
+            return [{p + "error": float(err[s].mean()), p + "reward": float(rew[s].mean())} for s in range(err.shape[0])]
+        S, P = probe.obs.shape[:2]
+        env_index = jnp.broadcast_to(jnp.asarray(probe.env_index), (S, P))
+        chosen, by_key, slots_now = (np.asarray(v) for v in self.route(agent, phic, env_index))
+        saved = probe.active
+        wanted = [np.unique(np.concatenate([chosen[s], saved[s]])) for s in range(S)]
+        err_chosen, rew_chosen, err_saved = (np.zeros((S, P)) for _ in range(3))
+        for j in range(max(len(w) for w in wanted)):
+            slot = np.asarray([w[min(j, len(w) - 1)] for w in wanted], np.int32)
+            ef, rc = (np.asarray(v, np.float64) for v in self.slot_errors(agent, jnp.asarray(slot), xf, phif, xc, phic))
+            here = chosen == slot[:, None]
+            err_chosen = np.where(here, ef, err_chosen)
+            rew_chosen = np.where(here, rc, rew_chosen)
+            err_saved = np.where(saved == slot[:, None], ef, err_saved)
+        out = []
+        for s in range(S):
+            mode = int(np.bincount(saved[s]).argmax())
+            out.append({p + "error": float(err_chosen[s].mean()), p + "reward": float(rew_chosen[s].mean()),
+                        p + "error_saved": float(err_saved[s].mean()), p + "route_key": float(by_key[s].mean()),
+                        p + "route_saved": float((chosen[s] == saved[s]).mean()),
+                        p + "active_saved": float((slots_now[s] == mode).mean())})
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# The run loop's side
+# --------------------------------------------------------------------------------------------
+
+
+class Phases:
+    """The schedule of a run and its trainers; `run.train` asks it which trainer runs a call, what a
+    metrics line adds, and to switch at a phase's end."""
+
+    def __init__(self, cfg: TrainConfig, run_dir: Path, log=print):
+        from .trainer import Trainer
+
+        self.cfg, self.run_dir, self.log = cfg, Path(run_dir), log
+        self.phases = schedule(cfg)
+        self.trainers: dict[str, Trainer] = {}
+        self.scorers: dict[str, ProbeScorer] = {}
+        self.probes: list[ProbeSet] = []
+        self.lines = 0
+
+    @property
+    def probe_dir(self) -> Path:
+        return self.run_dir / "probes"
+
+    def trainer(self, name: str):
+        """Phase `name`'s trainer (built on first use, then kept)."""
+        from .trainer import Trainer
+
+        if name not in self.trainers:
+            t = Trainer(phase_config(self.cfg, name))
+            first = next(iter(self.trainers.values()), None)
+            if first is not None and (t.pool.num_actions, t.pool.obs_shape) != (first.pool.num_actions, first.pool.obs_shape):
+                t.close()
+                raise ConfigError(f"phase {name}'s env has {t.pool.num_actions} actions and observations "
+                                  f"{t.pool.obs_shape}, unlike the other phase's {first.pool.num_actions} and "
+                                  f"{first.pool.obs_shape}.")
+            self.trainers[name] = t
+        return self.trainers[name]
+
+    def at(self, call: int) -> Phase:
+        return self.phases[phase_at(self.phases, call)]
+
+    def start(self, call: int):
+        """The trainer of the phase that call `call` runs in; loads the probe sets of the phases that
+        ended before it (a resumed run)."""
+        phase = self.at(call)
+        for p in self.phases:
+            if p.end_call <= call and p is not self.phases[-1]:
+                path = self.probe_dir / f"{p.label}.npz"
+                if not path.exists():
+                    raise ConfigError(f"cannot resume {self.run_dir} at call {call}: phase {p.label} ended but its "
+                                      f"probe set {path} is missing.")
+                self.probes.append(ProbeSet.load(path))
+        return self.trainer(phase.name)
+
+    def is_end(self, done_calls: int) -> bool:
+        """A phase (not the last) ends with call number `done_calls` (counted from 1)."""
+        return any(p.end_call == done_calls for p in self.phases[:-1])
+
+    def freeze_probe(self, trainer, state, done_calls: int) -> None:
+        """Collect and save the probe set of the phase that just ended."""
+        phase = self.at(done_calls - 1)
+        probe = collect(trainer, state, self.cfg.shift.probe_size, phase.label, phase.end_step)
+        path = probe.save(self.probe_dir)
+        self.probes = [p for p in self.probes if p.label != probe.label] + [probe]
+        self.log(f"probe set {phase.label}: {probe.obs.shape[1]} observations per seed -> {path}")
+
+    def switch(self, state, done_calls: int):
+        """(next phase's trainer, state on its fresh envs) after the phase ending at `done_calls`."""
+        old, new = self.at(done_calls - 1), self.at(done_calls)
+        trainer = self.trainer(new.name)
+        state = trainer.restart_envs(state)
+        env = trainer.cfg.env
+        what = env.game + (f", floor {env.floor_colour}" if env.floor_colour else "")
+        text = (f"phase switch at call {done_calls} (step {new.start_step} per seed): {old.label} -> {new.label} "
+                f"({what}); envs restarted")
+        with open(self.run_dir / "events.log", "a") as f:
+            f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {text}\n")
+        self.log(text)
+        return trainer, state
+
+    def row_fields(self, trainer, state, done_calls: int) -> list[dict]:
+        """Per seed: the phase of the call just done and (every `probe_every` lines) the probe scores."""
+        phase = self.at(done_calls - 1)
+        rows = [{"phase": phase.label} for _ in range(trainer.S)]
+        self.lines += 1
+        if self.probes and (self.lines % self.cfg.shift.probe_every == 0 or self.is_end(done_calls)):
+            if phase.name not in self.scorers:
+                self.scorers[phase.name] = ProbeScorer(trainer)
+            for probe in self.probes:
+                for row, extra in zip(rows, self.scorers[phase.name].evaluate(state, probe)):
+                    row.update(extra)
+        return rows
+
+    def close(self) -> None:
+        for t in self.trainers.values():
+            t.close()
+
+
+__all__ = ["PHASE_NAMES", "Phase", "Phases", "ProbeScorer", "ProbeSet", "check_schedule", "collect", "parse_length",
+           "parse_phases", "phase_at", "phase_config", "phase_env", "schedule", "schedule_frames"]

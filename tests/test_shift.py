@@ -1,0 +1,229 @@
+"""The phase-shift benchmark (`shift.py`, `farc shift`): the schedule against a hand computation, a
+resume across a switch, the probe's raw error against a NumPy recomputation under the frozen
+statistics, FAR's routing on a probe set against tests/far_reference.py, the command end to end at
+tiny scale, and bad phase specs."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import far_reference
+from farc_jax import cli, run, shift
+from farc_jax.analysis import RunCheckpoints
+from farc_jax.commands import shift as shift_cmd
+from farc_jax.config import ConfigError, preset, replace
+from farc_jax.log import read_jsonl
+
+TINY = ("env.num_envs=4", "rollout_len=8", "iters_per_call=1", "log_every=1", "checkpoint_every=1", "ppo.hidden=16",
+        "ppo.num_minibatches=2", "ppo.num_epochs=1", "ppo.int_adv_coef=0.2", "rnd.width=16", "rnd.init_norm_rollouts=1",
+        "far.capacity=10", "far.rho=1.0", "far.psi=0.5", "far.cos_skip=1.0", "far.warmup=4")
+"""The `minigrid-test` preset (32 steps per seed per call) with FAR settings that fragment and recall:
+the trainers of tests/test_trainer_wiring.py's fixtures, so that the session's compilation cache
+compiles each once."""
+RND_SET = TINY + ("rnd.lr=1e-3", "rnd.sample_share=1.0")
+COMMON = ["--game", "MiniGrid-MultiRoom-N2-S4-v0", "--levels", "64", "--phases", "A:64", "B:64", "A:64", "--seeds", "1",
+          "--probe-size", "40", "--window", "64", "--rhos"]
+
+
+def _cfg(**kw):
+    cfg = preset("minigrid-test")
+    return replace(cfg, shift=replace(cfg.shift, **kw))
+
+
+# ----------------------------------------------------------------------------------------------
+# The schedule
+# ----------------------------------------------------------------------------------------------
+
+
+def test_schedule_against_a_hand_computation():
+    cfg = _cfg(phases=("A:100", "B:1k", "A:64"), b=("floor_colour=blue",))
+    # minigrid-test: 4 envs x 8 steps x 1 iteration = 32 steps (= frames) per call.
+    assert shift.steps_per_call(cfg) == 32
+    got = [(p.name, p.label, p.start_call, p.end_call, p.start_step, p.end_step) for p in shift.schedule(cfg)]
+    # 100 -> ceil(100 / 32) = 4 calls, 1000 -> 32 calls, 64 -> 2 calls.
+    assert got == [("A", "A1", 0, 4, 0, 128), ("B", "B1", 4, 36, 128, 1152), ("A", "A2", 36, 38, 1152, 1216)]
+    assert shift.schedule_frames(cfg) == 1216
+    phases = shift.schedule(cfg)
+    assert [shift.phase_at(phases, c) for c in (0, 3, 4, 35, 36, 37, 99)] == [0, 0, 1, 1, 2, 2, 2]
+    assert shift.parse_length("3M") == 3_000_000 and shift.parse_length("500k") == 500_000
+    assert shift.phase_env(cfg, "B").floor_colour == "blue" and shift.phase_env(cfg, "A") == cfg.env
+    # Atari counts frames: 4 per agent step.
+    atari = replace(preset("test"), env=replace(preset("test").env, full_action_space=True),
+                    shift=replace(preset("test").shift, phases=("A:1k", "B:500"), b=("game=Jamesbond", "full_action_space=true")))
+    assert [(p.start_call, p.end_call) for p in shift.schedule(atari)] == [(0, 8), (8, 12)]  # 128 frames per call
+    replace(atari, total_frames=shift.schedule_frames(atari)).validate()
+
+
+@pytest.mark.parametrize("phases, b, message", [
+    (("A:64", "C:64"), (), "unknown phase name 'C'"),
+    (("A:0", "B:64"), (), "positive"),
+    (("A:-64", "B:64"), (), "positive"),
+    (("A:lots",), (), "not a number"),
+    (("B:64", "A:64"), (), "must start with phase A"),
+    (("A:64", "B:64"), ("suite=atari",), "observations"),
+    (("A:64", "B:64"), ("num_envs=8",), "num_envs"),
+    (("A:64", "B:64"), ("colour=blue",), "no field"),
+])
+def test_bad_phase_specs_end_in_one_sentence(phases, b, message, capsys):
+    code = cli.main(["shift", "--phases", *phases, *(["--b", *b] if b else []), "--gather-only", "--out", "/nonexistent"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert message in err and len(err.splitlines()) == 1, err
+
+
+def test_configs_that_cannot_shift_are_refused():
+    with pytest.raises(ConfigError, match="full_action_space"):
+        replace(preset("test"), shift=replace(preset("test").shift, phases=("A:128", "B:128"), b=("game=Jamesbond",)),
+                total_frames=256).validate()
+    with pytest.raises(ConfigError, match="set total_frames 128"):
+        _cfg(phases=("A:64", "B:64")).validate()
+
+
+# ----------------------------------------------------------------------------------------------
+# End to end: `farc shift` at tiny scale, then its numbers against references
+# ----------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def shift_out(tmp_path_factory):
+    out = tmp_path_factory.mktemp("shift")
+    assert shift_cmd.main(["--methods", "rnd", "--out", str(out), *COMMON, "--set", *RND_SET]) == 0
+    assert shift_cmd.main(["--methods", "far", "--out", str(out), *COMMON, "--set", *TINY]) == 0
+    return out
+
+
+def _rnd_cfg(tmp_path, name):
+    """The shift command's RND run as a config (the same program)."""
+    args = shift_cmd.resolved(shift_cmd.ShiftArgs(methods=("rnd",), game="MiniGrid-MultiRoom-N2-S4-v0", levels=64,
+                                                  phases=("A:64", "B:64", "A:64"), seeds=1, probe_size=40, rhos=(),
+                                                  set=RND_SET, out=str(tmp_path)))
+    return replace(shift_cmd.run_config(args, "rnd", None), name=name)
+
+
+def _np_one_hot(obs):
+    from farc_jax.nets import GRID_CHANNELS
+
+    parts = [np.eye(n)[obs[..., i]] for i, n in enumerate(GRID_CHANNELS)]
+    x = np.concatenate(parts, axis=-1)
+    return x.reshape(x.shape[:-3] + (-1,))
+
+
+def _np_dense_net(params, x, hidden_acts):
+    """A stack of flax Dense layers (Dense_0, Dense_1, ...) in float64, `hidden_acts` between them."""
+    layers = params["params"] if "params" in params else params
+    names = sorted(layers, key=lambda k: int(k.split("_")[-1]))
+    for i, name in enumerate(names):
+        x = x @ np.asarray(layers[name]["kernel"], np.float64) + np.asarray(layers[name]["bias"], np.float64)
+        if i < len(names) - 1:
+            x = hidden_acts[i](x)
+    return x
+
+
+def _leaky(x):
+    return np.where(x >= 0, x, 0.01 * x)
+
+
+def _relu(x):
+    return np.maximum(x, 0)
+
+
+def test_command_writes_every_output_and_switches_on_the_step_count(shift_out):
+    for name in ("summary.md", "summary.csv", "curves.csv", "shift.png", "config.json"):
+        assert (shift_out / name).stat().st_size > 0, name
+    for label in ("rnd", "far"):
+        run_dir = shift_out / "runs" / label
+        rows = read_jsonl(run_dir / "metrics.jsonl")
+        # 32 steps per call, phases of 2 calls: the hand schedule of every line.
+        want = {32: "A1", 64: "A1", 96: "B1", 128: "B1", 160: "A2", 192: "A2"}
+        assert [(r["seed"], r["step"], r["phase"]) for r in rows] == [(0, st, ph) for st, ph in want.items()]
+        assert all("probe_A1_error" in r for r in rows if r["step"] >= 64)
+        assert all("probe_B1_error" in r for r in rows if r["step"] >= 128)
+        assert not any("probe_A1_error" in r for r in rows if r["step"] < 64)
+        events = (run_dir / "events.log").read_text()
+        assert "A1 -> B1" in events and "B1 -> A2" in events
+        assert sorted(p.name for p in (run_dir / "probes").iterdir()) == ["A1.npz", "B1.npz"]
+        probe = shift.ProbeSet.load(run_dir / "probes" / "A1.npz")
+        assert probe.obs.shape == (1, 40, 7, 7, 3) and probe.step == 64
+        b1 = shift.ProbeSet.load(run_dir / "probes" / "B1.npz")
+        assert (b1.obs[..., 0] == 3).any() and not (probe.obs[..., 0] == 3).any()  # B's painted floor, A's none
+    md = (shift_out / "summary.md").read_text()
+    assert "| rnd | 1 |" in md and "| far | 1 |" in md and "recalls, start of A2" in md
+
+
+def test_rnd_probe_error_equals_numpy_under_the_frozen_statistics(shift_out):
+    run_dir = shift_out / "runs" / "rnd"
+    last = {r["seed"]: r for r in read_jsonl(run_dir / "metrics.jsonl") if r["step"] == 192}
+    probe = shift.ProbeSet.load(run_dir / "probes" / "A1.npz")
+    with RunCheckpoints(run_dir) as rc:
+        state = jax.device_get(rc.state())
+        clip = rc.cfg.rnd.obs_clip
+    for s in (0,):
+        x = _np_one_hot(probe.obs[s])
+        ag = jax.tree.map(lambda v: v[s], state.agent)
+
+        def err(mean, var):
+            xn = np.clip((x - np.asarray(mean, np.float64)) / np.sqrt(np.asarray(var, np.float64) + 1e-8), -clip, clip)
+            phi = _np_dense_net(ag.target, xn, [_leaky, _leaky])
+            pred = _np_dense_net(ag.curiosity.params, xn, [_leaky, _leaky, _relu, _relu])
+            return 0.5 * np.sum((pred - phi) ** 2, axis=-1)
+
+        frozen = err(probe.rms_mean[s], probe.rms_var[s])
+        np.testing.assert_allclose(last[s]["probe_A1_error"], frozen.mean(), rtol=2e-4)
+        # The statistics moved during B and A2: under them the error is another number.
+        drifted = err(ag.obs_rms.mean, ag.obs_rms.var)
+        assert abs(drifted.mean() - frozen.mean()) > 1e-3 * frozen.mean()
+        reward = drifted / np.sqrt(float(ag.curiosity.rew_rms.var) + 1e-8)
+        np.testing.assert_allclose(last[s]["probe_A1_reward"], reward.mean(), rtol=2e-4)
+
+
+def test_far_routing_on_the_probe_set_equals_the_reference(shift_out):
+    run_dir = shift_out / "runs" / "far"
+    last = {r["seed"]: r for r in read_jsonl(run_dir / "metrics.jsonl") if r["step"] == 192}
+    with RunCheckpoints(run_dir) as rc:
+        state = rc.state()
+        scorer = shift.ProbeScorer(rc.trainer)
+        psi = rc.cfg.far.psi
+        for label in ("A1", "B1"):
+            probe = shift.ProbeSet.load(run_dir / "probes" / f"{label}.npz")
+            obs = jnp.asarray(probe.obs)
+            _, _, _, phic = scorer.feats(state.agent, obs, jnp.asarray(probe.rms_mean), jnp.asarray(probe.rms_var),
+                                         jnp.asarray(probe.rms_count))
+            env_index = jnp.broadcast_to(jnp.asarray(probe.env_index), probe.obs.shape[:2])
+            chosen, by_key, _ = (np.asarray(v) for v in scorer.route(state.agent, phic, env_index))
+            for s in (0,):
+                mem = far_reference.from_ltm(jax.tree.map(lambda v: np.asarray(v[s]), state.agent.curiosity.ltm))
+                slots_now = np.asarray(state.agent.curiosity.far.slot[s])
+                want, want_key = [], []
+                for p in range(probe.obs.shape[1]):
+                    sim, slot, _ = far_reference.best_key(mem, np.asarray(phic[s, p], np.float64))
+                    want_key.append(sim >= psi)
+                    want.append(slot if sim >= psi else int(slots_now[probe.env_index[p]]))
+                np.testing.assert_array_equal(chosen[s], want)
+                np.testing.assert_array_equal(by_key[s], want_key)
+                assert last[s][f"probe_{label}_route_key"] == pytest.approx(np.mean(want_key))
+                assert last[s][f"probe_{label}_route_saved"] == pytest.approx(np.mean(np.asarray(want) == probe.active[s]))
+    # The fixture's FAR settings make events, so that routing has modules to choose from.
+    rows = read_jsonl(run_dir / "metrics.jsonl")
+    assert sum(r["fragmentations"] for r in rows) > 0
+
+
+def test_resume_across_a_switch_keeps_the_schedule(tmp_path):
+    cfg = _rnd_cfg(tmp_path, "resumed")
+    run.train(cfg, progress=False, stop_after_calls=3)  # A1 = calls 1-2, stops after call 3 (mid-B1)
+    run_dir = tmp_path / "runs" / "resumed"
+    assert not (run_dir / "done.json").exists() and (run_dir / "probes" / "A1.npz").exists()
+    assert not (run_dir / "probes" / "B1.npz").exists()
+    run.train(cfg, resume=True, progress=False)
+    rows = read_jsonl(run_dir / "metrics.jsonl")
+    assert [(r["step"], r["phase"]) for r in rows] == [(32, "A1"), (64, "A1"), (96, "B1"), (128, "B1"), (160, "A2"),
+                                                       (192, "A2")]
+    assert all("probe_A1_error" in r for r in rows[1:]) and all("probe_B1_error" in r for r in rows[3:])
+    events = (run_dir / "events.log").read_text().splitlines()
+    assert [e.split(" ", 1)[1].split(":")[0] for e in events] == [
+        "phase switch at call 2 (step 64 per seed)", "resumed at iteration 3", "phase switch at call 4 (step 128 per seed)"]
+    assert json.loads((run_dir / "done.json").read_text())["step"] == 192
+    # Resumed in B1: its trainer runs B's painted levels.
+    assert (shift.ProbeSet.load(run_dir / "probes" / "B1.npz").obs[..., 0] == 3).any()
