@@ -13,8 +13,9 @@ SPEC   ?= experiments/sweeps/smoke.toml
 RUNS   ?= runs/smoke
 GAMMA  ?= 0.9995
 RUN    ?=
+SUITE  ?= minigrid atari
 
-.PHONY: install test toy toy-bench rooms bench bench-ltm sweep report atari minigrid minigrid-fig3 minigrid-far heterogeneity probe clean
+.PHONY: install test toy toy-bench rooms bench bench-ltm sweep report atari minigrid minigrid-fig3 minigrid-far shift heterogeneity probe clean
 
 install: $(STAMP)
 
@@ -59,6 +60,9 @@ minigrid-fig3: $(STAMP)
 
 minigrid-far: $(STAMP)
 	$(PY) -m farc_jax.cli minigrid-far $(ARGS)
+
+shift: $(STAMP)
+	for s in $(SUITE); do $(PY) -m farc_jax.cli shift --suite $$s $(ARGS) || exit 1; done
 
 heterogeneity: $(STAMP)
 	$(PY) -m farc_jax.cli heterogeneity $(ARGS)

@@ -87,20 +87,26 @@ def test_configs_that_cannot_shift_are_refused():
 # ----------------------------------------------------------------------------------------------
 
 
+def _rnd_cfg(out):
+    """The config `farc shift` gives its RND run with `COMMON` and `RND_SET` under `out`."""
+    args = shift_cmd.resolved(shift_cmd.ShiftArgs(methods=("rnd",), game="MiniGrid-MultiRoom-N2-S4-v0", levels=64,
+                                                  phases=("A:64", "B:64", "A:64"), seeds=1, probe_size=40, window=64,
+                                                  rhos=(), set=RND_SET, out=str(out)))
+    return shift_cmd.run_config(args, "rnd", None)
+
+
 @pytest.fixture(scope="module")
 def shift_out(tmp_path_factory):
+    """`farc shift` for rnd and far at tiny scale. The RND run is first cut after call 3 (in B1, the
+    phase switch behind it), so that the command resumes it across the switch."""
     out = tmp_path_factory.mktemp("shift")
+    run.train(_rnd_cfg(out), progress=False, stop_after_calls=3)
+    cut = out / "runs" / "rnd"
+    assert not (cut / "done.json").exists() and (cut / "probes" / "A1.npz").exists()
+    assert not (cut / "probes" / "B1.npz").exists()
     assert shift_cmd.main(["--methods", "rnd", "--out", str(out), *COMMON, "--set", *RND_SET]) == 0
     assert shift_cmd.main(["--methods", "far", "--out", str(out), *COMMON, "--set", *TINY]) == 0
     return out
-
-
-def _rnd_cfg(tmp_path, name):
-    """The shift command's RND run as a config (the same program)."""
-    args = shift_cmd.resolved(shift_cmd.ShiftArgs(methods=("rnd",), game="MiniGrid-MultiRoom-N2-S4-v0", levels=64,
-                                                  phases=("A:64", "B:64", "A:64"), seeds=1, probe_size=40, rhos=(),
-                                                  set=RND_SET, out=str(tmp_path)))
-    return replace(shift_cmd.run_config(args, "rnd", None), name=name)
 
 
 def _np_one_hot(obs):
@@ -210,13 +216,8 @@ def test_far_routing_on_the_probe_set_equals_the_reference(shift_out):
     assert sum(r["fragmentations"] for r in rows) > 0
 
 
-def test_resume_across_a_switch_keeps_the_schedule(tmp_path):
-    cfg = _rnd_cfg(tmp_path, "resumed")
-    run.train(cfg, progress=False, stop_after_calls=3)  # A1 = calls 1-2, stops after call 3 (mid-B1)
-    run_dir = tmp_path / "runs" / "resumed"
-    assert not (run_dir / "done.json").exists() and (run_dir / "probes" / "A1.npz").exists()
-    assert not (run_dir / "probes" / "B1.npz").exists()
-    run.train(cfg, resume=True, progress=False)
+def test_resume_across_a_switch_keeps_the_schedule(shift_out):
+    run_dir = shift_out / "runs" / "rnd"  # cut after call 3, resumed by the command
     rows = read_jsonl(run_dir / "metrics.jsonl")
     assert [(r["step"], r["phase"]) for r in rows] == [(32, "A1"), (64, "A1"), (96, "B1"), (128, "B1"), (160, "A2"),
                                                        (192, "A2")]
@@ -225,5 +226,22 @@ def test_resume_across_a_switch_keeps_the_schedule(tmp_path):
     assert [e.split(" ", 1)[1].split(":")[0] for e in events] == [
         "phase switch at call 2 (step 64 per seed)", "resumed at iteration 3", "phase switch at call 4 (step 128 per seed)"]
     assert json.loads((run_dir / "done.json").read_text())["step"] == 192
-    # Resumed in B1: its trainer runs B's painted levels.
+    # Resumed in B1: its trainer ran B's painted levels.
     assert (shift.ProbeSet.load(run_dir / "probes" / "B1.npz").obs[..., 0] == 3).any()
+
+
+def test_floor_colour_paints_every_room_floor_one_colour():
+    from farc_jax.envs import multiroom
+
+    plain = multiroom.make_bank("MiniGrid-MultiRoom-N4-S5-v0", 8, 0)
+    rooms = multiroom.make_bank("MiniGrid-MultiRoom-N4-S5-v0", 8, 0, room_colours=True)
+    blue = multiroom.make_bank("MiniGrid-MultiRoom-N4-S5-v0", 8, 0, floor_colour="blue")
+    # The cells `room_colours` paints (each room's floor, test_multiroom.py), all in blue (colour 2).
+    floor = rooms.cells[..., 0] == multiroom.FLOOR
+    assert floor.any()
+    np.testing.assert_array_equal(blue.cells[..., 0] == multiroom.FLOOR, floor)
+    assert (blue.cells[floor] == [multiroom.FLOOR, 2, 0]).all()
+    np.testing.assert_array_equal(blue.cells[~floor], plain.cells[~floor])
+    np.testing.assert_array_equal(blue.pos, plain.pos)
+    with pytest.raises(ConfigError, match="floor_colour must be one of"):
+        replace(preset("minigrid-test"), env=replace(preset("minigrid-test").env, floor_colour="pink")).validate()

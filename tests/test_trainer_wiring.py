@@ -64,6 +64,75 @@ def _rnd_inputs(tr, agent, next_obs):
     return x, phi
 
 
+def _split_to_gae(tr, state):
+    """One iteration split at the rollout and again after GAE: (agent after the rollout, trajectory,
+    last observation, what `score` handed on, the curiosity state after scoring, the batch GAE made,
+    the agent after `_learn`, the next state); seed 0 for all but the state."""
+    agent, env, handle, traj, start_carry = jax.jit(tr._rollout)(state)
+    last_obs, last_first = tr._per_seed(env.obs), tr._per_seed(env.first)
+    it = jnp.broadcast_to(state.iteration, (tr.S,))
+
+    def until_gae(agent, traj, start_carry, last_obs, last_first, it):
+        c = dict(agent=agent, traj=traj, start_carry=start_carry, last_obs=last_obs, last_first=last_first, iteration=it)
+        for name, phase in tr.learn_phases():
+            c = phase(c)
+            if name == "advantages":
+                return c["scored"], c["cstate"], c["batch"]
+
+    args = (agent, traj, start_carry, last_obs, last_first, it)
+    scored, cstate, batch = jax.jit(tr._over_seeds(until_gae))(*args)
+    learned, _ = jax.jit(tr._over_seeds(tr._learn))(*args)
+    nxt = state.replace(agent=learned, env=env, handle=handle, iteration=state.iteration + 1)
+    return (_seed0(agent), _seed0(traj), np.asarray(last_obs[0]), _seed0(scored), _seed0(cstate), _seed0(batch),
+            _seed0(learned), nxt)
+
+
+def _np_int_returns(tr, agent, traj, last_obs, reward):
+    """The intrinsic returns GAE should make of `reward` [T, N] (NumPy GAE, the trainer's cuts)."""
+    p = tr.cfg.ppo
+    _, _, _, last_v = tr.policy.apply(agent.policy, agent.carry, jnp.asarray(last_obs)[None],
+                                      jnp.asarray(np.zeros(last_obs.shape[0], bool))[None])
+    done = np.asarray(traj.done)
+    if p.int_episodic:
+        terminals = np.asarray(traj.terminated) if p.bootstrap_truncation else done
+        _, ret = gae_loop(reward, np.asarray(traj.v_int, np.float64), np.asarray(last_v[0], np.float64), done,
+                          p.gamma_int, p.gae_lambda, terminals)
+    else:
+        never = np.zeros_like(done)
+        _, ret = gae_loop(reward, np.asarray(traj.v_int, np.float64), np.asarray(last_v[0], np.float64), never,
+                          p.gamma_int, p.gae_lambda)
+    return ret
+
+
+def _np_merge_batch(stats, x):
+    """Chan et al.'s merge of samples x [B, *shape] into per-dimension (mean, var, count), float64."""
+    mean, var, count = stats
+    x = np.asarray(x, np.float64)
+    bm, bv, bn = x.mean(0), x.var(0), x.shape[0]
+    delta, tot = bm - mean, count + bn
+    return mean + delta * bn / tot, (var * count + bv * bn + delta**2 * count * bn / tot) / tot, tot
+
+
+def _warmup_observations(cfg):
+    """The observations the warm-up of a fresh trainer of `cfg` should merge, [steps, S x N, ...]:
+    `obs_norm_steps` random-action steps of a freshly reset pool, each seed's actions from its own
+    key (`fold_in(key, 1)`), as `Trainer.init` documents. Replayed on a second trainer of `cfg`."""
+    tr = trainer.make_train(cfg)
+    handle, env = tr.pool.reset()
+    keys = tr.seed_keys()
+    ks = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, 1), tr.curiosity.obs_norm_steps))(keys)
+
+    def step(c, k):
+        handle, env = c
+        actions = jax.vmap(lambda ki: jax.random.randint(ki, (tr.N,), 0, tr.pool.num_actions))(k).reshape(-1)
+        handle, env, _ = tr.pool.step(handle, env, actions)
+        return (handle, env), env.obs
+
+    _, obs = jax.jit(lambda h, e, k: jax.lax.scan(step, (h, e), k))(handle, env, jnp.swapaxes(ks, 0, 1))
+    tr.close()
+    return np.asarray(obs)
+
+
 # ----------------------------------------------------------------------------------------------
 # GAE: the extrinsic stream is cut at every done, the intrinsic one only when episodic
 # ----------------------------------------------------------------------------------------------
@@ -262,11 +331,28 @@ def test_lstm_carry_matters_for_the_replay(lstm_one_minibatch):
 # ----------------------------------------------------------------------------------------------
 
 
+def _rnd_fixture_cfg(suite):
+    # Every sample trains the predictor, at a high lr: its loss moves visibly within a few calls.
+    base = preset(SUITES[suite])
+    return _cfg("rnd", suite, rnd=replace(base.rnd, lr=1e-3, sample_share=1.0))
+
+
+def _far_fixture_cfg(suite):
+    base = preset(SUITES[suite])
+    return _cfg(
+        "far",
+        suite,
+        # Short Atari episodes, so that envs restart; MultiRoom-N2's episodes are at most 40 steps.
+        env=replace(base.env, max_episode_steps=10) if suite == "atari" else base.env,
+        # 10 slots: no LTM axis of the size of another axis (8: the Atari kernels), so that an
+        # LTM-sized copy is recognized by its shape.
+        far=replace(base.far, rho=1.0, psi=0.5, cos_skip=1.0, warmup=4, capacity=10),
+    )
+
+
 @pytest.fixture(scope="module", params=list(SUITES))
 def rnd_trainer(request):
-    # Every sample trains the predictor, at a high lr: its loss moves visibly within a few calls.
-    base = preset(SUITES[request.param])
-    tr = trainer.make_train(_cfg("rnd", request.param, rnd=replace(base.rnd, lr=1e-3, sample_share=1.0)))
+    tr = trainer.make_train(_rnd_fixture_cfg(request.param))
     yield tr
     tr.close()
 
@@ -294,17 +380,7 @@ def test_rnd_reward_statistics_equal_a_numpy_forward_filter(rnd_trainer):
 
 @pytest.fixture(scope="module", params=list(SUITES))
 def far_trainer(request):
-    base = preset(SUITES[request.param])
-    cfg = _cfg(
-        "far",
-        request.param,
-        # Short Atari episodes, so that envs restart; MultiRoom-N2's episodes are at most 40 steps.
-        env=replace(base.env, max_episode_steps=10) if request.param == "atari" else base.env,
-        # 10 slots: no LTM axis of the size of another axis (8: the Atari kernels), so that an
-        # LTM-sized copy is recognized by its shape.
-        far=replace(base.far, rho=1.0, psi=0.5, cos_skip=1.0, warmup=4, capacity=10),
-    )
-    tr, state, _ = run_calls(cfg, 3)  # envs spread over several modules
+    tr, state, _ = run_calls(_far_fixture_cfg(request.param), 3)  # envs spread over several modules
     yield tr, state
     tr.close()
 
@@ -416,6 +492,120 @@ def test_far_reward_statistics_equal_a_numpy_forward_filter(far_trainer):
         ref = _np_merge(*old, filtered[dst == k])
         got = [float(new.mean[k]), float(new.var[k]), float(new.count[k])]
         np.testing.assert_allclose(got, ref, rtol=1e-4, err_msg=f"slot {k}")
+
+
+# ----------------------------------------------------------------------------------------------
+# The two normalizations: the input statistics keep moving, the reward is error / reward std
+# ----------------------------------------------------------------------------------------------
+
+
+def _np_normalized(cfg, stats, obs):
+    """RND's input of obs [..., *obs_shape] normalized by (mean, var) and clipped, in float64."""
+    mean, var, _ = stats
+    return np.clip((_np_rnd_input(cfg, obs) - mean) / np.sqrt(var + 1e-8), -cfg.rnd.obs_clip, cfg.rnd.obs_clip)
+
+
+def _np_errors(tr, agent, params_of, slots, x):
+    """[T, N] float64 error of sample (t, n) under the predictor params_of(slot) (slots [T, N]), the
+    shared target's features computed on the same input."""
+    t, n = x.shape[:2]
+    flat = jnp.asarray(x.reshape((t * n,) + x.shape[2:]), jnp.float32)
+    phi = np.asarray(tr.curiosity.target.apply(agent.target, flat), np.float64)
+    err = np.zeros(t * n)
+    for k in sorted(set(np.asarray(slots).ravel().tolist())):
+        pred = np.asarray(tr.curiosity.spec.apply(params_of(k), flat), np.float64)
+        err = np.where(np.asarray(slots).ravel() == k, 0.5 * np.sum(np.square(pred - phi), -1), err)
+    return err.reshape(t, n)
+
+
+@pytest.fixture(scope="module", params=[(m, s) for m in ("rnd", "far") for s in SUITES], ids=lambda p: "-".join(p))
+def normalization_run(request):
+    """Three iterations of a fresh trainer of the wiring fixtures' configs (RND: every sample trains
+    at lr 1e-3; FAR: settings that fragment and recall), each split at the rollout and after GAE,
+    beside the NumPy running statistics of exactly the observations it should have merged: the
+    replayed warm-up, then every rollout's next observations. Seed 0."""
+    method, suite = request.param
+    cfg = _rnd_fixture_cfg(suite) if method == "rnd" else _far_fixture_cfg(suite)
+    warm = _warmup_observations(cfg)
+    tr = trainer.make_train(cfg)
+    state = tr.init()
+    shape = tr.curiosity.input_shape
+    stats = (np.zeros(shape), np.ones(shape), 1e-4)
+    for obs in warm:
+        stats = _np_merge_batch(stats, _np_rnd_input(cfg, obs[: tr.N]))
+    record = {"cfg": cfg, "tr": tr, "method": method, "warm_np": stats, "warm": _seed0(state.agent.obs_rms), "steps": []}
+    for _ in range(3):
+        agent, traj, last_obs, scored, cstate, batch, learned, state = _split_to_gae(tr, state)
+        next_obs = np.concatenate([np.asarray(traj.obs[1:]), last_obs[None]], 0)
+        before = stats
+        stats = _np_merge_batch(stats, _np_rnd_input(cfg, next_obs).reshape((-1,) + shape))
+        record["steps"].append(dict(agent=agent, traj=traj, last_obs=last_obs, next_obs=next_obs, scored=scored,
+                                    cstate=cstate, batch=batch, learned=learned, before=before, after=stats))
+    yield record
+    tr.close()
+
+
+def _assert_stats(rms, stats, what):
+    np.testing.assert_allclose(np.asarray(rms.mean, np.float64), stats[0], rtol=1e-4, atol=1e-5, err_msg=f"mean, {what}")
+    np.testing.assert_allclose(np.asarray(rms.var, np.float64), stats[1], rtol=2e-3, atol=1e-5, err_msg=f"var, {what}")
+    assert float(rms.count) == pytest.approx(stats[2], rel=1e-6), what
+
+
+def test_observation_statistics_merge_the_warmup_and_every_rollout(normalization_run):
+    """The RND input statistics equal a float64 running mean/var (Chan's merge) of the warm-up's
+    observations and then every rollout's next observations, call after call; they move with each
+    rollout; and every module's input is normalized with them (RND's predictor, and FAR's module of
+    each sample, score exactly the NumPy-normalized input)."""
+    r = normalization_run
+    _assert_stats(r["warm"], r["warm_np"], "after the warm-up")
+    prev = np.asarray(r["warm"].mean)
+    for i, st in enumerate(r["steps"]):
+        _assert_stats(st["learned"].obs_rms, st["after"], f"after rollout {i + 1}")
+        now = np.asarray(st["learned"].obs_rms.mean)
+        assert np.abs(now - prev).max() > 1e-6, f"the statistics did not move in rollout {i + 1}"
+        prev = now
+        # The samples of this rollout were scored on inputs normalized by the statistics before its merge.
+        x = _np_normalized(r["cfg"], st["before"], st["next_obs"])
+        if r["method"] == "rnd":
+            slots, params_of = np.zeros(x.shape[:2], int), lambda k: st["agent"].curiosity.params
+        else:
+            mem = st["cstate"].ltm
+            slots = np.asarray(st["scored"].aux.dst)
+            params_of = lambda k: _seed0(ltm.gather(r["tr"].curiosity.spec, mem, jnp.asarray([k]))[0])  # noqa: E731
+        err = _np_errors(r["tr"], st["agent"], params_of, slots, x)
+        np.testing.assert_allclose(np.asarray(st["scored"].error, np.float64), err, rtol=2e-3, atol=1e-5)
+
+
+def test_gae_receives_the_error_over_the_scoring_modules_reward_std(normalization_run):
+    """The intrinsic reward GAE receives, rebuilt from the returns it made, is the prediction error
+    divided by sqrt(var + 1e-8) of the right reward statistics after this rollout's merge: RND's
+    one `rew_rms`; for FAR the statistics of the module that scored each sample, from an env's
+    event on the module it switched to (a fresh module's start from 0 / 1 / 1e-4)."""
+    r = normalization_run
+    tr, gamma, events = r["tr"], r["cfg"].ppo.gamma_int, 0
+    for st in r["steps"]:
+        agent, err = st["agent"], np.asarray(st["scored"].error, np.float64)
+        _, filtered = _np_forward_filter(agent.rew_filter, err, gamma)
+        if r["method"] == "rnd":
+            old = agent.curiosity.rew_rms
+            _, var, _ = _np_merge(float(old.mean), float(old.var), float(old.count), filtered)
+            std = np.full(err.shape, np.sqrt(var + 1e-8))
+        else:
+            dec, rew = st["scored"].aux, agent.curiosity.ltm.rew
+            dst, event = np.asarray(dec.dst), np.asarray(dec.event)
+            events += int((event != far.NONE).sum())
+            fresh = set(dst[event == far.FRAGMENT].tolist())
+            std = np.zeros(err.shape)
+            for k in set(dst.ravel().tolist()):
+                old = (0.0, 1.0, 1e-4) if k in fresh else (float(rew.mean[k]), float(rew.var[k]), float(rew.count[k]))
+                std[dst == k] = np.sqrt(_np_merge(*old, filtered[dst == k])[1] + 1e-8)
+        want = _np_int_returns(tr, agent, st["traj"], st["last_obs"], err / std)
+        np.testing.assert_allclose(np.asarray(st["batch"].ret_int, np.float64), want, rtol=2e-3, atol=1e-4)
+        # The normalization is not the identity here: the raw errors would give other returns.
+        raw = _np_int_returns(tr, agent, st["traj"], st["last_obs"], err)
+        assert np.abs(raw - want).max() > 10 * (1e-4 + 2e-3 * np.abs(want).max())
+    if r["method"] == "far":
+        assert events > 0, "the fixture should have events in these rollouts"
 
 
 # ----------------------------------------------------------------------------------------------
