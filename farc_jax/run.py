@@ -208,6 +208,7 @@ class Watchdog:
         self.durations: list[float] = []
         self.started: float | None = None
         self.call = 0
+        self.compiles = False
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._thread = None
@@ -217,7 +218,7 @@ class Watchdog:
 
     def limit(self) -> float:
         """Seconds the current call may run."""
-        if not self.durations:
+        if not self.durations or self.compiles:
             return self.first_s
         return max(self.floor_s, self.factor * float(np.median(self.durations)))
 
@@ -227,9 +228,15 @@ class Watchdog:
 
     def end(self) -> None:
         with self._lock:
-            if self.started is not None:
+            if self.started is not None and not self.compiles:
                 self.durations.append(time.monotonic() - self.started)
-            self.started = None
+            self.started, self.compiles = None, False
+
+    def compile_next(self) -> None:
+        """The next call compiles a new program (a phase switch): it gets the first call's limit and
+        does not count in the median."""
+        with self._lock:
+            self.compiles = True
 
     def _watch(self) -> None:
         while not self._stop.wait(self.poll_s):
@@ -237,10 +244,10 @@ class Watchdog:
                 if self.started is None:
                     continue
                 elapsed, limit = time.monotonic() - self.started, self.limit()
-                median = float(np.median(self.durations)) if self.durations else None
+                median = float(np.median(self.durations)) if self.durations and not self.compiles else None
             if elapsed > limit:
                 base = (f"{self.factor:g} x the median call ({median:.2f} s), floor {self.floor_s:g} s"
-                        if median is not None else "the first call's limit")
+                        if median is not None else "the limit of a call that compiles")
                 self.on_hang(f"hang: jitted call {self.call + 1} has run {elapsed:.0f} s, over {limit:.0f} s ({base})")
                 return
 
@@ -453,6 +460,7 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
                 ckpt.save(done_calls, checkpoint_tree(state), {"iteration": int(state.iteration), "call": done_calls})
             if phase_end:
                 trainer, state = phases.switch(state, done_calls)
+                watchdog.compile_next()
         ckpt.wait()
         final = {"iteration": int(state.iteration), "step": int(state.iteration) * steps_per_iter,
                  "frames": int(state.iteration) * steps_per_iter * cfg.env.frames_per_step,

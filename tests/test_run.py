@@ -157,6 +157,20 @@ def test_watchdog_fires_only_on_a_call_far_over_the_median():
     finally:
         dog.close()
     assert run.Watchdog(0.0, 1.0, 1.0, fired.append)._thread is None  # factor 0: off
+    # After a phase switch the next call compiles B's program: the first call's limit, not in the median.
+    dog = run.Watchdog(factor=4.0, floor_s=0.5, first_s=3.0, on_hang=fired.append, poll_s=0.02)
+    try:
+        for call in range(3):
+            dog.begin(call)
+            dog.end()
+        dog.compile_next()
+        assert dog.limit() == 3.0
+        dog.begin(3)
+        time.sleep(1.0)  # past the floor, within the compiling call's limit
+        dog.end()
+        assert len(fired) == 1 and len(dog.durations) == 3 and dog.limit() == 0.5
+    finally:
+        dog.close()
 
 
 HANGING_TRAIN = """

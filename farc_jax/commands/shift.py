@@ -325,15 +325,19 @@ def write_summary(out: Path, rows: list[dict], per_seed: list[dict], title: str)
              "end of B1 over at the end of A1. Spike: the rollouts' mean intrinsic reward in the first window of A2 over "
              "the last window of A1. Regain: steps of A2 until the return (3-line mean) reaches A1's final return (0: A1's "
              "final return was 0; – : never). Each: IQM over seeds [95% bootstrap CI], then per seed.", "",
+             "Returns: the mean episodic return over the phase, IQM over seeds (per seed); A1's final return is the mean "
+             f"over its last {TAIL:.0%} of lines, the level A2 must regain.", "",
              "| run | seeds | forgetting | per seed | reward on return | per seed | spike | regain steps | per seed | "
-             + " | ".join(f"return {lb}" for lb in labels) + " | wall s |",
-             "|---|---|---|---|---|---|---|---|---|" + "---|" * len(labels) + "---|"]
+             + " | ".join(f"return {lb}" for lb in labels) + f" | final return {labels[0] if labels else ''} | wall s |",
+             "|---|---|---|---|---|---|---|---|---|" + "---|" * len(labels) + "---|---|"]
     for r in rows:
         ci = lambda k, d=3: f"{_num(r[k], d)} [{_num(r[k + '_ci'][0], d)}, {_num(r[k + '_ci'][1], d)}]"  # noqa: E731
         lines.append(f"| {r['label']} | {r['seeds']} | {ci('forgetting')} | {_seeds(r['forgetting_per_seed'], 2)} | "
                      f"{ci('reward_on_return')} | {_seeds(r['reward_on_return_per_seed'], 2)} | {ci('spike', 2)} | "
                      f"{ci('regain_steps', 0)} | {_seeds(r['regain_steps_per_seed'], 0)} | "
                      + " | ".join(f"{_num(r['return_' + lb])} ({_seeds(r['return_' + lb + '_per_seed'])})" for lb in labels)
+                     + (f" | {_num(r['final_return_' + labels[0]])} ({_seeds(r['final_return_' + labels[0] + '_per_seed'])})"
+                        if labels else " | ")
                      + f" | {'' if r['wall_s'] is None else r['wall_s']} |")
     far_rows = [r for r in rows if r["method"] == "far"]
     if far_rows:
@@ -431,7 +435,9 @@ def plot(path: Path, runs: dict, title: str) -> None:
             axes[0, j].set_yscale("log")
             axes[0, j].axhline(1.0, color="k", linewidth=0.5)
             axes[0, j].legend(fontsize=7)
-    fig.suptitle(title)
+    import textwrap
+
+    fig.suptitle("\n".join(textwrap.wrap(title, 60 * len(labels))), fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
