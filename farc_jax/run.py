@@ -354,17 +354,31 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
     `progress` draws a progress bar; without it, `heartbeat_s` logs a one-line status at most that
     often (for logs and batch jobs). `stop_after_calls` ends the host loop early without writing
     done.json (an interruption, for tests). Raises `ConfigError` before anything compiles when the
-    directory holds another run or cannot be resumed with `cfg`, and `RunStopped` when a loss
+    directory holds another run, cannot be resumed with `cfg` or is in use by another process
+    (`lock.RunInUse`, a ConfigError), and `RunStopped` when a loss
     turned non-finite (the last good checkpoint is kept; `resume=True` continues from it). A jitted
     call past the hang watchdog's limit (`cfg.hang_*`) ends the whole process with exit status
     `HANG_EXIT`, since a wedged XLA call cannot be interrupted: set `hang_factor` 0 to turn it off.
     """
-    from . import checkpoint
-    from .log import read_jsonl, save_config
+    from .lock import RunLock
 
     cfg.validate()
     envs.check(cfg.env)
     run_dir = run_path(cfg)
+    lock = RunLock(run_dir)
+    took_over = lock.acquire()  # one writer per run directory, before anything reads or compiles (lock.py)
+    try:
+        return _train(cfg, run_dir, lock, took_over, preset_name, resume, stop_after_calls, progress, log, heartbeat_s)
+    finally:
+        lock.release()
+
+
+def _train(cfg: TrainConfig, run_dir: Path, lock, took_over: str | None, preset_name: str, resume: bool,
+           stop_after_calls: int | None, progress: bool, log, heartbeat_s: float | None) -> Path:
+    """`train` once its run directory is locked."""
+    from . import checkpoint
+    from .log import read_jsonl, save_config
+
     metrics_path = run_dir / "metrics.jsonl"
     if not resume and status(run_dir) != "new":
         raise ConfigError(f"run directory {run_dir} already holds a run; pass --resume {run_dir} or pick --name.")
@@ -376,6 +390,10 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
         raise ConfigError(f"cannot resume {run_dir}: it has no checkpoint.")
     kept = checkpoint.Checkpointer(run_dir / "kept", max_to_keep=None) if cfg.checkpoint_keep_at else None
     save_config(run_dir, cfg, {"preset": preset_name})
+    if took_over:
+        log(took_over)
+        with open(run_dir / "events.log", "a") as f:
+            f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {took_over}\n")
 
     # A phase-shift run (`shift.py`) has one trainer per phase; the call it starts at picks it.
     phases = Phases(cfg, run_dir, log) if cfg.shift.phases else None

@@ -206,3 +206,26 @@ def test_a_hung_call_exits_75_and_resume_finishes_the_run(tmp_path):
     assert run.status(d) == "resume" and not (d / "done.json").exists()
     assert train_cmd.main(["--resume", str(d)]) == 0
     assert [r["iteration"] for r in read_jsonl(d / "metrics.jsonl")] == [1, 2, 3, 4, 5, 6]
+
+
+def test_two_concurrent_resumes_one_proceeds_the_other_exits_2(tmp_path):
+    """Two `farc train --resume` of one run started together: the lock lets exactly one write (the
+    other stops before compiling, with one sentence naming the holder, exit 2), and the metrics hold
+    every iteration once."""
+    import subprocess
+    import sys
+
+    from farc_jax.config import preset, replace
+
+    cfg = replace(preset("test"), method="ppo", total_frames=6 * 8 * 4 * 4, checkpoint_every=1, run_dir=str(tmp_path),
+                  name="two", hang_factor=0.0)
+    d = run.train(cfg, progress=False, stop_after_calls=2)
+    cmd = [sys.executable, "-m", "farc_jax.cli", "train", "--resume", str(d)]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    out = [p.communicate(timeout=600) for p in procs]
+    codes = sorted(p.returncode for p in procs)
+    assert codes == [0, 2], [o[1][-1500:] for o in out]
+    loser = next(o for p, o in zip(procs, out) if p.returncode == 2)[1].strip()
+    assert loser.startswith(f"farc train: {d} is in use by pid") and len(loser.splitlines()) == 1, loser
+    assert [r["iteration"] for r in read_jsonl(d / "metrics.jsonl")] == [1, 2, 3, 4, 5, 6]
+    assert (d / "done.json").exists() and (d / "lock").read_text() == ""

@@ -310,3 +310,26 @@ def test_a_bad_override_stops_the_expansion_naming_the_run(overrides, message):
     spec = {"games": ["Pong"], "methods": ["far"], "seeds": [0], "preset": "test", "overrides": overrides}
     with pytest.raises(SpecError, match="run Pong_far_s0: " + message):
         expand(spec)
+
+
+def test_a_run_another_process_writes_is_skipped_as_in_use(tmp_path):
+    import subprocess
+
+    spec = small_spec(tmp_path, games=["Pong"])
+    by = {r.name: r for r in spec.runs}
+    busy = by["Pong_far_s0"]
+    hold = ("import sys, time; from farc_jax.lock import RunLock; RunLock(sys.argv[1]).acquire(); "
+            "print('held', flush=True); time.sleep(60)")
+    p = subprocess.Popen([sys.executable, "-c", hold, str(busy.path)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "held"
+        assert any("[in use]" in line for line in sweep.plan(spec, spec.runs, FAKE, "local", [{}]))
+        echoed: list[str] = []
+        results = {r.name: r for r in run_local(spec.runs, FAKE, gpus=[], jobs=1, echo=echoed.append)}
+    finally:
+        p.kill()
+        p.wait()
+    assert results["Pong_far_s0"].status == "in use" and f"pid {p.pid}" in results["Pong_far_s0"].where
+    assert results["Pong_rnd_s0"].status == "ok"
+    assert not (busy.path / "calls.jsonl").exists()  # not launched beside its writer
+    assert any(line.startswith("[in use] Pong_far_s0") for line in echoed)

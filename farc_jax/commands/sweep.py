@@ -39,6 +39,8 @@ from typing import Annotated, Any, Literal, Sequence
 import tyro
 
 from ..config import METHODS  # noqa: E402  (ppo, rnd, far, count)
+from ..lock import held_by
+
 SWEEP_DIR = "_sweep"
 """Folder under a sweep's run_dir that holds its logs, summary and submitit files."""
 
@@ -323,7 +325,7 @@ class Result:
     name: str
     """Run name."""
     status: str
-    """ok, failed, skipped (already finished) or submitted."""
+    """ok, failed, skipped (already finished), in use (another process writes the run) or submitted."""
     returncode: int | None
     """Exit status of the training process (None when it did not run here)."""
     log: str
@@ -472,6 +474,9 @@ def run_local(
     for i, run in enumerate(runs):
         if run.status() == "done":
             results[i] = Result(run.name, "skipped", None, str(log_path(run)))
+        elif held_by(run.path):
+            results[i] = Result(run.name, "in use", None, str(log_path(run)), where=held_by(run.path) or "")
+            echo(f"[in use] {run.name}: {results[i].where}")
         else:
             todo.append(i)
     slots = local_slots(gpus, runs_per_gpu, jobs)
@@ -611,6 +616,9 @@ def run_submitit(
     for run in runs:
         if run.status() == "done":
             results.append(Result(run.name, "skipped", None, str(log_path(run))))
+        elif held_by(run.path):
+            results.append(Result(run.name, "in use", None, str(log_path(run)), where=held_by(run.path) or ""))
+            echo(f"[in use] {run.name}: {results[-1].where}")
         else:
             todo.append(run)
     if not todo:
@@ -665,6 +673,8 @@ def plan(spec: Spec, runs: Sequence[Run], prefix: Sequence[str], backend: str, s
         st = run.status()
         if st == "done":
             where = "skip (finished)"
+        elif held_by(run.path):
+            st, where = "in use", "skip (another process writes it)"
         elif backend == "local":
             where = f"{_slot_label(slots[active % len(slots)], active % len(slots))} queue"
             active += 1
