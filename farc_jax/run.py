@@ -397,12 +397,29 @@ def _train(cfg: TrainConfig, run_dir: Path, lock, took_over: str | None, preset_
 
     # A phase-shift run (`shift.py`) has one trainer per phase; the call it starts at picks it.
     phases = Phases(cfg, run_dir, log) if cfg.shift.phases else None
-    trainer = phases.start(ckpt.latest() if resume else 0) if phases else Trainer(cfg)
+    ckpt_latest = ckpt.latest() if resume else 0
+    trainer = phases.start(ckpt_latest) if phases else Trainer(cfg)
     steps_per_iter = trainer.T * trainer.N
     start_call, time_before = 0, 0.0
     state = trainer.init()
     if resume:
-        start_call, saved, meta = ckpt.restore(checkpoint_tree(state))
+        # The newest checkpoint that can be read; damaged newer ones are set aside (their numbers
+        # are reused), another config's checkpoint stops the resume.
+        try:
+            start_call, saved, meta, skipped = ckpt.restore_intact(checkpoint_tree(state))
+        except (checkpoint.CheckpointDamaged, checkpoint.CheckpointMismatch) as e:
+            ckpt.close()
+            hint = ("move the run directory aside or pick another --name to start again"
+                    if isinstance(e, checkpoint.CheckpointDamaged) else "it was written by another config")
+            raise ConfigError(f"cannot resume {run_dir}: {str(e).rstrip('.')}; {hint}.") from None
+        for call, why in skipped:
+            dest = ckpt.set_aside(call, run_dir / "damaged_checkpoints")
+            text = f"skipped checkpoint {call}: {why} Moved to {dest}; resuming from checkpoint {start_call}."
+            log(text)
+            with open(run_dir / "events.log", "a") as f:
+                f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {text}\n")
+        if phases is not None and start_call != ckpt_latest:
+            trainer = phases.start(start_call)  # an older checkpoint may lie in an earlier phase
         state = trainer.restore(state, saved)
         # Lines written after the checkpoint belong to the lost interval: drop them.
         last_iter = int(meta["iteration"])

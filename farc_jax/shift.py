@@ -386,6 +386,7 @@ class Phases:
         """The trainer of the phase that call `call` runs in; loads the probe sets of the phases that
         ended before it (a resumed run)."""
         phase = self.at(call)
+        self.probes = []
         for p in self.phases:
             if p.end_call <= call and p is not self.phases[-1]:
                 path = self.probe_dir / f"{p.label}.npz"

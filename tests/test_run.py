@@ -229,3 +229,41 @@ def test_two_concurrent_resumes_one_proceeds_the_other_exits_2(tmp_path):
     assert loser.startswith(f"farc train: {d} is in use by pid") and len(loser.splitlines()) == 1, loser
     assert [r["iteration"] for r in read_jsonl(d / "metrics.jsonl")] == [1, 2, 3, 4, 5, 6]
     assert (d / "done.json").exists() and (d / "lock").read_text() == ""
+
+
+def test_a_damaged_newest_checkpoint_resumes_from_the_one_before(tmp_path, capsys):
+    """A truncated data file in the newest checkpoint: --resume names it and why, sets it aside, and
+    continues from the checkpoint before, with every iteration's line once; when every checkpoint
+    is damaged, one sentence and exit 2."""
+    from farc_jax.config import preset, replace
+
+    cfg = replace(preset("test"), method="ppo", total_frames=6 * 8 * 4 * 4, checkpoint_every=1, run_dir=str(tmp_path),
+                  name="dmg", hang_factor=0.0)
+    d = run.train(cfg, progress=False, stop_after_calls=4)
+
+    def damage(call):
+        files = [p for p in (d / "checkpoints" / str(call)).rglob("*") if p.is_file() and "/d/" in str(p)]
+        big = max(files, key=lambda p: p.stat().st_size)
+        with open(big, "r+b") as f:
+            f.truncate(big.stat().st_size // 3)
+
+    damage(4)
+    assert train_cmd.main(["--resume", str(d)]) == 0
+    assert [r["iteration"] for r in read_jsonl(d / "metrics.jsonl")] == [1, 2, 3, 4, 5, 6]
+    events = (d / "events.log").read_text()
+    assert "skipped checkpoint 4: checkpoint 4 in" in events and "cannot be read" in events
+    assert "resuming from checkpoint 3" in events and "resumed at iteration 3" in events
+    assert len(list((d / "damaged_checkpoints").iterdir())) == 1
+    # Every checkpoint damaged: exit 2, one sentence naming them.
+    (d / "done.json").unlink()
+    capsys.readouterr()
+    for call in run_checkpoints(d):
+        damage(call)
+    assert train_cmd.main(["--resume", str(d)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"farc train: cannot resume {d}: no checkpoint in") and "found: 6, 5" in err
+    assert "start again" in err and len(err.splitlines()) == 1, err
+
+
+def run_checkpoints(d):
+    return sorted(int(p.name) for p in (d / "checkpoints").iterdir() if p.name.isdigit())

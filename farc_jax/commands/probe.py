@@ -115,10 +115,13 @@ def plot(data: dict, path: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     a = tyro.cli(ProbeArgs, args=sys.argv[1:] if argv is None else list(argv), prog="farc probe",
                  description=__doc__.split("\n\n")[0]).validate()
+    from ..lock import RunLock
+
     run_dir = Path(a.run_dir)
-    data = probe(run_dir, a.steps)
-    (run_dir / "probe.json").write_text(json.dumps(data) + "\n")
-    plot(data, run_dir / "probe.png")
+    with RunLock(run_dir):  # it writes into the run directory: not beside its trainer (lock.py)
+        data = probe(run_dir, a.steps)
+        (run_dir / "probe.json").write_text(json.dumps(data) + "\n")
+        plot(data, run_dir / "probe.png")
     print(f"wrote {run_dir / 'probe.json'} and probe.png ({data['seconds']:.0f} s)")
     return 0
 

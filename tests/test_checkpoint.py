@@ -1,0 +1,56 @@
+"""Checkpoints that cannot be read: the newest intact one is used, a checkpoint of another config is
+told apart from damaged data, and a damaged one is moved aside so that its number can be reused."""
+
+import os
+from pathlib import Path
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from farc_jax.checkpoint import CheckpointDamaged, CheckpointMismatch, Checkpointer
+
+
+def _tree(v):
+    return {"a": jnp.arange(1000.0) + v, "b": jnp.full((3, 4), v)}
+
+
+def _damage(folder: Path) -> None:
+    """Truncate the largest data file of a checkpoint (what a crash or a full disk leaves)."""
+    files = [p for p in folder.rglob("*") if p.is_file() and "/d/" in str(p)]
+    big = max(files, key=lambda p: p.stat().st_size)
+    with open(big, "r+b") as f:
+        f.truncate(big.stat().st_size // 3)
+
+
+def test_the_newest_intact_checkpoint_is_restored(tmp_path):
+    ck = Checkpointer(tmp_path / "ck")
+    for call in (1, 2, 3):
+        ck.save(call, _tree(call), {"call": call})
+    ck.wait()
+    _damage(tmp_path / "ck" / "3")
+    call, state, meta, skipped = ck.restore_intact(_tree(0))
+    assert call == 2 and meta["call"] == 2 and float(state["b"][0, 0]) == 2.0
+    assert [c for c, _ in skipped] == [3] and "checkpoint 3" in skipped[0][1] and "cannot be read" in skipped[0][1]
+    # Set aside, its number is free again.
+    dest = ck.set_aside(3, tmp_path / "damaged")
+    assert dest.parent == tmp_path / "damaged" and ck.steps() == [2]  # the newest two are kept: 1 went
+    ck.save(3, _tree(30), {"call": 3})
+    ck.wait()
+    assert ck.restore(_tree(0))[0] == 3
+    ck.close()
+
+
+def test_another_config_is_a_mismatch_and_all_damaged_says_so(tmp_path):
+    ck = Checkpointer(tmp_path / "ck")
+    for call in (1, 2):
+        ck.save(call, _tree(call), {"call": call})
+    ck.wait()
+    other = {"a": jnp.arange(999.0), "b": jnp.ones((3, 4))}  # another config's shapes
+    with pytest.raises(CheckpointMismatch, match="does not match this config's train state"):
+        ck.restore_intact(other)
+    for call in (1, 2):
+        _damage(tmp_path / "ck" / str(call))
+    with pytest.raises(CheckpointDamaged, match=r"no checkpoint in .* can be read \(found: 2, 1"):
+        ck.restore_intact(_tree(0))
+    ck.close()
