@@ -13,7 +13,8 @@ what the curiosity still knows of each phase.
   learning) for `shift.probe_size` observations of every packed seed and freezes them, with a
   snapshot of the observation statistics and, for FAR, each env's active module, in
   `probes/<label>.npz` (label: phase name and occurrence, A1, B1, A2, ...).
-* `evaluate` scores every saved probe set at a metrics line (`probe_<label>_<field>` per seed):
+* `evaluate` scores every saved probe set at a metrics line (`probe_<label>_<field>` per seed; every
+  `shift.probe_every`-th line, a phase's last and the run's last):
   - `error`: the raw prediction error under the FROZEN statistics (the running statistics drift in
     the next phase; that drift must not count as forgetting). RND: its predictor. FAR: the module
     the rule routes each observation to (the best stored key if its cosine is >= psi, else the
@@ -427,7 +428,8 @@ class Phases:
         phase = self.at(done_calls - 1)
         rows = [{"phase": phase.label} for _ in range(trainer.S)]
         self.lines += 1
-        if self.probes and (self.lines % self.cfg.shift.probe_every == 0 or self.is_end(done_calls)):
+        last = done_calls == self.phases[-1].end_call
+        if self.probes and (self.lines % self.cfg.shift.probe_every == 0 or self.is_end(done_calls) or last):
             if phase.name not in self.scorers:
                 self.scorers[phase.name] = ProbeScorer(trainer)
             for probe in self.probes:

@@ -48,9 +48,9 @@ from .report import iqm, stratified_bootstrap_ci
 METHODS = ("ppo", "rnd", "far")
 SUITE_DEFAULTS = {
     "minigrid": {"game": "MiniGrid-MultiRoom-N4-S5-v0", "phases": ("A:1M", "B:500k", "A:500k"), "b": ("floor_colour=blue",),
-                 "methods": ("ppo", "rnd", "far"), "rhos": (5.0,), "seeds": 5, "probe_size": 2048, "probe_every": 1},
+                 "methods": ("ppo", "rnd", "far"), "rhos": (5.0,), "seeds": 5, "probe_size": 2048, "probe_every": 1, "window": 100_000},
     "atari": {"game": "Riverraid", "phases": ("A:150k", "B:150k", "A:150k"), "b": ("game=Jamesbond",),
-              "methods": ("rnd", "far"), "rhos": (), "seeds": 1, "probe_size": 1024, "probe_every": 8},
+              "methods": ("rnd", "far"), "rhos": (), "seeds": 1, "probe_size": 1024, "probe_every": 8, "window": 8_192},
 }
 """What an empty argument means, per suite (docs/shift.md says why)."""
 TAIL = 0.1
@@ -81,9 +81,10 @@ class ShiftArgs:
     probe_every: int = 0
     """Metric lines between probe evaluations (a phase's last line always has one); 0: 1 (MiniGrid),
     8 (Atari, whose conv predictors make an evaluation cost about an iteration)."""
-    window: int = 100_000
+    window: int = 0
     """Steps after a switch in which FAR's fragmentations and recalls are counted (and the rollouts'
-    intrinsic reward compared)."""
+    intrinsic reward compared); 0: 100k (MiniGrid), 8,192 (Atari: 4 metric lines; its phases are
+    37,500 steps)."""
     levels: int = 20_000
     """MiniGrid: levels in the JAX MultiRoom's bank."""
     set: tuple[str, ...] = ()
@@ -105,7 +106,8 @@ def resolved(args: ShiftArgs) -> ShiftArgs:
         args, phases=args.phases or d["phases"], b=args.b or d["b"], game=args.game or d["game"],
         methods=args.methods or d["methods"], rhos=d["rhos"] if args.rhos == (-1.0,) else args.rhos,
         seeds=args.seeds or d["seeds"], out=args.out or f"results/shift/{args.suite}",
-        probe_size=args.probe_size or d["probe_size"], probe_every=args.probe_every or d["probe_every"])
+        probe_size=args.probe_size or d["probe_size"], probe_every=args.probe_every or d["probe_every"],
+        window=args.window or d["window"])
 
 
 def label(method: str, rho: float | None = None) -> str:
@@ -256,9 +258,12 @@ def seed_summary(rows: list[dict], phases: list[shift.Phase], method: str, windo
         out["recalls_early"] = sum(r.get("recalls") or 0 for r in rows if back.start_step < r["step"] <= back.start_step + window)
         out["recalls_return"] = sum(r.get("recalls") or 0 for r in rows if back.start_step < r["step"] <= back.end_step)
         out["active_saved_end_between"] = _at(rows, between.end_step, key + "active_saved")
-        early = [r for r in rows if back.start_step < r["step"] <= back.start_step + window]
-        out["active_saved_early"] = early[-1].get(key + "active_saved") if early else None
-        out["active_saved_end"] = _at(rows, back.end_step, key + "active_saved")
+        # The last line with a probe score in each window (every `probe_every`-th line has one).
+        scored = [r for r in rows if r.get(key + "active_saved") is not None]
+        early = [r for r in scored if back.start_step < r["step"] <= back.start_step + window]
+        out["active_saved_early"] = early[-1][key + "active_saved"] if early else None
+        late = [r for r in scored if back.start_step < r["step"] <= back.end_step]
+        out["active_saved_end"] = late[-1][key + "active_saved"] if late else None
         out["modules_end"] = rows[-1].get("n_modules")
     return out
 
@@ -345,7 +350,7 @@ def write_summary(out: Path, rows: list[dict], per_seed: list[dict], title: str)
         lines += ["", "FARCuriosity, per seed: fragmentations in the first window of each phase after a switch; "
                   "recalls in the first window of A2 and in all of it; the forgetting of the module that was active when "
                   "A1's probe set was saved; and the share of envs whose active module is that one (A's module) at the "
-                  "end of B1, at the end of A2's first window and at the end of A2.", "",
+                  "end of B1, at the last probe score in A2's first window and in A2.", "",
                   "| run | " + " | ".join(f"fragmentations, start of {lb}" for lb in after)
                   + " | recalls, start of A2 | recalls, A2 | forgetting of A's module | A's module active: end of B1 / "
                   "early A2 / end of A2 | modules at the end |",
