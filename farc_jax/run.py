@@ -368,12 +368,12 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
     lock = RunLock(run_dir)
     took_over = lock.acquire()  # one writer per run directory, before anything reads or compiles (lock.py)
     try:
-        return _train(cfg, run_dir, lock, took_over, preset_name, resume, stop_after_calls, progress, log, heartbeat_s)
+        return _train(cfg, run_dir, took_over, preset_name, resume, stop_after_calls, progress, log, heartbeat_s)
     finally:
         lock.release()
 
 
-def _train(cfg: TrainConfig, run_dir: Path, lock, took_over: str | None, preset_name: str, resume: bool,
+def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: str, resume: bool,
            stop_after_calls: int | None, progress: bool, log, heartbeat_s: float | None) -> Path:
     """`train` once its run directory is locked."""
     from . import checkpoint
