@@ -352,11 +352,9 @@ class Phases:
     metrics line adds, and to switch at a phase's end."""
 
     def __init__(self, cfg: TrainConfig, run_dir: Path, log=print):
-        from .trainer import Trainer
-
         self.cfg, self.run_dir, self.log = cfg, Path(run_dir), log
         self.phases = schedule(cfg)
-        self.trainers: dict[str, Trainer] = {}
+        self.trainers: dict = {}
         self.scorers: dict[str, ProbeScorer] = {}
         self.probes: list[ProbeSet] = []
         self.lines = 0

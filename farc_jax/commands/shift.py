@@ -43,9 +43,9 @@ from ..config import ConfigError, TrainConfig, from_dict, override, preset, repl
 from ..log import read_jsonl, save_config
 from .. import shift
 from . import minigrid
+from .minigrid_far import _ordered, configurations, label  # the same runs: ppo, rnd, far, far_rho<r>
 from .report import iqm, stratified_bootstrap_ci
 
-METHODS = ("ppo", "rnd", "far")
 SUITE_DEFAULTS = {
     "minigrid": {"game": "MiniGrid-MultiRoom-N4-S5-v0", "phases": ("A:1M", "B:500k", "A:500k"), "b": ("floor_colour=blue",),
                  "methods": ("ppo", "rnd", "far"), "rhos": (5.0,), "seeds": 5, "probe_size": 2048, "probe_every": 1, "window": 100_000},
@@ -110,19 +110,6 @@ def resolved(args: ShiftArgs) -> ShiftArgs:
         window=args.window or d["window"])
 
 
-def label(method: str, rho: float | None = None) -> str:
-    return method if rho is None else f"far_rho{rho:g}"
-
-
-def configurations(args: ShiftArgs) -> list[tuple[str, str, float | None]]:
-    bad = [m for m in args.methods if m not in METHODS]
-    if bad:
-        raise ConfigError(f"--methods takes {', '.join(METHODS)}; got {', '.join(bad)}.")
-    out = [(label(m), m, None) for m in args.methods]
-    out += [(label("far", r), "far", float(r)) for r in args.rhos if label("far", r) not in {c[0] for c in out}]
-    return out
-
-
 def run_config(args: ShiftArgs, method: str, rho: float | None) -> TrainConfig:
     """The trainer config of one configuration (args resolved)."""
     if args.suite == "minigrid":
@@ -174,11 +161,6 @@ def collect(out: Path) -> dict:
                               "rho": cfg.far.rho if cfg.method == "far" else None, "finished": done.exists(),
                               "wall_s": info.get("wall_s"), "phases": shift.schedule(cfg), "metrics": metrics}
     return runs
-
-
-def _ordered(labels) -> list[str]:
-    rank = {"ppo": 0, "rnd": 1, "far": 2}
-    return sorted(labels, key=lambda s: (rank.get(s, 3), s))
 
 
 def _mean(values) -> float:
@@ -505,5 +487,5 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["ShiftArgs", "collect", "configurations", "gather", "main", "regain_steps", "resolved", "return_phase",
+__all__ = ["ShiftArgs", "collect", "gather", "main", "regain_steps", "resolved", "return_phase",
            "run_config", "seed_summary", "summarize"]
