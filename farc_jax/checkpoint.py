@@ -3,12 +3,17 @@ counters) beside a small JSON record of the host loop (call and iteration counte
 
 Checkpoints are numbered by the jitted call after which they were taken; the newest two are kept.
 A save is written to a temporary folder and renamed when complete (orbax's atomic commit), so a crash
-during a save leaves the previous checkpoint intact.
+during a save leaves the previous checkpoint intact; the unfinished folder is removed when the
+directory is next opened (`Checkpointer.removed` names them). A save that fails (a full disk, a
+failing filesystem) raises `CheckpointWriteError`, an `OSError` with one sentence, at the next
+`save`, `wait` or `close`: saves run in orbax's background threads.
 """
 
 from __future__ import annotations
 
 import os
+import re
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -22,6 +27,8 @@ class Checkpointer:
     def __init__(self, directory: str | os.PathLike, max_to_keep: int | None = 2):
         """`max_to_keep` None keeps every checkpoint."""
         self.directory = Path(directory).absolute()
+        self.removed = remove_unfinished(self.directory)
+        self._saving: int | None = None
         self.manager = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True),
@@ -37,13 +44,26 @@ class Checkpointer:
 
     def save(self, call: int, state: Any, meta: dict) -> None:
         """Save `state` (any pytree of arrays) and `meta` (JSON) as checkpoint `call`."""
-        self.manager.save(
-            call,
-            args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
-        )
+        try:
+            self.manager.save(
+                call,
+                args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta)),
+            )  # waits for the previous save first: its error surfaces here
+        except Exception as e:  # noqa: BLE001 - orbax wraps the OS error in many types
+            raise self._write_error(self._saving if self._saving is not None else call, e) from e
+        self._saving = call
 
     def wait(self) -> None:
-        self.manager.wait_until_finished()
+        """Wait for the save in flight; raises `CheckpointWriteError` if it failed."""
+        try:
+            self.manager.wait_until_finished()
+        except Exception as e:  # noqa: BLE001
+            raise self._write_error(self._saving, e) from e
+        self._saving = None
+
+    def _write_error(self, call: int | None, e: BaseException) -> "CheckpointWriteError":
+        which = f"checkpoint {call}" if call is not None else "a checkpoint"
+        return CheckpointWriteError(f"{which} could not be written to {self.directory}: {os_reason(e)}")
 
     def _saved_shapes(self, call: int) -> list[tuple[int, ...]] | None:
         """The leaf shapes checkpoint `call` says it holds (its metadata; None if unreadable)."""
@@ -112,8 +132,40 @@ class Checkpointer:
         return dest
 
     def close(self) -> None:
-        self.manager.wait_until_finished()
-        self.manager.close()
+        """Wait for the save in flight and let orbax's threads go; raises `CheckpointWriteError`
+        (after closing) if that save failed."""
+        try:
+            self.wait()
+        finally:
+            try:
+                self.manager.close()
+            except Exception:  # noqa: BLE001 - a failed save raises again here; `wait` said it once
+                pass
+
+
+def os_reason(e: BaseException) -> str:
+    """The operating system's words for an error (orbax and tensorstore carry the errno in their
+    text as `os_error_code='28'`), else the error's type and first line."""
+    for err in (e, e.__cause__, e.__context__):
+        if isinstance(err, OSError) and err.errno:
+            return os.strerror(err.errno)
+    m = re.search(r"os_error_code='?(\d+)", str(e))
+    if m:
+        return os.strerror(int(m.group(1)))
+    text = str(e).strip().splitlines()[0][:200] if str(e).strip() else ""
+    return f"{type(e).__name__}: {text}" if text else type(e).__name__
+
+
+def remove_unfinished(directory: Path) -> list[str]:
+    """Remove the temporary folders of saves that did not complete (a crash or a full disk during a
+    save); returns their names."""
+    if not directory.is_dir():
+        return []
+    gone = []
+    for p in sorted(directory.glob("*.orbax-checkpoint-tmp*")):
+        shutil.rmtree(p, ignore_errors=True)
+        gone.append(p.name)
+    return gone
 
 
 class CheckpointDamaged(ValueError):
@@ -124,4 +176,9 @@ class CheckpointMismatch(ValueError):
     """A checkpoint holds another train state (another preset, capacity or method)."""
 
 
-__all__ = ["CheckpointDamaged", "CheckpointMismatch", "Checkpointer"]
+class CheckpointWriteError(OSError):
+    """A checkpoint could not be written (a full disk, a read-only or failing filesystem)."""
+
+
+__all__ = ["CheckpointDamaged", "CheckpointMismatch", "CheckpointWriteError", "Checkpointer", "os_reason",
+           "remove_unfinished"]

@@ -49,6 +49,13 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:  # bad input that a command did not catch itself: one sentence, exit 2
         print(f"farc {name}: {e}", file=sys.stderr)
         return 2
+    except Exception as e:
+        from .run import RunStopped, RunWriteError  # a run that stopped (a non-finite loss, a full disk): exit 1
+
+        if not isinstance(e, (RunStopped, RunWriteError)):
+            raise
+        print(f"farc {name}: {e}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -103,7 +103,10 @@ class RunLock:
 
     def _renew(self) -> None:
         while not self._stop.wait(self.lease_s / 6):
-            self.refresh()
+            try:
+                self.refresh()
+            except OSError:  # a full or failing disk: the OS lock still holds; try again next time
+                pass
 
     def _in_use(self, rec: dict | None) -> str:
         if not rec:
@@ -114,8 +117,8 @@ class RunLock:
 
     def _write(self) -> None:
         data = json.dumps(self.record).encode()
-        os.ftruncate(self.fd, 0)
-        os.pwrite(self.fd, data, 0)
+        os.pwrite(self.fd, data, 0)  # over the old record's blocks, then cut: no new block on a full disk
+        os.ftruncate(self.fd, len(data))
         os.fsync(self.fd)
 
     def refresh(self) -> None:

@@ -10,17 +10,21 @@
   a phase-shift run's switches and probe sets (`shift.Phases`).
 
 Library code raises (`ConfigError` for bad input, `RunStopped` for a run that stopped on a
-non-finite loss); only the commands turn errors into exit codes.
+non-finite loss, `RunWriteError` for a write under the run directory that failed: a full disk);
+only the commands turn errors into exit codes.
 """
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
+import shutil
 import sys
 import threading
 import time
+import traceback
 from pathlib import Path
 
 import jax
@@ -41,6 +45,83 @@ HANG_EXIT = 75
 
 class RunStopped(RuntimeError):
     """The run stopped before its end (a non-finite loss); its last good checkpoint is kept."""
+
+
+class RunWriteError(RuntimeError):
+    """A write under the run directory failed (a full disk, a read-only or failing filesystem). The
+    message is one sentence; the traceback went to events.log where the disk allowed it. What was
+    written before is kept: the metrics lines, the complete checkpoints."""
+
+
+WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO, errno.EFBIG}
+"""OS errors that mean a write failed, wherever they are raised."""
+
+
+def event(run_dir: Path, text: str) -> None:
+    """Append a timestamped line to the run's events.log."""
+    with open(run_dir / "events.log", "a") as f:
+        f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {text}\n")
+
+
+class _EventsLogHandler:
+    """While a run trains, the warnings and errors orbax logs through absl (a failed background save
+    logs each thread's traceback) go to the run's events.log, not the terminal: the run raises
+    its own one-sentence error."""
+
+    def __init__(self, run_dir: Path):
+        import logging
+
+        self.logger = logging.getLogger("absl")
+        self.handler = logging.FileHandler(run_dir / "events.log", delay=True)
+        self.handler.setLevel(logging.WARNING)
+        self.handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s: %(message)s",
+                                                    "%Y-%m-%dT%H:%M:%S"))
+        self.handler.handleError = lambda record: None  # a full disk must not print from here either
+        self.propagate = self.logger.propagate
+
+    def __enter__(self):
+        self.logger.addHandler(self.handler)
+        self.logger.propagate = False
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.logger.removeHandler(self.handler)
+        self.logger.propagate = self.propagate
+        try:
+            self.handler.close()
+        except OSError:
+            pass
+
+
+def _is_write_error(e: BaseException, run_dir: Path) -> bool:
+    from .checkpoint import CheckpointWriteError
+
+    if isinstance(e, CheckpointWriteError) or (isinstance(e, OSError) and e.errno in WRITE_ERRNOS):
+        return True
+    name = getattr(e, "filename", None)
+    return isinstance(e, OSError) and name is not None and Path(name).absolute().is_relative_to(run_dir.absolute())
+
+
+def _write_failure(run_dir: Path, e: BaseException) -> str:
+    """The one sentence for a failed write, after trying to put the traceback in events.log."""
+    from .checkpoint import os_reason
+    from .log import read_jsonl
+
+    try:
+        with open(run_dir / "events.log", "a") as f:
+            f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} write failed: {e}\n"
+                    + "".join(traceback.format_exception(e)))
+        where = "the traceback is in events.log"
+    except OSError:
+        where = "the traceback could not be written to events.log either"
+    rows = read_jsonl(run_dir / "metrics.jsonl") if (run_dir / "metrics.jsonl").exists() else []
+    ckpts = sorted(int(p.name) for p in (run_dir / "checkpoints").glob("*") if p.name.isdigit())
+    kept = (f"metrics to iteration {rows[-1].get('iteration')}" if rows else "no metrics line") + ", " + (
+        f"checkpoint{'s' if len(ckpts) > 1 else ''} {', '.join(map(str, ckpts))}" if ckpts else "no checkpoint")
+    what = str(e).rstrip(".") if type(e).__name__ == "CheckpointWriteError" else (
+        f"{getattr(e, 'filename', None) or run_dir} could not be written: {os_reason(e)}")
+    return (f"{what}. What was written before is kept ({kept}); {where}. "
+            f"Free space and continue with --resume {run_dir}.")
 
 
 def run_name(cfg: TrainConfig) -> str:
@@ -342,6 +423,21 @@ def _tensorboard(path: Path) -> TensorBoardSink | None:
         return None
 
 
+def _warn_low_space(run_dir: Path, state, copies: int, log) -> None:
+    """Say so (stdout and events.log) when the disk under the run directory has less room than
+    `copies` checkpoints of `state` (the kept ones and one being written) and a margin for metrics."""
+    size = sum(int(np.asarray(x).nbytes) for x in jax.tree.leaves(checkpoint_tree(state)))
+    free = shutil.disk_usage(run_dir).free
+    if free < copies * size + (8 << 20):
+        text = (f"warning: {free / 2**20:.1f} MiB free under {run_dir}, and a checkpoint takes about "
+                f"{size / 2**20:.1f} MiB ({copies} may be on disk at once): the run may run out of space.")
+        log(text)
+        try:
+            event(run_dir, text)
+        except OSError:
+            pass
+
+
 # --------------------------------------------------------------------------------------------
 # The run loop
 # --------------------------------------------------------------------------------------------
@@ -368,7 +464,12 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
     lock = RunLock(run_dir)
     took_over = lock.acquire()  # one writer per run directory, before anything reads or compiles (lock.py)
     try:
-        return _train(cfg, run_dir, took_over, preset_name, resume, stop_after_calls, progress, log, heartbeat_s)
+        with _EventsLogHandler(run_dir):
+            return _train(cfg, run_dir, took_over, preset_name, resume, stop_after_calls, progress, log, heartbeat_s)
+    except OSError as e:  # checkpoint.CheckpointWriteError is one
+        if not _is_write_error(e, run_dir):
+            raise
+        raise RunWriteError(_write_failure(run_dir, e)) from e
     finally:
         lock.release()
 
@@ -392,8 +493,12 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
     save_config(run_dir, cfg, {"preset": preset_name})
     if took_over:
         log(took_over)
-        with open(run_dir / "events.log", "a") as f:
-            f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {took_over}\n")
+        event(run_dir, took_over)
+    for c in (ckpt, kept):
+        for name in (c.removed if c is not None else ()):
+            text = f"removed {c.directory.name}/{name}: a save that did not complete"
+            log(text)
+            event(run_dir, text)
 
     # A phase-shift run (`shift.py`) has one trainer per phase; the call it starts at picks it.
     phases = Phases(cfg, run_dir, log) if cfg.shift.phases else None
@@ -416,8 +521,7 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
             dest = ckpt.set_aside(call, run_dir / "damaged_checkpoints")
             text = f"skipped checkpoint {call}: {why} Moved to {dest}; resuming from checkpoint {start_call}."
             log(text)
-            with open(run_dir / "events.log", "a") as f:
-                f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {text}\n")
+            event(run_dir, text)
         if phases is not None and start_call != ckpt_latest:
             trainer = phases.start(start_call)  # an older checkpoint may lie in an earlier phase
         state = trainer.restore(state, saved)
@@ -428,8 +532,8 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
         time_before = max((float(r.get("time", 0.0)) for r in rows), default=0.0)  # `time` runs on across resumes
         log(f"resumed {run_dir} from the checkpoint at iteration {last_iter} (call {start_call}); "
             "envpool state cannot be saved, so the envs restarted from fresh resets.")
-        with open(run_dir / "events.log", "a") as f:
-            f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} resumed at iteration {last_iter}: envs restarted\n")
+        event(run_dir, f"resumed at iteration {last_iter}: envs restarted")
+    _warn_low_space(run_dir, state, 1 + 2 + (1 if kept is not None else 0), log)
 
     def on_hang(message: str) -> None:
         """The watchdog's end of a wedged run: keep the last checkpoint, say so, exit 75."""
@@ -442,8 +546,10 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
             last = None
         note = f"the last checkpoint (call {last}) is kept" if last is not None else "no checkpoint was written yet"
         text = f"{message}; {note}. Continue with --resume {run_dir}."
-        with open(run_dir / "events.log", "a") as f:
-            f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {text}\n")
+        try:
+            event(run_dir, text)
+        except OSError:
+            pass
         log(text)
         print(f"farc train: {text}", file=sys.stderr, flush=True)
         os._exit(HANG_EXIT)
@@ -503,17 +609,19 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
         (run_dir / "done.json").write_text(json.dumps(final, indent=2) + "\n")
         return run_dir
     finally:
-        watchdog.close()
-        for sink in sinks:
-            sink.close()
-        ckpt.close()
-        if kept is not None:
-            kept.close()
-        if phases is not None:
-            phases.close()
-        else:
-            trainer.close()
+        # Close everything even when one close fails (a save that failed raises at its close); the
+        # first such error is raised unless another one is already on its way.
+        failed: list[BaseException] = []
+        for close in (watchdog.close, *(s.close for s in sinks), ckpt.close, *((kept.close,) if kept else ()),
+                      phases.close if phases is not None else trainer.close):
+            try:
+                close()
+            except Exception as e:  # noqa: BLE001
+                failed.append(e)
+        if failed and sys.exc_info()[1] is None:
+            raise failed[0]
 
 
-__all__ = ["ABSENT_MEANS", "HANG_EXIT", "RESUMABLE_CHANGES", "Watchdog", "MetricAccumulator", "RunStopped", "check_resumable", "config_change", "run_name",
+__all__ = ["ABSENT_MEANS", "HANG_EXIT", "RESUMABLE_CHANGES", "WRITE_ERRNOS", "Watchdog", "MetricAccumulator", "RunStopped",
+           "RunWriteError", "check_resumable", "event", "config_change", "run_name",
            "run_path", "saved_config", "status", "train"]

@@ -62,6 +62,9 @@ def main(argv: list[str] | None = None) -> int:
     except run.RunStopped as e:
         print(f"farc train: {e} Continue with --resume.", file=sys.stderr)
         return 1
+    except run.RunWriteError as e:
+        print(f"farc train: {e}", file=sys.stderr)
+        return 1
     print(f"run written to {run_dir}")
     return 0
 
