@@ -149,19 +149,55 @@ def test_a_full_disk_ends_in_one_sentence_and_keeps_what_was_written(small_disk)
     assert r.returncode == 1, r.stderr[-3000:]
     err = one_sentence(r.stderr)
     assert err.startswith("farc train: checkpoint ") and "No space left on device" in err, err
-    assert f"continue with --resume {d}" in err
+    assert "MiB free)" in err and f"continue with --resume {d}" in err
     assert "warning:" in r.stdout and "may run out of space" in r.stdout  # said at the start
     kept = checkpoints(d)
     assert kept and iterations(d) == list(range(1, len(iterations(d)) + 1)) and len(iterations(d)) >= kept[-1]
     assert f"checkpoint{'s' if len(kept) > 1 else ''} {', '.join(map(str, kept))}" in err
+    # The failed save's folder is gone, which left room for the traceback in events.log.
+    assert "the traceback is in events.log" in err
     events = (d / "events.log").read_text()
     assert "write failed: checkpoint" in events and "Traceback" in events
-    unfinished = [p.name for p in (d / "checkpoints").iterdir() if "orbax-checkpoint-tmp" in p.name]
-    assert unfinished
-    # Room again: the unfinished save is removed, the run resumes from the newest complete checkpoint.
+    assert "orbax-checkpoint-tmp: a save that did not complete" in events
+    assert not [p for p in (d / "checkpoints").iterdir() if "orbax-checkpoint-tmp" in p.name]
+    # Room again: the run resumes from the newest complete checkpoint.
     subprocess.run(["mount", "-o", "remount,size=64m", str(small_disk)], check=True)
     r = farc("train", "--resume", str(d))
     assert r.returncode == 0, r.stderr[-3000:]
-    assert f"removed checkpoints/{unfinished[0]}: a save that did not complete" in (d / "events.log").read_text()
+    assert f"from the checkpoint at iteration {kept[-1]}" in r.stdout
     assert iterations(d) == list(range(1, 9)) and (d / "done.json").exists()
-    assert not [p for p in (d / "checkpoints").iterdir() if "orbax-checkpoint-tmp" in p.name]
+
+
+def test_an_unfinished_save_left_by_a_crash_is_removed_at_the_next_start(tmp_path):
+    """A process that died during a save leaves `N.orbax-checkpoint-tmp`: opening the checkpoint
+    folder again removes it and names it (`run.train` writes the name to events.log); the complete
+    checkpoints are untouched."""
+    from farc_jax import checkpoint
+
+    d = tmp_path / "c"
+    (d / "checkpoints" / "7.orbax-checkpoint-tmp" / "state").mkdir(parents=True)
+    (d / "checkpoints" / "7.orbax-checkpoint-tmp" / "state" / "x").write_bytes(b"half")
+    (d / "checkpoints" / "6").mkdir()
+    c = checkpoint.Checkpointer(d / "checkpoints")
+    assert c.removed == ["7.orbax-checkpoint-tmp"]
+    c.close()
+    assert sorted(p.name for p in (d / "checkpoints").iterdir()) == ["6"]
+
+
+def test_the_stderr_filter_diverts_only_orbax_s_closed_loop_tracebacks():
+    """During a run, the tracebacks orbax's threads print after a failed save ("Event loop is
+    closed") go to events.log; any other text and any other traceback reach the terminal whole."""
+    import io
+
+    real, diverted = io.StringIO(), []
+    f = run._StderrFilter(real, diverted.append)
+    benign = "Traceback (most recent call last):\n  File \"x.py\", line 1, in f\n    g()\nRuntimeError: Event loop is closed\n"
+    other = "Traceback (most recent call last):\n  File \"y.py\", line 2, in h\nValueError: bad\n"
+    f.write("a warning\n")
+    for chunk in (benign[:30], benign[30:]):  # written in pieces, as print does
+        f.write(chunk)
+    f.write(other)
+    f.write("no newline yet")
+    f.flush()
+    assert diverted == [benign]
+    assert real.getvalue() == "a warning\n" + other + "no newline yet"
