@@ -8,10 +8,17 @@ random one, and the intrinsic reward a checkpoint's curiosity gives a fixed traj
   `trajectory(state, steps)` (observations [T, stack, 84, 84] of the run's own envs under that
   policy, seed 0, env 0) and `score(state, obs)` (the intrinsic reward its curiosity gives each step).
 * `kept_checkpoints(run_dir)`: the frames of the checkpoints a run kept (`--checkpoint-keep-at`).
+* `probe_run(run_dir, steps)`: the paper's checkpoint probe (`farc probe`, probe.json): one
+  trajectory scored by every kept checkpoint, as `ratios` to the earliest (`far_modules`: FAR's
+  routing and every module's scores; `probe_ratios` reads a probe.json back).
+
+Which method a run has is its curiosity's business (`Curiosity.probe_scores`, `probe_modules`):
+nothing here names one.
 """
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any, Literal
 
@@ -123,91 +130,125 @@ class RunCheckpoints:
         """`score_observations` of the run's trainer."""
         return score_observations(self.trainer, state, obs)
 
-    def modules(self, state, obs: np.ndarray) -> dict[str, np.ndarray]:
+    def modules(self, state, obs: np.ndarray, required: bool = True) -> dict[str, np.ndarray] | None:
         """`module_scores` of the run's trainer (FAR runs)."""
-        return module_scores(self.trainer, state, obs)
+        return module_scores(self.trainer, state, obs, required)
 
 
 def score_observations(trainer, state, obs: np.ndarray) -> np.ndarray:
-    """[T] intrinsic reward the state's curiosity (seed 0) gives each observation of obs [T, stack,
-    84, 84]: prediction error / the reward std, under the state's observation statistics. RND: its
-    predictor and `rew_rms`. FAR: the module recall would pick, i.e. the stored key most similar to
-    the observation's features if that similarity is >= psi, else env 0's active module, with that
-    module's reward statistics."""
-    import jax.numpy as jnp
-
-    from . import far
-    from .rnd import prediction_error
-
-    agent, x, phi = _curiosity_inputs(trainer, state, obs)
-    if trainer.cfg.method == "rnd":
-        err = prediction_error(phi, trainer.curiosity.spec.apply(agent.curiosity.params, x))
-        return np.asarray(err / jnp.sqrt(agent.curiosity.rew_rms.var + 1e-8))
-    mem = agent.curiosity.ltm
-    _, _, slots = _far_rule(trainer.cfg, agent, phi)
-    err = _errors_by_slot(trainer.curiosity.spec, mem, slots, x, phi)
-    return np.asarray(err / far.reward_std(mem, slots))
+    """[T] intrinsic reward the state's curiosity (seed 0) gives each observation of obs [T, *obs]:
+    prediction error / the reward std, under the state's observation statistics
+    (`Curiosity.probe_scores`: RND by its predictor and `rew_rms`; FAR by the module recall would
+    pick, i.e. the stored key most similar to the observation's features if that similarity is >=
+    psi, else env 0's active module, with that module's reward statistics)."""
+    cur, x, phi = _curiosity_inputs(trainer, state, obs)
+    return np.asarray(trainer.curiosity.probe_scores(cur, x, phi))
 
 
-def module_scores(trainer, state, obs: np.ndarray) -> dict[str, np.ndarray]:
-    """FAR: how every live module of the state's LTM (seed 0) scores obs [T, ...], beside the slot
-    `score_observations` picks for each observation. Returns `slots` [M] (live, ascending),
-    `created` [M] (the LTM clock when each was made), `samples` [M] (surprisal samples it has seen),
-    `scores` [M, T] (its error / its own reward std), `active` (env 0's active slot), `similarity`
-    [T] (the best stored key's cosine) and `chosen` [T] (the rule's slot)."""
-    import jax.numpy as jnp
-
-    from . import far
-
-    if trainer.cfg.method != "far":
+def module_scores(trainer, state, obs: np.ndarray, required: bool = True) -> dict[str, np.ndarray] | None:
+    """How every live module of the state's module memory (seed 0; FAR) scores obs [T, ...], beside
+    the slot `score_observations` picks for each observation (`Curiosity.probe_modules`). Returns
+    `slots` [M] (live, ascending), `created` [M] (the LTM clock when each was made), `samples` [M]
+    (surprisal samples it has seen), `scores` [M, T] (its error / its own reward std), `active`
+    (env 0's active slot), `similarity` [T] (the best stored key's cosine) and `chosen` [T] (the
+    rule's slot). A method without module memory: None, or with `required` a ConfigError."""
+    cur, x, phi = _curiosity_inputs(trainer, state, obs)
+    out = trainer.curiosity.probe_modules(cur, x, phi)
+    if out is None and required:
         raise ConfigError(f"a {trainer.cfg.method} run has no module memory (only far runs have).")
-    agent, x, phi = _curiosity_inputs(trainer, state, obs)
-    mem = agent.curiosity.ltm
-    sim, active, chosen = _far_rule(trainer.cfg, agent, phi)
-    slots = np.flatnonzero(np.asarray(mem.live))
-    scores = []
-    for k in slots.tolist():
-        every = jnp.full(chosen.shape, k, jnp.int32)
-        scores.append(np.asarray(_errors_by_slot(trainer.curiosity.spec, mem, every, x, phi) / far.reward_std(mem, every)))
-    return {"slots": slots, "created": np.asarray(mem.created)[slots], "samples": np.asarray(mem.count)[slots],
-            "scores": np.stack(scores), "active": int(active), "similarity": np.asarray(sim), "chosen": np.asarray(chosen)}
+    return out
 
 
 def _curiosity_inputs(trainer, state, obs: np.ndarray):
-    """Seed 0's agent state and the curiosity's normalized inputs and target features of obs."""
+    """Seed 0's curiosity state and the curiosity's normalized inputs and target features of obs."""
     import jax
     import jax.numpy as jnp
 
-    if trainer.cfg.method not in ("rnd", "far"):
-        raise ConfigError(f"a {trainer.cfg.method} run has no curiosity to probe (only rnd and far runs have).")
     agent = jax.tree.map(lambda x: x[0], state.agent)
     x, phi = trainer.curiosity.features(agent.target, agent.obs_rms, jnp.asarray(obs)[:, None])  # [T, 1, ...]
-    return agent, x[:, 0], phi[:, 0]
+    return agent.curiosity, x[:, 0], phi[:, 0]
 
 
-def _far_rule(cfg, agent, phi):
-    """The probe's FAR rule: (best key similarity [T], env 0's active slot, chosen slot [T]); the
-    best key's slot where its similarity is >= psi, else the active slot."""
-    import jax.numpy as jnp
-
-    from . import ltm as ltm_lib
-
-    sim, best = ltm_lib.best_key(agent.curiosity.ltm, phi)
-    active = agent.curiosity.far.slot[0]
-    return sim, active, jnp.where(sim >= cfg.far.psi, best, active).astype(jnp.int32)
+# --------------------------------------------------------------------------------------------
+# The checkpoint probe (`farc probe`, the paper's Fig. 4)
+# --------------------------------------------------------------------------------------------
 
 
-def _errors_by_slot(spec, mem, slots, x, phi):
-    """[T] error of sample t under module slots[t] (one gather per distinct slot)."""
-    import jax.numpy as jnp
-
-    from . import far
-
-    err = jnp.zeros(slots.shape, jnp.float32)
-    for k in np.unique(np.asarray(slots)).tolist():
-        e = far.prediction_errors(spec, mem, jnp.asarray([k], jnp.int32), x[:, None], phi[:, None])[:, 0]
-        err = jnp.where(slots == k, e, err)
-    return err
+def ratios(scores: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    """Each checkpoint's per-step score divided by the earliest checkpoint's (the paper's
+    normalization); steps where the earliest score is 0 give NaN."""
+    first = scores[min(scores)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return {f: np.where(first != 0, s / first, np.nan) for f, s in scores.items()}
 
 
-__all__ = ["RunCheckpoints", "heterogeneity", "kept_checkpoints", "module_scores", "random_frames", "score_observations"]
+def probe_ratios(probe: dict) -> dict[int, np.ndarray]:
+    """checkpoint frames -> per-step score / the earliest checkpoint's (`ratio_to_first` when the
+    file has it, else computed from the raw scores)."""
+    cks = probe.get("checkpoints", [])
+    if all("ratio_to_first" in c for c in cks):
+        return {int(c["frames"]): np.asarray(c["ratio_to_first"], np.float64) for c in cks}
+    return ratios({int(c["frames"]): np.asarray(c["intrinsic_reward"], np.float64) for c in cks}) if cks else {}
+
+
+def probe_run(run_dir: Path, steps: int, log=print) -> dict:
+    """The checkpoint probe of a run with kept checkpoints: a trajectory of `steps` steps by the
+    policy of the earliest one, scored by the curiosity of every one (`score_observations`), each
+    step divided by the earliest checkpoint's score; with module memory (FAR), the routing and every
+    live module's scores too (`module_scores`). Returns probe.json's content."""
+    from .run import saved_config
+
+    cfg, _ = saved_config(run_dir)
+    kept = kept_checkpoints(run_dir)
+    if not kept:
+        raise ConfigError(f"{run_dir} kept no checkpoints: train it with --checkpoint-keep-at FRAMES ...")
+    t0 = time.perf_counter()
+    scores, modules = {}, {}
+    with RunCheckpoints(run_dir) as ckpts:
+        obs = ckpts.trajectory(ckpts.state(kept[0]), steps)
+        log(f"probe: trajectory of {len(obs)} steps from the checkpoint at {kept[0]:,} frames ({time.perf_counter() - t0:.0f} s)")
+        for f in kept:
+            state = ckpts.state(f)
+            scores[f] = ckpts.score(state, obs)
+            log(f"probe: checkpoint at {f:,} frames scores it {float(np.mean(scores[f])):.4f} on average")
+            m = ckpts.modules(state, obs, required=False)
+            if m is not None:
+                modules[f] = m
+                each = ", ".join(f"{k}: {float(np.mean(v)):.4f}" for k, v in zip(m["slots"].tolist(), m["scores"]))
+                log(f"probe:   {float(np.mean(m['similarity'] >= cfg.far.psi)):.1%} of steps match a stored key (cosine >= psi), "
+                    f"the rest go to env 0's active slot {m['active']}; each live module's mean score: {each}")
+    rel = ratios(scores)
+    out = {
+        "game": cfg.env.game, "method": cfg.method, "seed": cfg.seed, "trajectory_frames": kept[0], "steps": len(obs),
+        "rule": "rnd: its predictor / sqrt(rew_rms.var + 1e-8); far: the module of the most similar stored key "
+                "if cosine >= psi, else env 0's active module, / that module's reward std",
+        "checkpoints": [{"frames": f, "intrinsic_reward": scores[f].tolist(), "ratio_to_first": rel[f].tolist(),
+                         "mean_ratio": float(np.nanmean(rel[f]))} for f in kept],
+    }
+    for c in out["checkpoints"]:
+        if c["frames"] in modules:
+            c.update(far_modules(modules[c["frames"]], scores[kept[0]], cfg.far.psi))
+    out["seconds"] = round(time.perf_counter() - t0, 1)
+    return out
+
+
+def far_modules(m: dict, first: np.ndarray, psi: float) -> dict:
+    """A FAR checkpoint's routing and modules for probe.json (`m`: `analysis.module_scores`): the
+    share of steps the rule sent by key (similarity >= psi), env 0's active slot, the steps per
+    chosen slot, and per live module its mean score and mean ratio to the earliest checkpoint's
+    rule score (`first`), the scale of `ratio_to_first`."""
+    chosen, counts = np.unique(m["chosen"], return_counts=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.where(first != 0, m["scores"] / first, np.nan)
+    return {
+        "routing": {"by_key": float(np.mean(m["similarity"] >= psi)), "active_slot": int(m["active"]),
+                    "median_similarity": float(np.median(m["similarity"])),
+                    "steps_per_slot": {str(int(k)): int(n) for k, n in zip(chosen, counts)}},
+        "modules": [{"slot": int(k), "created": int(c), "samples": float(n), "mean_intrinsic_reward": float(np.mean(s)),
+                     "mean_ratio_to_first": float(np.nanmean(r))}
+                    for k, c, n, s, r in zip(m["slots"], m["created"], m["samples"], m["scores"], rel)],
+    }
+
+
+__all__ = ["RunCheckpoints", "far_modules", "heterogeneity", "kept_checkpoints", "module_scores", "probe_ratios", "probe_run",
+           "random_frames", "ratios", "score_observations"]

@@ -4,7 +4,7 @@ counters) beside a small JSON record of the host loop (call and iteration counte
 Checkpoints are numbered by the jitted call after which they were taken; the newest two are kept.
 A save is written to a temporary folder and renamed when complete (orbax's atomic commit), so a crash
 during a save leaves the previous checkpoint intact; the unfinished folder is removed when the
-directory is next opened (`Checkpointer.removed` names them). A save that fails (a full disk, a
+directory is next opened by its writer (`Checkpointer.removed` names them). A save that fails (a full disk, a
 failing filesystem) raises `CheckpointWriteError`, an `OSError` with one sentence, at the next
 `save`, `wait` or `close`: saves run in orbax's background threads.
 """
@@ -24,10 +24,12 @@ import orbax.checkpoint as ocp
 
 
 class Checkpointer:
-    def __init__(self, directory: str | os.PathLike, max_to_keep: int | None = 2):
-        """`max_to_keep` None keeps every checkpoint."""
+    def __init__(self, directory: str | os.PathLike, max_to_keep: int | None = 2, writer: bool = False):
+        """`max_to_keep` None keeps every checkpoint. The run's `writer` (it holds the run's lock)
+        first removes the folders of saves that did not complete (`removed` names them); a reader
+        leaves them, since they may be a live run's save in flight."""
         self.directory = Path(directory).absolute()
-        self.removed = remove_unfinished(self.directory)
+        self.removed = remove_unfinished(self.directory) if writer else []
         self._saving: int | None = None
         self.manager = ocp.CheckpointManager(
             self.directory,

@@ -31,7 +31,7 @@ from flax import struct
 
 from . import counts, far, nets, rnd
 from . import ltm as ltm_lib
-from .config import TrainConfig
+from .config import ConfigError, TrainConfig
 from .stats import RunningMeanStd, normalize_intrinsic
 
 
@@ -72,6 +72,9 @@ class Curiosity(Protocol):
     """(new state, the `trainer.Metrics` fields it reports, e.g. predictor_loss)."""
     def update_obs_stats(self, obs_rms: RunningMeanStd, next_obs) -> RunningMeanStd: ...
     def summary(self, state, scored: Scored) -> dict: ...
+    # Probes of a checkpoint (`analysis`): `state` is one seed's curiosity state, x/phi [T, ...].
+    def probe_scores(self, state, x, phi) -> jax.Array: ...
+    def probe_modules(self, state, x, phi) -> dict | None: ...
     """`trainer.Metrics` fields of the method's state (n_modules, ...); the ones left out are NaN."""
 
 
@@ -121,6 +124,15 @@ class NoCuriosity:
 
     def summary(self, state, scored):
         return {}
+
+    def probe_scores(self, state, x, phi):
+        """[T] intrinsic reward the curiosity would give each sample (a probe's score)."""
+        raise ConfigError(f"a {self.cfg.method} run has no curiosity to probe (only rnd and far runs have).")
+
+    def probe_modules(self, state, x, phi):
+        """How every module of a module memory scores the samples (`analysis.module_scores`), or
+        None for a method without one."""
+        return None
 
 
 def predictor_spec(cfg: TrainConfig) -> ltm_lib.ModuleSpec:
@@ -248,6 +260,10 @@ class RNDCuriosity(_TargetCuriosity):
         (params, opt), losses = jax.lax.scan(step, (state.params, state.opt_state), (idx, keys))
         return state.replace(params=params, opt_state=opt), {"predictor_loss": jnp.mean(losses)}
 
+    def probe_scores(self, state, x, phi):
+        """Prediction error / sqrt(rew_rms.var + 1e-8): the policy's reward for the samples."""
+        return rnd.prediction_error(phi, self.spec.apply(state.params, x)) / jnp.sqrt(state.rew_rms.var + 1e-8)
+
     def summary(self, state, scored):
         zero = jnp.float32(0.0)
         return {"n_modules": jnp.float32(1.0), "fragmentations": zero, "recalls": zero}
@@ -318,6 +334,39 @@ class FARCuriosity(_TargetCuriosity):
     def summary(self, state, scored):
         counted = far.summary(state.ltm, scored.aux)
         return counted
+
+    def _probe_rule(self, state, phi):
+        """The probe's rule: (best key similarity [T], env 0's active slot, chosen slot [T]); the
+        best key's slot where its similarity is >= psi, else the active slot."""
+        sim, best = ltm_lib.best_key(state.ltm, phi)
+        active = state.far.slot[0]
+        return sim, active, jnp.where(sim >= self.cfg.far.psi, best, active).astype(jnp.int32)
+
+    def _errors_by_slot(self, mem, slots, x, phi):
+        """[T] error of sample t under module slots[t] (one gather per distinct slot)."""
+        err = jnp.zeros(slots.shape, jnp.float32)
+        for k in np.unique(np.asarray(slots)).tolist():
+            e = far.prediction_errors(self.spec, mem, jnp.asarray([k], jnp.int32), x[:, None], phi[:, None])[:, 0]
+            err = jnp.where(slots == k, e, err)
+        return err
+
+    def probe_scores(self, state, x, phi):
+        """The module recall would pick (the most similar stored key if its cosine is >= psi, else
+        env 0's active module) scores each sample, under that module's reward statistics."""
+        _, _, slots = self._probe_rule(state, phi)
+        return self._errors_by_slot(state.ltm, slots, x, phi) / far.reward_std(state.ltm, slots)
+
+    def probe_modules(self, state, x, phi):
+        mem = state.ltm
+        sim, active, chosen = self._probe_rule(state, phi)
+        slots = np.flatnonzero(np.asarray(mem.live))
+        scores = []
+        for k in slots.tolist():
+            every = jnp.full(chosen.shape, k, jnp.int32)
+            scores.append(np.asarray(self._errors_by_slot(mem, every, x, phi) / far.reward_std(mem, every)))
+        return {"slots": slots, "created": np.asarray(mem.created)[slots], "samples": np.asarray(mem.count)[slots],
+                "scores": np.stack(scores), "active": int(active), "similarity": np.asarray(sim),
+                "chosen": np.asarray(chosen)}
 
 
 @struct.dataclass

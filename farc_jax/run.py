@@ -10,27 +10,25 @@
   a phase-shift run's switches and probe sets (`shift.Phases`).
 
 Library code raises (`ConfigError` for bad input, `RunStopped` for a run that stopped on a
-non-finite loss, `RunWriteError` for a write under the run directory that failed: a full disk);
-only the commands turn errors into exit codes.
+non-finite loss, `RunWriteError` for a write under the run directory that failed: a full disk,
+`faults.py`); only the commands turn errors into exit codes.
 """
 
 from __future__ import annotations
 
-import errno
 import json
 import math
 import os
-import shutil
 import sys
 import threading
 import time
-import traceback
 from pathlib import Path
 
 import jax
 import numpy as np
 
 from . import envs
+from .faults import LibraryNoise, event, is_write_error, warn_low_space, write_failure
 from .config import ConfigError, TrainConfig, to_dict
 from .shift import Phases
 from .trainer import Metrics, Trainer, checkpoint_tree
@@ -51,158 +49,6 @@ class RunWriteError(RuntimeError):
     """A write under the run directory failed (a full disk, a read-only or failing filesystem). The
     message is one sentence; the traceback went to events.log where the disk allowed it. What was
     written before is kept: the metrics lines, the complete checkpoints."""
-
-
-WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO, errno.EFBIG}
-"""OS errors that mean a write failed, wherever they are raised."""
-
-
-def event(run_dir: Path, text: str) -> None:
-    """Append a timestamped line to the run's events.log."""
-    with open(run_dir / "events.log", "a") as f:
-        f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {text}\n")
-
-
-BENIGN_TRACEBACKS = ("RuntimeError: Event loop is closed",)
-"""Tracebacks that orbax's save threads print after a failed save (a late write callback finds its
-event loop closed): diverted from the terminal to events.log."""
-
-
-class _StderrFilter:
-    """A stand-in for sys.stderr that passes everything through except the tracebacks whose last line
-    is one of `BENIGN_TRACEBACKS`; those go to `sink` (events.log). Thread-safe: library threads
-    print through it."""
-
-    def __init__(self, real, sink):
-        self.real, self.sink = real, sink
-        self.block: list[str] | None = None
-        self.partial = ""
-        self.mutex = threading.Lock()
-
-    def write(self, text: str) -> int:
-        with self.mutex:
-            self.partial += text
-            *lines, self.partial = self.partial.split("\n")
-            for line in lines:
-                self._line(line + "\n")
-        return len(text)
-
-    def _line(self, line: str) -> None:
-        if self.block is None:
-            if line.startswith("Traceback (most recent call last):"):
-                self.block = [line]
-            else:
-                self.real.write(line)
-            return
-        self.block.append(line)
-        if not line[:1].isspace():  # the exception line ends the traceback
-            block, self.block = "".join(self.block), None
-            if line.strip() in BENIGN_TRACEBACKS:
-                self.sink(block)
-            else:
-                self.real.write(block)
-
-    def flush(self) -> None:
-        with self.mutex:
-            if self.partial and self.block is None:
-                self.real.write(self.partial)
-                self.partial = ""
-            self.real.flush()
-
-    def close_out(self) -> None:
-        """Write out whatever is held back (an unfinished block goes to the terminal)."""
-        with self.mutex:
-            rest = "".join(self.block or ()) + self.partial
-            self.block, self.partial = None, ""
-            if rest:
-                self.real.write(rest)
-
-    def __getattr__(self, name):
-        return getattr(self.real, name)
-
-
-class _LibraryNoise:
-    """While a run trains, orbax's noise about a failed background save goes to the run's events.log,
-    not the terminal (the run raises its own one-sentence error): the warnings and errors it logs
-    through absl (each save thread logs its traceback) and the tracebacks its threads print
-    (`_StderrFilter`)."""
-
-    def __init__(self, run_dir: Path):
-        import logging
-
-        self.run_dir = run_dir
-        self.logger = logging.getLogger("absl")
-        self.handler = logging.FileHandler(run_dir / "events.log", delay=True)
-        self.handler.setLevel(logging.WARNING)
-        self.handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s: %(message)s",
-                                                    "%Y-%m-%dT%H:%M:%S"))
-        self.handler.handleError = lambda record: None  # a full disk must not print from here either
-        self.propagate = self.logger.propagate
-        self.stderr = None
-
-    def _to_events(self, text: str) -> None:
-        try:
-            event(self.run_dir, "a library thread printed:\n" + text)
-        except OSError:
-            pass
-
-    def __enter__(self):
-        self.logger.addHandler(self.handler)
-        self.logger.propagate = False
-        self.stderr = sys.stderr
-        sys.stderr = _StderrFilter(sys.stderr, self._to_events)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        filt, sys.stderr = sys.stderr, self.stderr
-        if isinstance(filt, _StderrFilter):
-            filt.close_out()
-        self.logger.removeHandler(self.handler)
-        self.logger.propagate = self.propagate
-        try:
-            self.handler.close()
-        except OSError:
-            pass
-
-
-def _is_write_error(e: BaseException, run_dir: Path) -> bool:
-    from .checkpoint import CheckpointWriteError
-
-    if isinstance(e, CheckpointWriteError) or (isinstance(e, OSError) and e.errno in WRITE_ERRNOS):
-        return True
-    name = getattr(e, "filename", None)
-    return isinstance(e, OSError) and name is not None and Path(name).absolute().is_relative_to(run_dir.absolute())
-
-
-def _write_failure(run_dir: Path, e: BaseException) -> str:
-    """The one sentence for a failed write, after removing the failed save's unfinished folder (the
-    run's checkpointers are closed by now; it frees the room the traceback needs) and trying to put
-    the traceback in events.log."""
-    from .checkpoint import os_reason, remove_unfinished
-    from .log import read_jsonl
-
-    try:
-        free = f"{shutil.disk_usage(run_dir).free / 2**20:.1f} MiB free"
-    except OSError:
-        free = "free space unknown"
-    removed = [f"{d}/{name}" for d in ("checkpoints", "kept") for name in remove_unfinished(run_dir / d)]
-    try:
-        with open(run_dir / "events.log", "a") as f:
-            f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} write failed: {e}\n"
-                    + "".join(traceback.format_exception(e))
-                    + "".join(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} removed {r}: a save that did not complete\n"
-                              for r in removed))
-        where = "the traceback is in events.log"
-    except OSError:
-        where = "the traceback could not be written to events.log either"
-    rows = read_jsonl(run_dir / "metrics.jsonl") if (run_dir / "metrics.jsonl").exists() else []
-    ckpts = sorted(int(p.name) for p in (run_dir / "checkpoints").glob("*") if p.name.isdigit())
-    kept = (f"metrics to iteration {rows[-1].get('iteration')}" if rows else "no metrics line") + ", " + (
-        f"checkpoint{'s' if len(ckpts) > 1 else ''} {', '.join(map(str, ckpts))}" if ckpts else "no checkpoint")
-    what = str(e).rstrip(".") if type(e).__name__ == "CheckpointWriteError" else (
-        f"{getattr(e, 'filename', None) or run_dir} could not be written: {os_reason(e)}")
-    return (f"{what} ({free}). What was written before is kept ({kept}); {where}. "
-            f"Free space and continue with --resume {run_dir}.")
 
 
 def run_name(cfg: TrainConfig) -> str:
@@ -504,27 +350,6 @@ def _tensorboard(path: Path) -> TensorBoardSink | None:
         return None
 
 
-METRIC_LINE_BYTES = 4096
-"""A generous size of one metrics line and seed in metrics.jsonl and tb/ together (FAR's is ~1.5 kB)."""
-
-
-def _warn_low_space(run_dir: Path, state, copies: int, lines: int, log) -> None:
-    """Say so (stdout and events.log) when the disk under the run directory has less room than
-    `copies` checkpoints of `state` (the kept ones and one being written, sized by the state's bytes)
-    plus the `lines` metric lines still to come."""
-    size = sum(int(np.asarray(x).nbytes) for x in jax.tree.leaves(checkpoint_tree(state)))
-    need = copies * size + lines * METRIC_LINE_BYTES
-    free = shutil.disk_usage(run_dir).free
-    if free < need:
-        text = (f"warning: {free / 2**20:.1f} MiB free under {run_dir}, less than the {need / 2**20:.1f} MiB this run "
-                f"may need ({copies} checkpoints of {size / 2**20:.1f} MiB and its metrics): it may run out of space.")
-        log(text)
-        try:
-            event(run_dir, text)
-        except OSError:
-            pass
-
-
 # --------------------------------------------------------------------------------------------
 # The run loop
 # --------------------------------------------------------------------------------------------
@@ -551,12 +376,12 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
     lock = RunLock(run_dir)
     took_over = lock.acquire()  # one writer per run directory, before anything reads or compiles (lock.py)
     try:
-        with _LibraryNoise(run_dir):
+        with LibraryNoise(run_dir):
             return _train(cfg, run_dir, took_over, preset_name, resume, stop_after_calls, progress, log, heartbeat_s)
     except OSError as e:  # checkpoint.CheckpointWriteError is one
-        if not _is_write_error(e, run_dir):
+        if not is_write_error(e, run_dir):
             raise
-        raise RunWriteError(_write_failure(run_dir, e)) from e
+        raise RunWriteError(write_failure(run_dir, e)) from e
     finally:
         lock.release()
 
@@ -572,11 +397,11 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
         raise ConfigError(f"run directory {run_dir} already holds a run; pass --resume {run_dir} or pick --name.")
     if resume:
         check_resumable(run_dir, cfg)
-    ckpt = checkpoint.Checkpointer(run_dir / "checkpoints")
+    ckpt = checkpoint.Checkpointer(run_dir / "checkpoints", writer=True)
     if resume and ckpt.latest() is None:
         ckpt.close()
         raise ConfigError(f"cannot resume {run_dir}: it has no checkpoint.")
-    kept = checkpoint.Checkpointer(run_dir / "kept", max_to_keep=None) if cfg.checkpoint_keep_at else None
+    kept = checkpoint.Checkpointer(run_dir / "kept", max_to_keep=None, writer=True) if cfg.checkpoint_keep_at else None
     save_config(run_dir, cfg, {"preset": preset_name})
     if took_over:
         log(took_over)
@@ -620,7 +445,7 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
         log(f"resumed {run_dir} from the checkpoint at iteration {last_iter} (call {start_call}); "
             "envpool state cannot be saved, so the envs restarted from fresh resets.")
         event(run_dir, f"resumed at iteration {last_iter}: envs restarted")
-    _warn_low_space(run_dir, state, 1 + 2 + (1 if kept is not None else 0),
+    warn_low_space(run_dir, checkpoint_tree(state), 1 + 2 + (1 if kept is not None else 0),
                     cfg.num_seeds * ((trainer.num_calls - start_call) // cfg.log_every + 1), log)
 
     def on_hang(message: str) -> None:
@@ -710,6 +535,6 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
             raise failed[0]
 
 
-__all__ = ["ABSENT_MEANS", "HANG_EXIT", "RESUMABLE_CHANGES", "WRITE_ERRNOS", "Watchdog", "MetricAccumulator", "RunStopped",
-           "RunWriteError", "check_resumable", "event", "config_change", "run_name",
+__all__ = ["ABSENT_MEANS", "HANG_EXIT", "RESUMABLE_CHANGES", "Watchdog", "MetricAccumulator", "RunStopped",
+           "RunWriteError", "check_resumable", "config_change", "run_name",
            "run_path", "saved_config", "status", "train"]

@@ -11,8 +11,11 @@ from farc_jax import analysis, run
 from farc_jax.checkpoint import Checkpointer
 from farc_jax.commands import heterogeneity as het_cmd
 from farc_jax.commands import probe as probe_cmd
-from farc_jax.commands.report import probe_ratios, read_heterogeneity_csv
+from farc_jax.analysis import far_modules, probe_ratios, ratios
+from farc_jax.report.tables import read_heterogeneity_csv
 from farc_jax.config import preset, replace, to_dict
+
+pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
 
 
 def test_heterogeneity_of_random_frames_equals_numpy():
@@ -50,7 +53,7 @@ def test_spearman_by_hand():
 
 def test_probe_ratios_by_hand():
     scores = {100: np.array([2.0, 4.0, 0.0]), 300: np.array([1.0, 8.0, 5.0])}
-    r = probe_cmd.ratios(scores)
+    r = ratios(scores)
     np.testing.assert_allclose(r[100][:2], [1.0, 1.0])
     np.testing.assert_allclose(r[300][:2], [0.5, 2.0])
     assert np.isnan(r[300][2]) and np.isnan(r[100][2])  # the earliest score is 0 there
@@ -64,7 +67,7 @@ def test_far_probe_modules_by_hand():
          "scores": np.array([[1.0, 2.0, 6.0, 4.0], [3.0, 1.0, 3.0, 2.0]]), "active": 3,
          "similarity": np.array([0.995, 0.2, 0.4, 0.999]), "chosen": np.array([0, 3, 3, 0])}
     first = np.array([2.0, 1.0, 3.0, 0.0])
-    out = probe_cmd.far_modules(m, first, psi=0.99)
+    out = far_modules(m, first, psi=0.99)
     r = out["routing"]
     assert r["by_key"] == 0.5 and r["active_slot"] == 3 and r["steps_per_slot"] == {"0": 2, "3": 2}
     assert r["median_similarity"] == pytest.approx(0.6975)

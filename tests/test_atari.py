@@ -7,6 +7,8 @@ import pytest
 from farc_jax.config import ConfigError, EnvConfig
 from farc_jax.envs import atari
 
+pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
+
 
 def test_unknown_game_stops_with_one_sentence():
     with pytest.raises(ConfigError, match="unknown Atari game 'Riverrad'.*Riverraid"):

@@ -7,6 +7,8 @@ import pytest
 
 from farc_jax.commands import bench
 
+pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
+
 
 def _rounds():
     # Round 2 runs on a loaded machine: every method is slower, the ratios stay.

@@ -10,6 +10,8 @@ import pytest
 
 from farc_jax.checkpoint import CheckpointDamaged, CheckpointMismatch, Checkpointer
 
+pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
+
 
 def _tree(v):
     return {"a": jnp.arange(1000.0) + v, "b": jnp.full((3, 4), v)}

@@ -135,6 +135,7 @@ def test_command_line_report(capsys):
     assert "power of two" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_command_line_report_on_a_runs_policy(tmp_path, capsys):
     """`--run`: the views every env of a MiniGrid run's seed 0 sees under its checkpoint's policy."""
     import json

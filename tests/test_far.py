@@ -256,6 +256,7 @@ def _train_reference(spec, l, slots, inputs, targets, mask):
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("slots", [[0, 1, 0, 2], [3, 3, 3, 3], [0, 1, 2, 3]])
 def test_train_modules_pools_gradients_per_slot(slots):
     spec = CLIPPED
@@ -411,6 +412,7 @@ def test_every_env_fragments_in_the_same_step():
     assert len({after[i].tobytes() for i in range(1, N + 1)}) == N  # distinct random inits
 
 
+@pytest.mark.slow
 def test_decide_and_train_vmap_over_seeds_like_separate_calls():
     """Seeds packed with vmap (as the trainer does) give the same results as one call per seed."""
     cfg = dataclasses.replace(CONFIGS[0], capacity=6)
@@ -456,6 +458,7 @@ def _room_rollout(rng, protos, T, N):
     return jnp.asarray(x), jnp.asarray(y)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("cap", [1, 0])
 def test_score_and_decide_and_train_segments_equal_the_reference(cap):
     """cap 1: the later pass unrolled behind a cond; cap 0 (unlimited events): the while loop over
@@ -509,6 +512,7 @@ def test_score_and_decide_and_train_segments_equal_the_reference(cap):
         assert seen["two segments"] > 0, seen
 
 
+@pytest.mark.slow
 def test_without_events_both_rules_agree_and_the_new_module_trains_only_under_the_new_rule():
     N, T = 3, 8
     rng = np.random.default_rng(5)

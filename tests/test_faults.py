@@ -13,9 +13,11 @@ from pathlib import Path
 
 import pytest
 
-from farc_jax import run
+from farc_jax import faults, run
 from farc_jax.config import preset, replace
 from farc_jax.log import read_jsonl
+
+pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
 
 CALL_FRAMES = 8 * 4 * 4  # the test preset's frames per jitted call
 CALLS = 6
@@ -169,8 +171,8 @@ def test_a_full_disk_ends_in_one_sentence_and_keeps_what_was_written(small_disk)
 
 
 def test_an_unfinished_save_left_by_a_crash_is_removed_at_the_next_start(tmp_path):
-    """A process that died during a save leaves `N.orbax-checkpoint-tmp`: opening the checkpoint
-    folder again removes it and names it (`run.train` writes the name to events.log); the complete
+    """A process that died during a save leaves `N.orbax-checkpoint-tmp`: the run's next writer
+    removes it when it opens the checkpoint folder and names it (`run.train` writes the name to events.log); the complete
     checkpoints are untouched."""
     from farc_jax import checkpoint
 
@@ -178,7 +180,10 @@ def test_an_unfinished_save_left_by_a_crash_is_removed_at_the_next_start(tmp_pat
     (d / "checkpoints" / "7.orbax-checkpoint-tmp" / "state").mkdir(parents=True)
     (d / "checkpoints" / "7.orbax-checkpoint-tmp" / "state" / "x").write_bytes(b"half")
     (d / "checkpoints" / "6").mkdir()
-    c = checkpoint.Checkpointer(d / "checkpoints")
+    reader = checkpoint.Checkpointer(d / "checkpoints")  # a reader leaves it: it may be a live save
+    assert reader.removed == [] and (d / "checkpoints" / "7.orbax-checkpoint-tmp").exists()
+    reader.close()
+    c = checkpoint.Checkpointer(d / "checkpoints", writer=True)
     assert c.removed == ["7.orbax-checkpoint-tmp"]
     c.close()
     assert sorted(p.name for p in (d / "checkpoints").iterdir()) == ["6"]
@@ -190,7 +195,7 @@ def test_the_stderr_filter_diverts_only_orbax_s_closed_loop_tracebacks():
     import io
 
     real, diverted = io.StringIO(), []
-    f = run._StderrFilter(real, diverted.append)
+    f = faults.StderrFilter(real, diverted.append)
     benign = "Traceback (most recent call last):\n  File \"x.py\", line 1, in f\n    g()\nRuntimeError: Event loop is closed\n"
     other = "Traceback (most recent call last):\n  File \"y.py\", line 2, in h\nValueError: bad\n"
     f.write("a warning\n")

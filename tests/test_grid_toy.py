@@ -9,6 +9,8 @@ from farc_jax.config import ToyConfig
 from farc_jax.envs import grid_toy
 from farc_jax.commands.toy import binned_curve, run_experiment
 
+pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
+
 SIZE, START = 10, (5, 5)
 START_CELL = START[0] * SIZE + START[1]
 

@@ -81,6 +81,7 @@ def test_fresh_modules_draw_distinct_inits_and_reset_statistics():
     np.testing.assert_array_equal(np.asarray(adam_count), [0, 0, 0, 0])
 
 
+@pytest.mark.slow
 def test_fresh_copies_behind_a_condition_and_after_reads_change_no_value():
     """The pieces that keep the LTM out of conditionals: with `draw` False the copies are zeros and
     a write with no `ok` changes nothing; with `draw` True they are `fresh_modules`' own draw; and
@@ -120,6 +121,7 @@ def test_best_key_equals_numpy():
     assert np.isneginf(np.asarray(best)).all() and (np.asarray(slot) == 6).all()
 
 
+@pytest.mark.slow
 def test_bf16_storage_halves_memory_and_rounds_without_bias():
     spec16 = L.mlp_spec(5, 8, 4, 1e-2, storage_dtype="bfloat16")
     l32 = jax.eval_shape(lambda: L.init(SPEC, jax.random.PRNGKey(0), 10, 3))

@@ -8,6 +8,8 @@ import pytest
 from farc_jax.config import ConfigError
 from farc_jax.envs import envpool_minigrid as mg
 
+pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
+
 DONE = 6  # MiniGrid's "done" action: a no-op in MultiRoom
 
 

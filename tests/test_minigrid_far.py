@@ -8,9 +8,12 @@ import json
 import numpy as np
 import pytest
 
+from farc_jax import experiment
 from farc_jax.commands import minigrid, minigrid_far
-from farc_jax.commands.report import iqm
+from farc_jax.report.stats import iqm
 from farc_jax.config import ConfigError
+
+pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
 
 
 def _line(seed, step, ret, eps, first, **kw):
@@ -76,14 +79,14 @@ def test_gate_windows_sum_each_window_over_seeds():
 
 def test_bad_arguments_stop_with_one_sentence():
     with pytest.raises(ConfigError, match="--methods"):
-        minigrid_far.configurations(minigrid_far.MinigridFarArgs(methods=("rnd", "count")))
+        experiment.configurations(("rnd", "count"), ())
     with pytest.raises(ConfigError, match="key=value"):
-        minigrid.parse_set(("ppo.ent_coef",))
+        experiment.parse_set(("ppo.ent_coef",))
     with pytest.raises(ConfigError, match="no field"):
         minigrid_far.run_config(minigrid_far.MinigridFarArgs(set=("ppo.entcoef=0.1",)), "rnd", None)
-    assert minigrid.parse_set(("ppo.int_episodic=true", "ppo.policy=grid-lstm", "far.rho=5")) == [
+    assert experiment.parse_set(("ppo.int_episodic=true", "ppo.policy=grid-lstm", "far.rho=5")) == [
         ("ppo.int_episodic", True), ("ppo.policy", "grid-lstm"), ("far.rho", 5)]
-    names = [c[0] for c in minigrid_far.configurations(minigrid_far.MinigridFarArgs(methods=("rnd", "far"), rhos=(5.0, 20)))]
+    names = [c[0] for c in experiment.configurations(("rnd", "far"), (5.0, 20))]
     assert names == ["rnd", "far", "far_rho5", "far_rho20"]
     coloured = minigrid_far.MinigridFarArgs(room_colours=True)
     assert minigrid_far.run_config(coloured, "far", 5.0).env.room_colours

@@ -13,6 +13,8 @@ from farc_jax import curiosity, trainer
 from farc_jax.commands import minigrid
 from farc_jax.config import ConfigError, preset, replace
 
+pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
+
 
 def _cfg(**kw):
     return replace(preset("minigrid-test"), **kw)

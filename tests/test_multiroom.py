@@ -9,6 +9,8 @@ from farc_jax.config import ConfigError
 from farc_jax.envs import envpool_minigrid as mg
 from farc_jax.envs import multiroom as mr
 
+pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
+
 # Random actions with forward and toggle favoured, so that doors get opened and rooms crossed.
 ACTION_P = [0.15, 0.15, 0.4, 0.05, 0.05, 0.15, 0.05]
 

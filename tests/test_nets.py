@@ -16,6 +16,7 @@ from farc_jax import nets
 # ----------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("h, c, o, k, s", [(84, 4, 16, 8, 4), (20, 16, 32, 4, 2), (9, 8, 8, 3, 1)])
 def test_patch_conv_equals_flax_conv(h, c, o, k, s):
     import flax.linen as nn
@@ -34,6 +35,7 @@ def test_patch_conv_equals_flax_conv(h, c, o, k, s):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_patch_conv_accelerator_path_gives_the_same_result(monkeypatch):
     from farc_jax.nets import PatchConv
 
@@ -45,6 +47,7 @@ def test_patch_conv_accelerator_path_gives_the_same_result(monkeypatch):
     np.testing.assert_allclose(conv.apply(params, x), y_cpu, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["cnn", "lstm"])
 def test_policy_on_update_inputs_equals_policy_on_frames(kind):
     """The PPO update gives the Atari policies their first layer's patches (`nets.update_inputs`):
@@ -78,6 +81,7 @@ def test_update_inputs_leave_other_observations_and_accelerators_alone(monkeypat
     assert nets.update_inputs("cnn", frames) is frames
 
 
+@pytest.mark.slow
 def test_patch_matmul_gradients_equal_autodiff_of_the_product():
     p = jax.random.normal(jax.random.PRNGKey(0), (2, 7, 5, 12))
     w = jax.random.normal(jax.random.PRNGKey(1), (12, 3))
@@ -122,6 +126,7 @@ class _ConvTarget(nn.Module):
         return nn.Dense(self.width)(_ConvTorso(self.channels)(x))
 
 
+@pytest.mark.slow
 def test_rnd_nets_equal_the_same_nets_with_flax_convolutions():
     """AtariPredictor and AtariTarget (PatchConv on the CPU) compute what the same architecture built
     from `nn.Conv` computes with the same parameters."""
@@ -134,6 +139,7 @@ def test_rnd_nets_equal_the_same_nets_with_flax_convolutions():
         np.testing.assert_allclose(ours.apply({"params": q}, x), ref.apply({"params": p}, x), rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.slow
 def test_grid_lstm_policy_resets_at_episode_starts_and_steps_like_a_sequence():
     """`grid-lstm` over a sequence equals stepping it one observation at a time (the rollout's
     calls), and where `first` is set its output equals a fresh start from a zero carry."""

@@ -110,6 +110,7 @@ def test_update_keeps_whole_envs_with_their_carry():
     assert float(new["w"][0]) > float(new["w"][1])
 
 
+@pytest.mark.slow
 def test_update_on_first_layer_patches_equals_update_on_frames():
     """The trainer gives the update `nets.update_inputs(policy, frames)` (the first layer's patches
     of the whole rollout): whole epochs of minibatches then reach the same params as on frames."""

@@ -9,17 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from farc_jax.commands import report
-from farc_jax.commands.probe import far_modules
-from farc_jax.commands.report import (
-    final_score,
-    heterogeneity,
-    human_normalized,
-    iqm,
-    load_reference,
-    relative_improvement,
-    stratified_bootstrap_ci,
-)
+from farc_jax.analysis import far_modules, heterogeneity
+from farc_jax.commands import report as report_cmd
+from farc_jax.report.figures import normalized_by_mean
+from farc_jax.report.reference import load_reference
+from farc_jax.report.runs import PROBE_FILE, episodes_per_line, final_score, load_runs, save_probe, save_trajectory
+from farc_jax.report.stats import human_normalized, iqm, relative_improvement, signs_differ, stratified_bootstrap_ci
+from farc_jax.report.tables import compute
 
 
 def test_iqm_is_the_hand_computed_trimmed_mean():
@@ -59,7 +55,7 @@ def test_relative_improvement_sign_rule():
     assert math.isnan(relative_improvement(5.0, 0.0))
     # Mixed signs: the formula as written (the report flags these games).
     assert relative_improvement(5.0, -5.0) == pytest.approx(-2.0)
-    assert report.signs_differ(5.0, -5.0) and not report.signs_differ(-1.0, -4.1)
+    assert signs_differ(5.0, -5.0) and not signs_differ(-1.0, -4.1)
 
 
 def test_heterogeneity_of_a_synthetic_trajectory():
@@ -87,7 +83,7 @@ def test_final_score_uses_the_last_100_episodes():
     assert final_score(rows, last_episodes=10) == pytest.approx(3.0)
     # Without an `episodes` field each line with a return is one episode.
     bare = [{"episodic_return": r["episodic_return"]} for r in rows]
-    assert report.episodes_per_line(bare) == [1, 0, 1, 1]
+    assert episodes_per_line(bare) == [1, 0, 1, 1]
     assert final_score(bare) == pytest.approx(2.0)
     # Fewer than 100 episodes: all of them.
     assert final_score(rows[:1]) == 1.0
@@ -150,11 +146,11 @@ def runs_dir(tmp_path):
     # A trajectory for Pong (heterogeneity 2.5) and a probe file for Pong FAR.
     frames = np.zeros((4, 84, 84), np.uint8)
     frames[1::2, :42, :] = 10
-    report.save_trajectory(root / "Pong_far_s0-1", frames, frames_trained=4096)
-    report.save_probe(root / "Pong_far_s0-1", "Pong", "far", 0, 20_000_000,
+    save_trajectory(root / "Pong_far_s0-1", frames, frames_trained=4096)
+    save_probe(root / "Pong_far_s0-1", "Pong", "far", 0, 20_000_000,
                       {f: [1.0 / (i + 1)] * 10 for i, f in enumerate([20_000_000, 60_000_000, 100_000_000])})
     # FAR's routing and modules (as `farc probe` adds them) on the 60M checkpoint.
-    path = root / "Pong_far_s0-1" / report.PROBE_FILE
+    path = root / "Pong_far_s0-1" / PROBE_FILE
     probe = json.loads(path.read_text())
     probe["checkpoints"][1].update(far_modules(
         {"slots": np.array([0, 2]), "created": np.array([0, 9]), "samples": np.array([10.0, 5.0]),
@@ -173,7 +169,7 @@ def runs_dir(tmp_path):
 
 
 def test_report_from_synthetic_runs(runs_dir):
-    assert report.main([str(runs_dir), "--bootstrap", "300"]) == 0
+    assert report_cmd.main([str(runs_dir), "--bootstrap", "300"]) == 0
     out = runs_dir / "report"
     md = (out / "report.md").read_text()
     for png in ("learning_curves.png", "first_obs_intrinsic.png", "iqm.png", "fragments_vs_heterogeneity.png", "checkpoint_probe.png",
@@ -182,9 +178,9 @@ def test_report_from_synthetic_runs(runs_dir):
         assert f"]({png})" in md
 
     refs = load_reference()
-    runs = report.load_runs(runs_dir)
+    runs = load_runs(runs_dir)
     assert len(runs) == 12 + 8  # 6 main dirs x 2 seeds + 4 sensitivity dirs x 2 seeds; _sweep skipped
-    rep = report.compute(runs, refs, reps=300)
+    rep = compute(runs, refs, reps=300)
     # Final scores are the last lines' returns (the -1000 episodes are more than 100 episodes ago).
     for key, finals in SCORES.items():
         assert rep.scores[key] == pytest.approx(finals), key
@@ -233,7 +229,7 @@ def test_report_from_synthetic_runs(runs_dir):
 
 
 def test_report_rejects_an_empty_folder(tmp_path, capsys):
-    assert report.main([str(tmp_path)]) == 2
+    assert report_cmd.main([str(tmp_path)]) == 2
     assert "no run directories" in capsys.readouterr().err
 
 
@@ -243,7 +239,7 @@ def test_a_run_without_metric_lines_is_listed(tmp_path):
     (d / "config.json").write_text(json.dumps({"method": "far", "env": {"game": "Pong"}, "seed": 0, "num_seeds": 2, "total_frames": 2048}))
     (d / "metrics.jsonl").write_text("")
     write_run(tmp_path / "runs", "Pong_rnd_s0", "Pong", "rnd", [1.0])
-    assert report.main([str(tmp_path / "runs"), "--bootstrap", "50"]) == 0
+    assert report_cmd.main([str(tmp_path / "runs"), "--bootstrap", "50"]) == 0
     md = (tmp_path / "runs" / "report" / "report.md").read_text()
     assert "| Pong_far_s0-1 | 1 | Pong | FARCuriosity | rho=10 psi=0.99 | – / 2048 | 0 | no |" in md
     assert "| Pong | 5120 | 1.0 ± 0.0 | 20.5 | – | 20.6 |" in md
@@ -252,8 +248,8 @@ def test_a_run_without_metric_lines_is_listed(tmp_path):
 
 
 def test_first_obs_normalization_by_its_mean():
-    np.testing.assert_allclose(report.normalized_by_mean(np.array([1.0, 2.0, 3.0])), [0.5, 1.0, 1.5])
-    assert np.isnan(report.normalized_by_mean(np.zeros(3))).all()
+    np.testing.assert_allclose(normalized_by_mean(np.array([1.0, 2.0, 3.0])), [0.5, 1.0, 1.5])
+    assert np.isnan(normalized_by_mean(np.zeros(3))).all()
 
 
 def test_heterogeneity_csv_fills_games_without_a_trajectory(runs_dir, tmp_path):
@@ -262,6 +258,6 @@ def test_heterogeneity_csv_fills_games_without_a_trajectory(runs_dir, tmp_path):
                         "Pong,random,uniform random,100,raw,9.0,2.2\n"
                         "Breakout,random,uniform random,100,raw,3.0,9.5\n"
                         "Breakout,checkpoint,runs/x,100,84,4.0,9.5\n")
-    rep = report.compute(report.load_runs(runs_dir), load_reference(), reps=50, heterogeneity_csv=csv_path)
+    rep = compute(load_runs(runs_dir), load_reference(), reps=50, heterogeneity_csv=csv_path)
     assert rep.heterogeneity["Pong"] == (pytest.approx(2.5), 1)  # its trajectory.npz wins
     assert rep.heterogeneity["Breakout"] == (4.0, 1)  # the checkpoint policy's row before the random one

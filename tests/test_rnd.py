@@ -15,6 +15,7 @@ def test_mlp_shapes():
     assert t.apply(p, x).shape == (5, 8)
 
 
+@pytest.mark.slow
 def test_atari_target_and_predictor_shapes_and_param_count():
     x = jnp.zeros((2, 84, 84, 1))
     target, pred = nets.AtariTarget(), nets.AtariPredictor()
@@ -138,6 +139,7 @@ def test_rnd_subset_gradient_equals_masked_full_batch_gradient():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_rnd_learn_equals_masked_full_batch_updates():
     """RNDCuriosity.learn (epochs x minibatches, subset gathers) against a plain loop of Adam steps on
     the masked full-batch loss, with the same env permutations and the same selected samples."""

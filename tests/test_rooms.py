@@ -5,6 +5,9 @@ import json
 import numpy as np
 
 from farc_jax.commands import rooms
+import pytest
+
+pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
 
 
 def test_purity_nmi_by_hand():

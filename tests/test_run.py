@@ -11,6 +11,8 @@ from farc_jax.commands import train as train_cmd
 from farc_jax.config import ConfigError, preset, replace, to_dict
 from farc_jax.log import read_jsonl
 
+pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
+
 
 def _cfg(method, **kw):
     return replace(preset("test"), method=method, **kw)

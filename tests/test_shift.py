@@ -17,6 +17,8 @@ from farc_jax.commands import shift as shift_cmd
 from farc_jax.config import ConfigError, preset, replace
 from farc_jax.log import read_jsonl
 
+pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
+
 TINY = ("env.num_envs=4", "rollout_len=8", "iters_per_call=1", "log_every=1", "checkpoint_every=1", "ppo.hidden=16",
         "ppo.num_minibatches=2", "ppo.num_epochs=1", "ppo.int_adv_coef=0.2", "rnd.width=16", "rnd.init_norm_rollouts=1",
         "far.capacity=10", "far.rho=1.0", "far.psi=0.5", "far.cos_skip=1.0", "far.warmup=4")

@@ -8,8 +8,12 @@ from pathlib import Path
 
 import pytest
 
-from farc_jax.commands import sweep
-from farc_jax.commands.sweep import SpecError, expand, load_spec, run_local, run_submitit, summarize
+from farc_jax import sweep
+from farc_jax.commands import sweep as sweep_cmd
+from farc_jax.sweep import SpecError, expand, load_spec, run_local, run_submitit, summarize
+from farc_jax.sweep.spec import _flag, _seed_chunks
+
+pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
 
 SWEEPS = Path(__file__).resolve().parents[1] / "experiments" / "sweeps"
 
@@ -60,7 +64,7 @@ def test_paper_main_has_144_runs_with_unique_stable_names():
 
 
 def test_dry_run_lists_every_run(capsys):
-    assert sweep.main([str(SWEEPS / "paper_main.toml"), "--dry-run", "--gpus", "none"]) == 0
+    assert sweep_cmd.main([str(SWEEPS / "paper_main.toml"), "--dry-run", "--gpus", "none"]) == 0
     lines = [l for l in capsys.readouterr().out.splitlines() if "\t[" in l]
     assert len(lines) == 144
     assert all("farc_jax.cli train" in l and "--name" in l for l in lines)
@@ -89,15 +93,15 @@ def test_grid_tags_duplicates_and_flags():
     assert args[args.index("--far.rho") + 1] == "5"
     assert args[args.index("--far.psi") + 1] == "0.99"
     assert args[args.index("--seed") + 1] == "1"
-    assert sweep._flag("env.episodic_life", False) == ["--env.no-episodic-life"]
-    assert sweep._flag("ppo.int_episodic", True) == ["--ppo.int-episodic"]
-    assert sweep._flag("rnd.channels", [4, 8, 8]) == ["--rnd.channels", "4", "8", "8"]
+    assert _flag("env.episodic_life", False) == ["--env.no-episodic-life"]
+    assert _flag("ppo.int_episodic", True) == ["--ppo.int-episodic"]
+    assert _flag("rnd.channels", [4, 8, 8]) == ["--rnd.channels", "4", "8", "8"]
 
 
 def test_seed_packing(tmp_path):
-    assert sweep._seed_chunks([0, 1, 2, 5], True) == [(0, 1, 2), (5,)]
-    assert sweep._seed_chunks([0, 1, 2, 3], 2) == [(0, 1), (2, 3)]
-    assert sweep._seed_chunks([2, 0, 1], False) == [(0,), (1,), (2,)]
+    assert _seed_chunks([0, 1, 2, 5], True) == [(0, 1, 2), (5,)]
+    assert _seed_chunks([0, 1, 2, 3], 2) == [(0, 1), (2, 3)]
+    assert _seed_chunks([2, 0, 1], False) == [(0,), (1,), (2,)]
     spec = small_spec(tmp_path, seeds=[0, 1, 2], pack_seeds=True)
     assert [r.name for r in spec.runs][:2] == ["Pong_rnd_s0-2", "Pong_far_s0-2"]
     args = spec.runs[0].train_args()
@@ -197,14 +201,14 @@ def test_command_line_runs_a_spec_file(tmp_path, capsys):
         f'run_dir = "{tmp_path / "runs"}"\n[overrides]\ntotal_frames = 256\n"env.episodic_life" = false\n'
     )
     cmd = ["--command", " ".join(__import__("shlex").quote(c) for c in FAKE), "--gpus", "none"]
-    assert sweep.main([str(spec), *cmd]) == 1  # Breakout fails
+    assert sweep_cmd.main([str(spec), *cmd]) == 1  # Breakout fails
     out = capsys.readouterr().out
     assert "1 failed, 1 ok" in out and "Breakout_far_s0-1: exit 3" in out
     args = json.loads((tmp_path / "runs" / "Pong_far_s0-1" / "calls.jsonl").read_text())
     assert "--env.no-episodic-life" in args and args[args.index("--num-seeds") + 1] == "2"
-    assert sweep.main([str(spec), *cmd, "--only", "Pong"]) == 0
+    assert sweep_cmd.main([str(spec), *cmd, "--only", "Pong"]) == 0
     assert "1 skipped" in capsys.readouterr().out
-    assert sweep.main([str(tmp_path / "missing.toml")]) == 2
+    assert sweep_cmd.main([str(tmp_path / "missing.toml")]) == 2
 
 
 def test_slurm_job_array_submission(tmp_path, monkeypatch):

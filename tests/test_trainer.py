@@ -12,6 +12,8 @@ from farc_jax.config import preset, replace
 from farc_jax.stats import RunningMeanStd
 from trainer_runs import run_calls
 
+pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
+
 
 def _finite_losses(m, method):
     keys = ["policy_loss", "value_loss_ext", "entropy", "approx_kl", "clip_frac"]

@@ -21,6 +21,8 @@ from np_reference import gae_loop
 from np_reference import merge as _np_merge
 from trainer_runs import run_calls
 
+pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
+
 
 SUITES = {"atari": "test", "minigrid": "minigrid-test"}
 """The tiny preset of each suite."""

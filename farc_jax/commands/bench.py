@@ -24,7 +24,7 @@ import jax
 import numpy as np
 import tyro
 
-from . import bench_ltm
+from .. import ltm_bench
 from ..config import ConfigError, EnvConfig, FARConfig, PPOConfig, RNDConfig, TrainConfig, check_range
 from ..envs import atari
 
@@ -348,8 +348,8 @@ def ltm_scaling(cfg: BenchConfig) -> list[dict]:
         for c in cfg.ltm_capacities:
             if c < n:
                 continue
-            bcfg = bench_ltm.BenchLTMConfig(num_envs=n, rollout_len=cfg.rollout_len, capacity=c, repeats=3, nets=("mlp",))
-            r = bench_ltm.time_costs(bcfg, "mlp")
+            bcfg = ltm_bench.BenchLTMConfig(num_envs=n, rollout_len=cfg.rollout_len, capacity=c, repeats=3, nets=("mlp",))
+            r = ltm_bench.time_costs(bcfg, "mlp")
             rows.append({"num_envs": n, "capacity": c, **{k: r[k] for k in (
                 "rnd_update_s", "far_decide_no_event_s", "far_decide_all_fragment_s", "far_train_modules_s")}})
     return rows

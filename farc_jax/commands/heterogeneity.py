@@ -25,7 +25,7 @@ from ..config import ConfigError
 
 
 def _paper_games() -> tuple[str, ...]:
-    from .report import load_reference
+    from ..report.reference import load_reference
 
     return tuple(load_reference())
 
@@ -69,7 +69,7 @@ def spearman(a, b) -> float:
 def measure(a: HeterogeneityArgs) -> list[dict]:
     from .. import analysis
     from ..run import saved_config
-    from .report import load_reference
+    from ..report.reference import load_reference
 
     refs = load_reference()
     rows = []
@@ -94,9 +94,9 @@ def measure(a: HeterogeneityArgs) -> list[dict]:
 
 
 def plot(rows: list[dict], path: Path, rho: float) -> None:
-    from .report import _plt
+    from ..report.figures import pyplot
 
-    plt = _plt()
+    plt = pyplot()
     rows = sorted(rows, key=lambda r: -(r["paper_heterogeneity"] or 0))
     x = np.arange(len(rows))
     fig, ax = plt.subplots(figsize=(max(6, 0.55 * len(rows)), 3.6))

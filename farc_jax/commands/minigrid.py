@@ -21,10 +21,7 @@ import csv
 import dataclasses
 import json
 import math
-import shutil
 import sys
-import time
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -33,6 +30,7 @@ import numpy as np
 import tyro
 
 from ..config import ConfigError, TrainConfig, override, preset, replace, to_dict
+from ..experiment import parse_set, series, tail_returns, train_or_reuse, write_curves
 from ..log import read_jsonl, save_config
 
 FIG3_GAMMAS = ("0.999", "0.9995", "1.0", "ppo")
@@ -59,21 +57,6 @@ def parse_gamma(text: str) -> str:
     return repr(g)
 
 
-def parse_set(items: tuple[str, ...]) -> list[tuple[str, object]]:
-    """key=value pairs; a value is read as JSON (numbers, true / false, lists), else kept as text."""
-    pairs = []
-    for item in items:
-        key, eq, value = item.partition("=")
-        if not eq or not key.strip():
-            raise ConfigError(f"--set takes key=value, got {item!r}.")
-        try:
-            parsed = json.loads(value.strip())
-        except json.JSONDecodeError:
-            parsed = value.strip()
-        pairs.append((key.strip(), parsed))
-    return pairs
-
-
 def run_config(args: MinigridArgs, gamma: str) -> TrainConfig:
     """The trainer config of one configuration (`--set` applied last)."""
     cfg = preset(args.preset)
@@ -98,38 +81,6 @@ def run_one(args: MinigridArgs, gamma: str, log=print) -> Path:
     """Train one configuration (or reuse / resume it); returns its run directory."""
     return train_or_reuse(run_config(args, gamma), label(gamma), args.restart, args.progress,
                           f"{args.seeds} seeds x {args.steps:,} steps on {args.env_id}", log)
-
-
-def train_or_reuse(cfg: TrainConfig, tag: str, restart: bool, progress: bool, what: str, log=print,
-                   preset_name: str = "minigrid") -> Path:
-    """Train `cfg` into its run directory, or reuse a finished run of it, or resume an interrupted
-    one; returns the directory. A directory with another config is refused (`run.config_change`);
-    one that stopped before its first checkpoint starts again. `tag` names the run in the log;
-    `preset_name` is the preset config.json records."""
-    from .. import run
-
-    run_dir = run.run_path(cfg)
-    if restart and run_dir.exists():
-        shutil.rmtree(run_dir)
-    if (run_dir / "config.json").exists():
-        if run.config_change(run.saved_config(run_dir)[0], cfg):
-            raise ConfigError(
-                f"{run_dir} holds a run with other settings; pass --restart to replace it or --out for another folder."
-            )
-        done = run_dir / "done.json"
-        if done.exists() and json.loads(done.read_text())["frames"] >= cfg.total_frames:
-            log(f"{tag}: already done ({run_dir}).")
-            return run_dir
-        done.unlink(missing_ok=True)  # a finished run asked for more steps continues from its last checkpoint
-        if run.status(run_dir) == "resume":
-            log(f"{tag}: resuming {run_dir}.")
-            return run.train(cfg, preset_name, resume=True, progress=progress, log=log, heartbeat_s=60.0)
-        shutil.rmtree(run_dir)
-    log(f"{tag}: training {what} -> {run_dir}")
-    t0 = time.time()
-    out = run.train(cfg, preset_name, progress=progress, log=log, heartbeat_s=60.0)
-    log(f"{tag}: {time.time() - t0:.0f} s")
-    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -164,47 +115,6 @@ def _other_gammas(out: Path) -> list[str]:
         if g not in FIG3_GAMMAS:
             found.append(g)
     return found
-
-
-def write_curves(path: Path, rows: list[dict], fields: tuple[str, ...] = CURVE_FIELDS) -> None:
-    """`rows` as a CSV of `fields` (None written empty), replaced in one step."""
-    tmp = path.with_suffix(".csv.tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=fields)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: "" if r[k] is None else r[k] for k in fields})
-    tmp.replace(path)
-
-
-def series(rows: list[dict], value: str, key: str, smooth: int, by: str = "gamma", scale_by_mean: bool = False):
-    """(steps, mean, lo, hi) over seeds of a trailing `smooth`-line moving average of `key`, over the
-    rows whose column `by` is `value`. `scale_by_mean`: each seed's curve divided by its mean over
-    training first (the paper's normalization of the first-observation reward, Figs. 1 and 5).
-
-    Lines without a value (no episode ended in that interval) are skipped by the average."""
-    by_seed: dict[int, list[tuple[int, float]]] = {}
-    for r in rows:
-        if r[by] == value:
-            by_seed.setdefault(r["seed"], []).append((r["step"], np.nan if r[key] in (None, "") else float(r[key])))
-    curves, steps = [], None
-    for pts in by_seed.values():
-        pts.sort()
-        v = np.asarray([p[1] for p in pts], np.float64)
-        if scale_by_mean:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", RuntimeWarning)
-                v = v / np.nanmean(v)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)
-            curves.append(np.array([np.nanmean(v[max(0, i - smooth + 1): i + 1]) for i in range(len(v))]))
-        s = np.asarray([p[0] for p in pts])
-        steps = s if steps is None or len(s) < len(steps) else steps
-    n = min(len(c) for c in curves)
-    c = np.stack([c[:n] for c in curves])
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return steps[:n], np.nanmean(c, 0), np.nanmin(c, 0), np.nanmax(c, 0)
 
 
 def plot_fig3(path: Path, rows: list[dict], ceiling: float | None, env_id: str, smooth: int = 5) -> None:
@@ -263,7 +173,7 @@ def gather(args: MinigridArgs, log=print) -> None:
     if not rows:
         log(f"no runs under {out / 'runs'} yet.")
         return
-    write_curves(out / "curves.csv", rows)
+    write_curves(out / "curves.csv", rows, CURVE_FIELDS)
     top = ceiling(args) if args.ceiling else None
     example = run_config(args, "1.0")
     where = f"{args.backend}, {example.env.num_levels:,} levels" if args.backend == "jax" else args.backend
@@ -338,21 +248,6 @@ def search_row(run_dir: Path, tail: float = SEARCH_TAIL) -> dict | None:
         "goal_return_sum_per_seed": " ".join(f"{v:.1f}" for v in total),
     })
     return row
-
-
-def tail_returns(rows: list[dict], tail: float = SEARCH_TAIL) -> tuple[list[float], list[float]]:
-    """Per seed (in seed order) of a run's metric lines: the episodic return averaged over the
-    episodes that ended in the last `tail` of the steps (NaN when none did), and every episode's
-    return summed."""
-    top = max(r["step"] for r in rows)
-    tail_ret, total = [], []
-    for sd in sorted({r["seed"] for r in rows}):
-        mine = [r for r in rows if r["seed"] == sd and r["episodes"]]
-        late = [r for r in mine if r["step"] > (1 - tail) * top]
-        n = sum(r["episodes"] for r in late)
-        tail_ret.append(sum(r["episodic_return"] * r["episodes"] for r in late) / n if n else math.nan)
-        total.append(sum(r["episodic_return"] * r["episodes"] for r in mine))
-    return tail_ret, total
 
 
 def write_search_table(folder: Path) -> Path:
@@ -456,5 +351,5 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["FIG3_GAMMAS", "MinigridArgs", "collect", "gather", "label", "main", "parse_gamma", "parse_set", "plot_fig3", "run_config",
-           "run_one", "search_row", "series", "tail_returns", "train_or_reuse", "write_search_table"]
+__all__ = ["FIG3_GAMMAS", "MinigridArgs", "collect", "gather", "label", "main", "parse_gamma", "plot_fig3", "run_config",
+           "run_one", "search_row", "write_search_table"]

@@ -41,10 +41,10 @@ import tyro
 
 from ..config import ConfigError, TrainConfig, override, preset, replace
 from ..log import read_jsonl, save_config
-from . import minigrid
-from .report import iqm, relative_improvement, stratified_bootstrap_ci
+from .. import experiment
+from ..experiment import COMPARED, configurations, label, ordered
+from ..report.stats import iqm, relative_improvement, stratified_bootstrap_ci
 
-METHODS = ("ppo", "rnd", "far")
 CURVE_FIELDS = ("label", "method", "rho", "seed", "step", "episodic_return", "first_obs_intrinsic", "n_modules",
                 "fragmentations", "recalls", "frag_tested", "frag_fired", "frag_cos_blocked", "frag_stat_max")
 TAIL = 0.1
@@ -55,7 +55,7 @@ LATE = 0.25
 
 @dataclass(frozen=True)
 class MinigridFarArgs:
-    methods: tuple[str, ...] = METHODS
+    methods: tuple[str, ...] = COMPARED
     """Methods to run (ppo, rnd, far); FAR at the preset's rho (10, the paper's)."""
     rhos: tuple[float, ...] = ()
     """More FAR runs at these fragmentation thresholds (the sensitivity check, e.g. 5 20)."""
@@ -92,24 +92,9 @@ class MinigridFarArgs:
     """Draw a progress bar (set on a terminal)."""
 
 
-def label(method: str, rho: float | None = None) -> str:
-    """Run folder name: ppo, rnd, far (preset rho) or far_rho<rho>."""
-    return method if rho is None else f"far_rho{rho:g}"
-
-
 def env_name(args: MinigridFarArgs) -> str:
     """The env as titles and logs name it: the id, and the painted rooms if asked."""
     return args.env_id + (", coloured rooms" if args.room_colours else "")
-
-
-def configurations(args: MinigridFarArgs) -> list[tuple[str, str, float | None]]:
-    """(label, method, rho or None) of every run the arguments ask for, in run order."""
-    bad = [m for m in args.methods if m not in METHODS]
-    if bad:
-        raise ConfigError(f"--methods takes {', '.join(METHODS)}; got {', '.join(bad)}.")
-    out = [(label(m), m, None) for m in args.methods]
-    out += [(label("far", r), "far", float(r)) for r in args.rhos if label("far", r) not in {c[0] for c in out}]
-    return out
 
 
 def run_config(args: MinigridFarArgs, method: str, rho: float | None) -> TrainConfig:
@@ -127,7 +112,7 @@ def run_config(args: MinigridFarArgs, method: str, rho: float | None) -> TrainCo
         run_dir=str(Path(args.out) / "runs"),
         name=label(method, rho),
     )
-    for key, value in minigrid.parse_set(args.set):
+    for key, value in experiment.parse_set(args.set):
         cfg = override(cfg, key, value)
     if rho is not None:
         cfg = replace(cfg, far=replace(cfg.far, rho=rho))
@@ -162,20 +147,15 @@ def collect(out: Path) -> tuple[list[dict], dict]:
     return rows, runs
 
 
-def _ordered(labels) -> list[str]:
-    rank = {"ppo": 0, "rnd": 1, "far": 2}
-    return sorted(labels, key=lambda s: (rank.get(s, 3), s))
-
-
 def summarize(runs: dict, reps: int = 2000, seed: int = 0) -> list[dict]:
     """One row per configuration: final returns per seed, their mean and IQM with a 95% bootstrap
     CI (seeds resampled), the first observation's reward over the last quarter divided by its mean
     over training (mean over seeds), FAR's events, and FAR's relative improvement over RND."""
     rows = []
-    for name in _ordered(runs):
+    for name in ordered(runs):
         info = runs[name]
         metrics = info["metrics"]
-        finals, _ = minigrid.tail_returns(metrics, TAIL)
+        finals, _ = experiment.tail_returns(metrics, TAIL)
         # How soon it learned: the return averaged over the metric lines (equal steps each), the area
         # under the return curve over the run's length.
         whole = [float(np.mean([r["episodic_return"] for r in metrics if r["seed"] == sd and r["episodes"]] or [np.nan]))
@@ -229,7 +209,7 @@ def gate_windows(runs: dict, edges: tuple[int, ...]) -> list[dict]:
     metric line counts in the window holding its step (the events since the previous line). Lines
     logged before the gates existed are left out, and so are windows without a gated line."""
     out = []
-    for name in _ordered(runs):
+    for name in ordered(runs):
         info = runs[name]
         metrics = [r for r in info["metrics"] if r.get("frag_tested") is not None]
         if info["method"] != "far" or not metrics:
@@ -304,7 +284,7 @@ def plot(path: Path, rows: list[dict], env_id: str, smooth: int = 5) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = _ordered({r["label"] for r in rows})
+    labels = ordered({r["label"] for r in rows})
     base = {"ppo": "tab:gray", "rnd": "tab:red", "far": "tab:blue"}
     others = iter(["tab:green", "tab:purple", "tab:olive", "tab:cyan", "tab:brown"])
     colors = {lb: base.get(lb) or next(others, "k") for lb in labels}
@@ -316,11 +296,11 @@ def plot(path: Path, rows: list[dict], env_id: str, smooth: int = 5) -> None:
         if method != "ppo":
             panels.append((axes[0], "first_obs_intrinsic", True))
         for ax, key, scale in panels:
-            x, m, lo, hi = minigrid.series(rows, lb, key, smooth, by="label", scale_by_mean=scale)
+            x, m, lo, hi = experiment.series(rows, lb, key, smooth, by="label", scale_by_mean=scale)
             ax.plot(x, m, color=c, label=lb)
             ax.fill_between(x, lo, hi, color=c, alpha=0.2, linewidth=0)
         if method == "far":
-            x, m, lo, hi = minigrid.series(rows, lb, "n_modules", 1, by="label")
+            x, m, lo, hi = experiment.series(rows, lb, "n_modules", 1, by="label")
             axes[2].plot(x, m, color=c, label=f"{lb}: live modules")
             steps = sorted({r["step"] for r in rows if r["label"] == lb})
             rec = np.asarray([np.mean([r["recalls"] or 0 for r in rows if r["label"] == lb and r["step"] == s]) for s in steps])
@@ -348,7 +328,7 @@ def gather(args: MinigridFarArgs, log=print) -> list[dict]:
     if not rows:
         log(f"no runs under {out / 'runs'} yet.")
         return []
-    minigrid.write_curves(out / "curves.csv", rows, CURVE_FIELDS)
+    experiment.write_curves(out / "curves.csv", rows, CURVE_FIELDS)
     plot(out / "minigrid_far.png", rows, env_name(args))
     summary = summarize(runs)
     md = write_summary(out, summary, env_name(args), gate_windows(runs, args.gate_edges))
@@ -372,12 +352,12 @@ def main(argv: list[str] | None = None) -> int:
     if sys.stdout.isatty():
         args = dataclasses.replace(args, progress=True)
     try:
-        todo = configurations(args)
+        todo = configurations(args.methods, args.rhos)
         cfgs = [(name, run_config(args, m, rho)) for name, m, rho in todo]  # every config checked before the first run
         envs.check(cfgs[0][1].env)
         if not args.gather_only:
             for name, cfg in cfgs:
-                minigrid.train_or_reuse(cfg, name, args.restart, args.progress,
+                experiment.train_or_reuse(cfg, name, args.restart, args.progress,
                                         f"{args.seeds} seeds x {args.steps:,} steps on {env_name(args)}")
         gather(args)
     except ConfigError as e:
@@ -386,5 +366,5 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["MinigridFarArgs", "collect", "configurations", "env_name", "gate_windows", "gather", "label", "main", "run_config",
+__all__ = ["MinigridFarArgs", "collect", "env_name", "gate_windows", "gather", "main", "run_config",
            "summarize"]

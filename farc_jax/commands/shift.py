@@ -42,9 +42,9 @@ import tyro
 from ..config import ConfigError, TrainConfig, from_dict, override, preset, replace
 from ..log import read_jsonl, save_config
 from .. import shift
-from . import minigrid
-from .minigrid_far import _ordered, configurations, label  # the same runs: ppo, rnd, far, far_rho<r>
-from .report import iqm, stratified_bootstrap_ci
+from .. import experiment
+from ..experiment import configurations, label, ordered  # the same runs as farc minigrid-far: ppo, rnd, far, far_rho<r>
+from ..report.stats import iqm, stratified_bootstrap_ci
 
 SUITE_DEFAULTS = {
     "minigrid": {"game": "MiniGrid-MultiRoom-N4-S5-v0", "phases": ("A:1M", "B:500k", "A:500k"), "b": ("floor_colour=blue",),
@@ -123,7 +123,7 @@ def run_config(args: ShiftArgs, method: str, rho: float | None) -> TrainConfig:
                   name=label(method, rho),
                   shift=replace(cfg.shift, phases=tuple(args.phases), b=tuple(args.b), probe_size=args.probe_size,
                                       probe_every=args.probe_every))
-    for key, value in minigrid.parse_set(args.set):
+    for key, value in experiment.parse_set(args.set):
         cfg = override(cfg, key, value)
     if rho is not None:
         cfg = replace(cfg, far=replace(cfg.far, rho=rho))
@@ -257,7 +257,7 @@ SUMMARY_STATS = ("forgetting", "reward_on_return", "spike", "regain_steps")
 def summarize(runs: dict, window: int, reps: int = 2000, seed: int = 0) -> tuple[list[dict], list[dict]]:
     """(one row per configuration, one row per configuration and seed)."""
     per_seed, rows = [], []
-    for name in _ordered(runs):
+    for name in ordered(runs):
         info = runs[name]
         phases = info["phases"]
         seeds = sorted({r["seed"] for r in info["metrics"]})
@@ -374,7 +374,7 @@ def plot(path: Path, runs: dict, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = _ordered(runs)
+    labels = ordered(runs)
     fig, axes = plt.subplots(2, len(labels), figsize=(4.2 * len(labels), 7), squeeze=False, sharex="col")
     shade = {"A": "tab:blue", "B": "tab:orange"}
     colours = iter(["tab:red", "tab:green", "tab:purple", "tab:brown", "tab:cyan"])
@@ -412,7 +412,7 @@ def plot(path: Path, runs: dict, title: str) -> None:
                     m = min(len(a) for a in vs)
                     axes[0, j].plot(x[:m], np.mean([a[:m] for a in vs], 0), color=c, linestyle="--",
                                     label=f"probe {p.label}, module active at save")
-        x, m, lo, hi = minigrid.series([{**r, "label": name} for r in rows], name, "episodic_return", 5, by="label")
+        x, m, lo, hi = experiment.series([{**r, "label": name} for r in rows], name, "episodic_return", 5, by="label")
         axes[1, j].plot(x, m, color="k")
         axes[1, j].fill_between(x, lo, hi, color="k", alpha=0.15, linewidth=0)
         axes[0, j].set_title(f"{name}: probe error / its value when saved")
@@ -442,7 +442,7 @@ def gather(args: ShiftArgs, log=print) -> list[dict]:
         log(f"no runs under {out / 'runs'} yet.")
         return []
     rows, fields = curve_rows(runs)
-    minigrid.write_curves(out / "curves.csv", rows, fields)
+    experiment.write_curves(out / "curves.csv", rows, fields)
     summary, per_seed = summarize(runs, args.window)
     md = write_summary(out, summary, per_seed, title_of(args))
     plot(out / "shift.png", runs, title_of(args))
@@ -472,12 +472,12 @@ def main(argv: list[str] | None = None) -> int:
             import jax
 
             jax.config.update("jax_compilation_cache_dir", str(Path(args.out) / ".xla-cache"))
-        cfgs = [(name, run_config(args, m, rho)) for name, m, rho in configurations(args)]  # all checked first
+        cfgs = [(name, run_config(args, m, rho)) for name, m, rho in configurations(args.methods, args.rhos)]  # all checked first
         for cfg in {shift.phase_env(cfgs[0][1], p.name) for p in shift.schedule(cfgs[0][1])}:
             envs.check(cfg)
         if not args.gather_only:
             for name, cfg in cfgs:
-                minigrid.train_or_reuse(cfg, name, args.restart, args.progress,
+                experiment.train_or_reuse(cfg, name, args.restart, args.progress,
                                         f"{args.seeds} seed(s), {' '.join(args.phases)}, B = {', '.join(args.b)}",
                                         preset_name="minigrid" if args.suite == "minigrid" else "small")
         gather(args)

@@ -1,0 +1,200 @@
+"""What a run does when the disk or the filesystem fails it (`run.train` uses it):
+
+* `event(run_dir, text)`: a timestamped line in the run's events.log;
+* `is_write_error` / `write_failure`: a failed write under the run directory (a full disk, a
+  read-only or failing filesystem, a checkpoint orbax could not save) told apart from other
+  errors, and the one sentence it ends the run with (what failed, where, the free space, what is
+  kept), after the failed save's folder is removed and the traceback written to events.log;
+* `LibraryNoise`: while a run trains, orbax's logged errors and its threads' closed-loop
+  tracebacks go to events.log instead of the terminal (`StderrFilter`);
+* `warn_low_space`: a warning at the start when the disk has less room than the run may need.
+"""
+
+from __future__ import annotations
+
+import errno
+import shutil
+import sys
+import threading
+import time
+import traceback
+from pathlib import Path
+
+import jax
+import numpy as np
+
+WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO, errno.EFBIG}
+"""OS errors that mean a write failed, wherever they are raised."""
+
+
+def event(run_dir: Path, text: str) -> None:
+    """Append a timestamped line to the run's events.log."""
+    with open(run_dir / "events.log", "a") as f:
+        f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {text}\n")
+
+
+BENIGN_TRACEBACKS = ("RuntimeError: Event loop is closed",)
+"""Tracebacks that orbax's save threads print after a failed save (a late write callback finds its
+event loop closed): diverted from the terminal to events.log."""
+
+
+class StderrFilter:
+    """A stand-in for sys.stderr that passes everything through except the tracebacks whose last line
+    is one of `BENIGN_TRACEBACKS`; those go to `sink` (events.log). Thread-safe: library threads
+    print through it."""
+
+    def __init__(self, real, sink):
+        self.real, self.sink = real, sink
+        self.block: list[str] | None = None
+        self.partial = ""
+        self.mutex = threading.Lock()
+
+    def write(self, text: str) -> int:
+        with self.mutex:
+            self.partial += text
+            *lines, self.partial = self.partial.split("\n")
+            for line in lines:
+                self._line(line + "\n")
+        return len(text)
+
+    def _line(self, line: str) -> None:
+        if self.block is None:
+            if line.startswith("Traceback (most recent call last):"):
+                self.block = [line]
+            else:
+                self.real.write(line)
+            return
+        self.block.append(line)
+        if not line[:1].isspace():  # the exception line ends the traceback
+            block, self.block = "".join(self.block), None
+            if line.strip() in BENIGN_TRACEBACKS:
+                self.sink(block)
+            else:
+                self.real.write(block)
+
+    def flush(self) -> None:
+        with self.mutex:
+            if self.partial and self.block is None:
+                self.real.write(self.partial)
+                self.partial = ""
+            self.real.flush()
+
+    def close_out(self) -> None:
+        """Write out whatever is held back (an unfinished block goes to the terminal)."""
+        with self.mutex:
+            rest = "".join(self.block or ()) + self.partial
+            self.block, self.partial = None, ""
+            if rest:
+                self.real.write(rest)
+
+    def __getattr__(self, name):
+        return getattr(self.real, name)
+
+
+class LibraryNoise:
+    """While a run trains, orbax's noise about a failed background save goes to the run's events.log,
+    not the terminal (the run raises its own one-sentence error): the warnings and errors it logs
+    through absl (each save thread logs its traceback) and the tracebacks its threads print
+    (`StderrFilter`)."""
+
+    def __init__(self, run_dir: Path):
+        import logging
+
+        self.run_dir = run_dir
+        self.logger = logging.getLogger("absl")
+        self.handler = logging.FileHandler(run_dir / "events.log", delay=True)
+        self.handler.setLevel(logging.WARNING)
+        self.handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s: %(message)s",
+                                                    "%Y-%m-%dT%H:%M:%S"))
+        self.handler.handleError = lambda record: None  # a full disk must not print from here either
+        self.propagate = self.logger.propagate
+        self.stderr = None
+
+    def _to_events(self, text: str) -> None:
+        try:
+            event(self.run_dir, "a library thread printed:\n" + text)
+        except OSError:
+            pass
+
+    def __enter__(self):
+        self.logger.addHandler(self.handler)
+        self.logger.propagate = False
+        self.stderr = sys.stderr
+        sys.stderr = StderrFilter(sys.stderr, self._to_events)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        filt, sys.stderr = sys.stderr, self.stderr
+        if isinstance(filt, StderrFilter):
+            filt.close_out()
+        self.logger.removeHandler(self.handler)
+        self.logger.propagate = self.propagate
+        try:
+            self.handler.close()
+        except OSError:
+            pass
+
+
+def is_write_error(e: BaseException, run_dir: Path) -> bool:
+    from .checkpoint import CheckpointWriteError
+
+    if isinstance(e, CheckpointWriteError) or (isinstance(e, OSError) and e.errno in WRITE_ERRNOS):
+        return True
+    name = getattr(e, "filename", None)
+    return isinstance(e, OSError) and name is not None and Path(name).absolute().is_relative_to(run_dir.absolute())
+
+
+def write_failure(run_dir: Path, e: BaseException) -> str:
+    """The one sentence for a failed write, after removing the failed save's unfinished folder (the
+    run's checkpointers are closed by now; it frees the room the traceback needs) and trying to put
+    the traceback in events.log."""
+    from .checkpoint import os_reason, remove_unfinished
+    from .log import read_jsonl
+
+    try:
+        free = f"{shutil.disk_usage(run_dir).free / 2**20:.1f} MiB free"
+    except OSError:
+        free = "free space unknown"
+    removed = [f"{d}/{name}" for d in ("checkpoints", "kept") for name in remove_unfinished(run_dir / d)]
+    try:
+        with open(run_dir / "events.log", "a") as f:
+            f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} write failed: {e}\n"
+                    + "".join(traceback.format_exception(e))
+                    + "".join(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} removed {r}: a save that did not complete\n"
+                              for r in removed))
+        where = "the traceback is in events.log"
+    except OSError:
+        where = "the traceback could not be written to events.log either"
+    rows = read_jsonl(run_dir / "metrics.jsonl") if (run_dir / "metrics.jsonl").exists() else []
+    ckpts = sorted(int(p.name) for p in (run_dir / "checkpoints").glob("*") if p.name.isdigit())
+    kept = (f"metrics to iteration {rows[-1].get('iteration')}" if rows else "no metrics line") + ", " + (
+        f"checkpoint{'s' if len(ckpts) > 1 else ''} {', '.join(map(str, ckpts))}" if ckpts else "no checkpoint")
+    what = str(e).rstrip(".") if type(e).__name__ == "CheckpointWriteError" else (
+        f"{getattr(e, 'filename', None) or run_dir} could not be written: {os_reason(e)}")
+    return (f"{what} ({free}). What was written before is kept ({kept}); {where}. "
+            f"Free space and continue with --resume {run_dir}.")
+
+
+METRIC_LINE_BYTES = 4096
+"""A generous size of one metrics line and seed in metrics.jsonl and tb/ together (FAR's is ~1.5 kB)."""
+
+
+def warn_low_space(run_dir: Path, tree, copies: int, lines: int, log) -> None:
+    """Say so (stdout and events.log) when the disk under the run directory has less room than
+    `copies` checkpoints of `tree` (the kept ones and one being written, sized by its arrays' bytes)
+    plus the `lines` metric lines still to come."""
+    size = sum(int(np.asarray(x).nbytes) for x in jax.tree.leaves(tree))
+    need = copies * size + lines * METRIC_LINE_BYTES
+    free = shutil.disk_usage(run_dir).free
+    if free < need:
+        text = (f"warning: {free / 2**20:.1f} MiB free under {run_dir}, less than the {need / 2**20:.1f} MiB this run "
+                f"may need ({copies} checkpoints of {size / 2**20:.1f} MiB and its metrics): it may run out of space.")
+        log(text)
+        try:
+            event(run_dir, text)
+        except OSError:
+            pass
+
+
+__all__ = ["BENIGN_TRACEBACKS", "METRIC_LINE_BYTES", "WRITE_ERRNOS", "LibraryNoise", "StderrFilter", "event", "is_write_error",
+           "warn_low_space", "write_failure"]
