@@ -15,7 +15,7 @@ GAMMA  ?= 0.9995
 RUN    ?=
 SUITE  ?= minigrid atari
 
-.PHONY: install test toy toy-bench rooms bench bench-ltm sweep report atari minigrid minigrid-fig3 minigrid-far shift heterogeneity probe clean
+.PHONY: install test test-fast gpu-wheels toy toy-bench rooms bench bench-ltm sweep report atari minigrid minigrid-fig3 minigrid-far shift heterogeneity probe clean
 
 install: $(STAMP)
 
@@ -27,6 +27,15 @@ $(STAMP): pyproject.toml constraints.txt
 
 test: $(STAMP)
 	$(PY) -m pytest tests $(ARGS)
+
+# The core unit tests (ppo, rnd, stats, ltm, far and its reference, counts, config, nets, report
+# statistics, layout): every test not marked `slow`.
+test-fast: $(STAMP)
+	@start=$$(date +%s); $(PY) -m pytest tests -m "not slow" $(ARGS); rc=$$?; \
+	echo "test-fast: $$(( $$(date +%s) - start )) s"; exit $$rc
+
+gpu-wheels: $(STAMP)
+	$(PY) experiments/gpu_wheels.py --dest .whl
 
 toy: $(STAMP)
 	$(PY) -m farc_jax.cli toy --steps $(STEPS) $(ARGS)

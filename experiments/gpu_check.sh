@@ -1,31 +1,23 @@
 #!/usr/bin/env bash
-# GPU check: the bench at the paper's configuration (32 envs x 128 steps, LSTM policy, full-size RND
-# nets, LTM of 800 slots) on a machine with a CUDA JAX preinstalled but no package index.
+# GPU check, one call of at most 9 minutes on a machine with CUDA JAX preinstalled but no package
+# index. Everything it writes goes under OUT_DIR (default results/gpu_check):
+#   devices.txt     jax's version and devices
+#   train/          2 iterations of `farc train --preset paper` on Riverraid (FAR, LTM 800), its metrics
+#   bench/          `farc bench` at the paper's configuration (32 envs x 128, LSTM, full nets, LTM 800)
+#   tests.txt       the test files of the code paths that differ on an accelerator (nets, LTM, FAR, RND)
 #
-# Here (a machine with PyPI), fetch the wheels the GPU machine lacks once:
-#     bash experiments/gpu_check.sh --download      # -> .whl/ (Python 3.12, manylinux x86_64)
+# Here (a machine with PyPI), once:   make gpu-wheels      # -> .whl/, <= 60 MiB (experiments/gpu_wheels.py)
 # There, from the repository root, with .whl/ carried along:
-#     bash experiments/gpu_check.sh [OUT_DIR]        # -> OUT_DIR/bench.json, bench.md (default results/bench_gpu)
+#     bash experiments/gpu_check.sh [OUT_DIR]
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-# What the GPU image lacks (it has jax, flax, optax, orbax, numpy, rich, matplotlib, ...).
-WHEELS="envpool==1.2.5 envpool-assets dm-env gymnasium==1.4.0 farama-notifications cloudpickle optree
-        types-protobuf glfw tyro==1.0.17 docstring-parser typeguard tensorboardX==2.6.5 dm-tree"
-
-if [[ "${1:-}" == "--download" ]]; then
-    mkdir -p .whl
-    for w in $WHEELS; do
-        python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
-            --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 --platform manylinux_2_24_x86_64 \
-            --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 --platform manylinux1_x86_64 \
-            --platform any -d .whl "$w" || echo "could not fetch $w" >&2
-    done
-    ls -la .whl
-    exit 0
+if [[ "${1:-}" == "--download" ]]; then  # the old spelling of `make gpu-wheels`
+    exec python3 experiments/gpu_wheels.py --dest .whl
 fi
 
-OUT_DIR="${1:-results/bench_gpu}"
+OUT_DIR="${1:-results/gpu_check}"
+mkdir -p "$OUT_DIR"
 if [[ -d .whl ]]; then
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/farc_site .whl/*.whl
     export PYTHONPATH="/tmp/farc_site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
@@ -33,6 +25,12 @@ else
     export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 fi
 export PYTHONUNBUFFERED=1
-python3 -c "import jax; print('jax', jax.__version__, jax.devices())"
-python3 -m farc_jax.cli bench --num-envs 32 --rollout-len 128 --policy lstm --full-nets --capacity 800 \
-    --iterations 5 --ltm-envs 32 --out-dir "$OUT_DIR"
+export JAX_COMPILATION_CACHE_DIR="$OUT_DIR/.xla-cache"
+
+python3 -c "import jax; print('jax', jax.__version__, jax.devices())" | tee "$OUT_DIR/devices.txt"
+# FARC: the commands below are read by tests/test_gpu_check.py (each line from `python3 -m farc_jax.cli`).
+python3 -m farc_jax.cli train --preset paper --env.game Riverraid --method far --total-frames 32768 --log-every 1 --run-dir "$OUT_DIR/train" --name paper_far 2>&1 | tee "$OUT_DIR/train.log"
+tail -n 2 "$OUT_DIR/train/paper_far/metrics.jsonl"
+python3 -m farc_jax.cli bench --num-envs 32 --rollout-len 128 --policy lstm --full-nets --capacity 800 --iterations 5 --ltm-envs 32 --out-dir "$OUT_DIR/bench" 2>&1 | tee "$OUT_DIR/bench.log"
+python3 -m pytest -q -p no:cacheprovider tests/test_nets.py tests/test_ltm.py tests/test_far.py tests/test_rnd.py 2>&1 | tee "$OUT_DIR/tests.txt"
+echo "gpu check: everything is in $OUT_DIR"
