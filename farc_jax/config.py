@@ -291,6 +291,17 @@ class TrainConfig:
     """Parent folder of run directories."""
     name: str = ""
     """Run name (default: <game>_<method>_s<seed>)."""
+    wandb: bool = False
+    """Also log to Weights & Biases: config.json and every metrics line under its JSONL keys (needs the
+    `wandb` extra: pip install -e '.[wandb]')."""
+    wandb_project: str = "farc_jax"
+    """W&B project."""
+    wandb_entity: str = ""
+    """W&B entity (team or user; empty: your default)."""
+    wandb_mode: Literal["online", "offline"] = "online"
+    """online, or offline (written under the run directory's wandb/, for `wandb sync` later)."""
+    wandb_group: str = ""
+    """W&B group (`farc sweep` sets it to the sweep's name)."""
 
     def validate(self) -> "TrainConfig":
         _check(self.rollout_len > 0, f"rollout_len must be positive, got {self.rollout_len}.")

@@ -34,7 +34,7 @@ from .shift import Phases
 from .trainer import Metrics, Trainer, checkpoint_tree
 
 RESUMABLE_CHANGES = ("total_frames", "log_every", "checkpoint_every", "checkpoint_keep_at", "hang_factor", "hang_floor_s",
-                     "hang_first_s")
+                     "hang_first_s", "wandb", "wandb_project", "wandb_entity", "wandb_mode", "wandb_group")
 """Fields a resumed run may change; any other difference from the saved config is refused."""
 
 HANG_EXIT = 75
@@ -350,6 +350,15 @@ def _tensorboard(path: Path) -> TensorBoardSink | None:
         return None
 
 
+def _wandb(cfg: TrainConfig, run_dir: Path):
+    """The Weights & Biases sink when `cfg.wandb` is set (`wandb_sink.py`), else None."""
+    if not cfg.wandb:
+        return None
+    from .wandb_sink import WandbSink
+
+    return WandbSink(cfg, run_dir)
+
+
 # --------------------------------------------------------------------------------------------
 # The run loop
 # --------------------------------------------------------------------------------------------
@@ -372,6 +381,10 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
 
     cfg.validate()
     envs.check(cfg.env)
+    if cfg.wandb:
+        from .wandb_sink import check_available
+
+        check_available()
     run_dir = run_path(cfg)
     lock = RunLock(run_dir)
     took_over = lock.acquire()  # one writer per run directory, before anything reads or compiles (lock.py)
@@ -470,7 +483,7 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
     watchdog = Watchdog(cfg.hang_factor, cfg.hang_floor_s, cfg.hang_first_s, on_hang)
     acc = MetricAccumulator()
     bar = Progress(trainer.num_calls, start_call, enabled=progress, heartbeat_s=None if progress else heartbeat_s, log=log)
-    sinks = [s for s in (JsonlSink(metrics_path), _tensorboard(run_dir / "tb"), bar) if s is not None]
+    sinks = [s for s in (JsonlSink(metrics_path), _tensorboard(run_dir / "tb"), _wandb(cfg, run_dir), bar) if s is not None]
     t_last, steps_last, t0 = time.time(), None, time.time()
     try:
         for call in range(start_call, trainer.num_calls):

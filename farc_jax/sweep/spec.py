@@ -242,6 +242,8 @@ def expand(data: dict, *, default_name: str = "sweep", run_dir: str | None = Non
                 for point in itertools.product(*grid_values) if grid_keys else [()]:
                     gp = dict(zip(grid_keys, point))
                     ov = {**g["overrides"], **gp}
+                    if ov.get("wandb") and "wandb_group" not in ov:
+                        ov["wandb_group"] = name  # one W&B group per sweep
                     parts = [_safe(game), method] + [p for p in (tag, _tag(gp)) if p]
                     for chunk in _seed_chunks(seeds, g.get("pack_seeds", False)):
                         seed_part = f"s{chunk[0]}" if len(chunk) == 1 else f"s{chunk[0]}-{chunk[-1]}"

@@ -1,0 +1,98 @@
+"""Weights & Biases as one more sink of a run's metric lines (opt-in: `farc train --wandb`).
+
+`WandbSink(cfg, run_dir)` sits in `run.train`'s sink list beside the JSONL and TensorBoard sinks:
+it starts (or, on `--resume`, continues) one W&B run per run directory, named after it, with the
+run's config (and config.json as a file), and logs every metrics line under its JSONL keys with the
+line's `step` as the x axis. With several packed seeds each key is logged once per seed as
+`s<seed>/<key>`. `log_files(run_dir, paths)` adds files made later (a report's or a video's) to the
+W&B run of a run directory. `--wandb-mode offline` writes everything under `<run_dir>/wandb/` for
+`wandb sync`. The package is the `wandb` extra (pip install -e '.[wandb]').
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from pathlib import Path
+
+from .config import ConfigError, TrainConfig, to_dict
+
+
+def check_available() -> None:
+    """A `ConfigError` (one sentence, before anything compiles) when the wandb package is missing."""
+    try:
+        import wandb  # noqa: F401
+    except ImportError:
+        raise ConfigError("--wandb needs the wandb package: pip install -e '.[wandb]' (or pip install wandb).") from None
+
+
+def run_id(run_dir: Path) -> str:
+    """The W&B run id of a run directory: the same across resumes of it."""
+    return "farc-" + hashlib.sha1(str(Path(run_dir).resolve()).encode()).hexdigest()[:12]
+
+
+def _numbers(row: dict) -> dict[str, float]:
+    out = {}
+    for k, v in row.items():
+        if isinstance(v, bool):
+            out[k] = float(v)
+        elif isinstance(v, (int, float)) and math.isfinite(v):
+            out[k] = v
+    return out
+
+
+class WandbSink:
+    def __init__(self, cfg: TrainConfig, run_dir: Path):
+        import wandb
+
+        self.run_dir = Path(run_dir)
+        self.seeds = cfg.num_seeds
+        self.run = wandb.init(
+            project=cfg.wandb_project, entity=cfg.wandb_entity or None, group=cfg.wandb_group or None,
+            mode=cfg.wandb_mode, name=self.run_dir.name, id=run_id(self.run_dir), resume="allow",
+            dir=str(self.run_dir), config=to_dict(cfg), settings=wandb.Settings(silent=True, console="off"),
+        )
+        self.run.define_metric("step")
+        self.run.define_metric("*", step_metric="step")
+        log_files(self.run_dir, [self.run_dir / "config.json"], run=self.run)
+
+    def write(self, rows: list[dict]) -> None:
+        if self.seeds == 1:
+            for r in rows:
+                self.run.log(_numbers(r))
+            return
+        merged: dict[str, float] = {}
+        for r in rows:
+            merged.update({f"s{r.get('seed', 0)}/{k}": v for k, v in _numbers(r).items() if k != "step"})
+            merged["step"] = r.get("step", merged.get("step", 0))
+        self.run.log(merged)
+
+    def close(self) -> None:
+        self.run.finish()
+
+
+def log_files(run_dir: Path, paths: list[Path], run=None) -> None:
+    """Add `paths` (files under `run_dir`) to the W&B run of `run_dir`: the open `run`, or the run
+    directory's own W&B run (continued) when its config asks for W&B; nothing otherwise."""
+    run_dir = Path(run_dir)
+    finish = False
+    if run is None:
+        from .run import saved_config
+
+        cfg, _ = saved_config(run_dir)
+        if not cfg.wandb:
+            return
+        check_available()
+        import wandb
+
+        run = wandb.init(project=cfg.wandb_project, entity=cfg.wandb_entity or None, group=cfg.wandb_group or None,
+                         mode=cfg.wandb_mode, name=run_dir.name, id=run_id(run_dir), resume="allow", dir=str(run_dir),
+                         settings=wandb.Settings(silent=True, console="off"))
+        finish = True
+    for p in paths:
+        run.save(str(Path(p).resolve()), base_path=str(run_dir.resolve()), policy="now")
+    if finish:
+        run.finish()
+
+
+__all__ = ["WandbSink", "check_available", "log_files", "run_id"]
