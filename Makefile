@@ -15,7 +15,7 @@ GAMMA  ?= 0.9995
 RUN    ?=
 SUITE  ?= minigrid atari
 
-.PHONY: install test test-fast gpu-wheels toy toy-bench rooms bench bench-ltm sweep report atari minigrid minigrid-fig3 minigrid-far shift heterogeneity probe clean
+.PHONY: install test test-fast gpu-wheels video toy toy-bench rooms bench bench-ltm sweep report atari minigrid minigrid-fig3 minigrid-far shift heterogeneity probe clean
 
 install: $(STAMP)
 
@@ -33,6 +33,9 @@ test: $(STAMP)
 test-fast: $(STAMP)
 	@start=$$(date +%s); $(PY) -m pytest tests -m "not slow" $(ARGS); rc=$$?; \
 	echo "test-fast: $$(( $$(date +%s) - start )) s"; exit $$rc
+
+video: $(STAMP)
+	$(PY) -m farc_jax.cli video $(RUN) $(ARGS)
 
 gpu-wheels: $(STAMP)
 	$(PY) experiments/gpu_wheels.py --dest .whl

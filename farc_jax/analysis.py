@@ -126,6 +126,22 @@ class RunCheckpoints:
             out.append(np.asarray(traj.obs[0] if all_envs else traj.obs[0, :, 0]))
         return np.concatenate(out)[:steps]
 
+    def steps(self, state, steps: int) -> dict[str, np.ndarray]:
+        """`trajectory` of env 0 of seed 0 with what happened at each step: `obs` [steps, *obs],
+        `first` [steps] (the observation starts an episode), `reward` [steps] (the extrinsic reward
+        of the step's action), `action` [steps]."""
+        import jax
+
+        if self._rollout is None:
+            self._rollout = jax.jit(self.trainer._rollout)
+        out: dict[str, list] = {"obs": [], "first": [], "reward": [], "action": []}
+        while sum(len(o) for o in out["obs"]) < steps:
+            agent, env, handle, traj, _ = self._rollout(state)
+            state = state.replace(agent=agent, env=env, handle=handle)
+            for k in out:
+                out[k].append(np.asarray(getattr(traj, k)[0, :, 0]))
+        return {k: np.concatenate(v)[:steps] for k, v in out.items()}
+
     def score(self, state, obs: np.ndarray) -> np.ndarray:
         """`score_observations` of the run's trainer."""
         return score_observations(self.trainer, state, obs)

@@ -23,6 +23,7 @@ COMMANDS = {
     "count-collisions": ("farc_jax.commands.count_collisions", "collision rate of the count table's keys on MiniGrid views"),
     "heterogeneity": ("farc_jax.commands.heterogeneity", "the paper's heterogeneity of Atari games, beside its values"),
     "probe": ("farc_jax.commands.probe", "checkpoint probe: a fixed trajectory scored by each kept checkpoint's curiosity"),
+    "video": ("farc_jax.commands.video", "an episode of a checkpoint's policy beside its curiosity's reward (MP4 + contact sheet)"),
 }
 
 
