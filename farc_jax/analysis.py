@@ -126,6 +126,17 @@ class RunCheckpoints:
             out.append(np.asarray(traj.obs[0] if all_envs else traj.obs[0, :, 0]))
         return np.concatenate(out)[:steps]
 
+    def fresh_envs(self, state):
+        """`state` on a new pool of the run's envs that has never stepped (the trainer's own pool
+        stepped through the observation warm-up): env 0 then follows the seed exactly as a fresh
+        env of the same seed does (`farc video`'s colour frames rely on it)."""
+        from . import envs
+
+        self.trainer.pool.close()
+        self.trainer.pool = envs.make_pool(self.cfg.env, self.trainer.S * self.trainer.N, self.cfg.seed)
+        self._rollout = None
+        return self.trainer.restart_envs(state)
+
     def steps(self, state, steps: int) -> dict[str, np.ndarray]:
         """`trajectory` of env 0 of seed 0 with what happened at each step: `obs` [steps, *obs],
         `first` [steps] (the observation starts an episode), `reward` [steps] (the extrinsic reward

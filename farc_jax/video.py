@@ -11,8 +11,9 @@ curiosity (RND@20M against RND@100M, the paper's reading).
 
 `render(ep, path)` writes the video: each frame is the game beside a strip chart of the intrinsic
 reward up to that step (FAR: one colour per module, a mark where a key routed the step). Atari
-shows the agent's own view (the last 84 x 84 grey frame of its stack, enlarged), MiniGrid the
-agent's 7 x 7 view drawn from its cells. An .mp4 needs imageio with its ffmpeg wheel (the `video`
+shows the emulator's 210 x 160 colour screen (`atari_colour`: a fresh colour env of env 0's seed
+replaying its actions, checked frame by frame against a grey twin; the agent's own 84 x 84 view if
+that check fails), MiniGrid the agent's 7 x 7 view drawn from its cells. An .mp4 needs imageio with its ffmpeg wheel (the `video`
 extra); otherwise, or for a .gif path, a GIF through Pillow. `contact_sheet(ep, path)` writes a
 PNG of every k-th frame with its reward, for docs and readers without a video player.
 """
@@ -51,6 +52,10 @@ class Episode:
     compare: np.ndarray | None = None
     """[T] a second run's curiosity's score of the same observations."""
     compare_dir: str = ""
+    colour: np.ndarray | None = None
+    """Atari: [T, 210, 160, 3] the emulator's colour screens of the same steps (None: not in step)."""
+    colour_note: str = ""
+    """Why `colour` is None, if it is."""
 
 
 def play(run_dir: str | Path, checkpoint: int | None = None, steps: int | None = None, max_steps: int = 2000,
@@ -63,6 +68,8 @@ def play(run_dir: str | Path, checkpoint: int | None = None, steps: int | None =
         raise ConfigError(f"{run_dir} is not a run directory (no config.json).")
     with analysis.RunCheckpoints(run_dir) as ck:
         state = ck.state(checkpoint)
+        if ck.cfg.env.suite == "atari":
+            state = ck.fresh_envs(state)  # env 0 as a fresh env of its seed: the colour replay matches it
         got = ck.steps(state, steps or max_steps)
         if steps is None:  # one episode: up to the next episode's first observation
             later = np.flatnonzero(got["first"][1:])
@@ -72,6 +79,8 @@ def play(run_dir: str | Path, checkpoint: int | None = None, steps: int | None =
         mods = ck.modules(state, got["obs"], required=False)
         suite = ck.cfg.env.suite
     ep = Episode(str(run_dir), checkpoint, suite, got["obs"], got["first"], got["reward"], scores)
+    if suite == "atari":
+        ep.colour, ep.colour_note = atari_colour(ck.cfg, got["obs"], got["action"])
     if mods is not None:
         ep.slot, ep.by_key = mods["chosen"], mods["similarity"] >= _psi(run_dir)
     if compare is not None:
@@ -83,6 +92,37 @@ def play(run_dir: str | Path, checkpoint: int | None = None, steps: int | None =
                 raise ConfigError(f"{compare} sees other observations than {run_dir}; it cannot score the same frames.")
             ep.compare, ep.compare_dir = other.score(other.state(None), ep.obs), str(compare)
     return ep
+
+
+def atari_colour(cfg, obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """The 210 x 160 colour screens of env 0's steps: a fresh one-env pool of its seed in colour,
+    and one in the agent's grey 84 x 84 stack beside it as a check, both stepped with env 0's
+    actions. The grey one must reproduce every observation exactly (the same seed, settings and
+    actions); if it does not, no colour frames (and the note says at which step they parted)."""
+    import envpool
+
+    e = cfg.env
+    common = dict(env_type="gymnasium", num_envs=1, batch_size=1, episodic_life=e.episodic_life, reward_clip=e.reward_clip,
+                  noop_max=e.noop_max, use_fire_reset=e.fire_reset, repeat_action_probability=e.sticky_actions,
+                  max_episode_steps=e.max_episode_steps, frame_skip=e.frame_skip, full_action_space=e.full_action_space,
+                  seed=int(cfg.seed) * e.num_envs)  # env 0 of the trainer's pool (envs/atari.py)
+    colour = envpool.make(f"{e.game}-v5", stack_num=1, img_height=210, img_width=160, gray_scale=False, **common)
+    grey = envpool.make(f"{e.game}-v5", stack_num=e.stack, **common)
+    try:
+        c, _ = colour.reset()
+        g, _ = grey.reset()
+        out = []
+        for t in range(len(obs)):
+            if not np.array_equal(g[0], obs[t]):
+                return None, f"the colour replay left the agent's env at step {t}"
+            out.append(np.moveaxis(c[0], 0, -1)[..., -3:])  # [3, 210, 160] -> [210, 160, 3]
+            a = np.asarray([actions[t]], np.int32)
+            c = colour.step(a)[0]
+            g = grey.step(a)[0]
+        return np.stack(out), ""
+    finally:
+        colour.close()
+        grey.close()
 
 
 def _psi(run_dir: Path) -> float:
@@ -103,7 +143,8 @@ CELL = 24
 def minigrid_view(view: np.ndarray) -> np.ndarray:
     """The agent's 7 x 7 view [x, y, (object, colour, state)] drawn as an RGB image (the agent, a red
     triangle, at the bottom middle looking up): unseen cells dark, walls grey, floors their colour
-    halved, doors their colour (an open door as a frame), the goal green."""
+    halved, doors their colour (closed: with a dark handle; open: a frame), the goal green with a
+    white cross."""
     w, h = view.shape[:2]
     img = np.zeros((h * CELL, w * CELL, 3), np.uint8)
     for x in range(w):
@@ -115,14 +156,17 @@ def minigrid_view(view: np.ndarray) -> np.ndarray:
                 tile[:] = c
             elif obj == 3:  # floor
                 tile[1:-1, 1:-1] = c * 0.5
-            elif obj == 4:  # door
+            elif obj == 4:  # door: open, a coloured frame; closed, coloured with a dark handle
                 if st == 0:
                     tile[:] = c
                     tile[3:-3, 3:-3] = 0
                 else:
                     tile[1:-1, 1:-1] = c
-            elif obj == 8:  # goal
+                    tile[CELL // 2 - 1:CELL // 2 + 1, CELL // 2:-3] = 0
+            elif obj == 8:  # goal: green with a white cross
                 tile[1:-1, 1:-1] = (0, 255, 0)
+                i = np.arange(4, CELL - 4)
+                tile[i, i] = tile[i, CELL - 1 - i] = 255
             tile[0, :] = tile[:, 0] = np.maximum(tile[0, :], 40)  # grid lines
             img[y * CELL:(y + 1) * CELL, x * CELL:(x + 1) * CELL] = tile.astype(np.uint8)
     ax, ay = w // 2, h - 1
@@ -137,6 +181,8 @@ def game_image(ep: Episode, t: int) -> np.ndarray:
     o = ep.obs[t]
     if ep.suite == "minigrid":
         return minigrid_view(o)
+    if ep.colour is not None:
+        return ep.colour[t]
     g = np.asarray(o[-1], np.uint8)  # the last frame of the stack
     g = g.repeat(2, 0).repeat(2, 1)
     return np.stack([g] * 3, -1)
@@ -223,7 +269,8 @@ def render(ep: Episode, path: str | Path, fps: int = 30) -> Path:
 
 
 def contact_sheet(ep: Episode, path: str | Path, count: int = 12) -> Path:
-    """A PNG of `count` frames evenly spaced over the episode, each titled with its step and reward."""
+    """A PNG of `count` frames evenly spaced over the episode, each titled with its step and reward,
+    above the whole episode's reward strip."""
     from .report.figures import pyplot
 
     plt = pyplot()
@@ -231,14 +278,25 @@ def contact_sheet(ep: Episode, path: str | Path, count: int = 12) -> Path:
     picks = np.unique(np.linspace(0, T - 1, min(count, T)).round().astype(int))
     cols = min(6, len(picks))
     rows = math.ceil(len(picks) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(2.2 * cols, 2.5 * rows + 1.6), squeeze=False)
-    for ax in axes.flat:
+    fig = plt.figure(figsize=(2.2 * cols, 2.5 * rows + 2.4))
+    grid = fig.add_gridspec(rows + 1, cols, height_ratios=[2.5] * rows + [2.0])
+    for i, t in enumerate(picks):
+        ax = fig.add_subplot(grid[i // cols, i % cols])
         ax.axis("off")
-    for ax, t in zip(axes.flat, picks):
         ax.imshow(game_image(ep, int(t)))
         extra = f", m{int(ep.slot[t])}" if ep.slot is not None else ""
         ax.set_title(f"t {t}: {ep.intrinsic[t]:.3g}{extra}", fontsize=8)
-    fig.suptitle(f"{Path(ep.run_dir).name}: intrinsic reward along {T} steps", fontsize=10)
+    strip = fig.add_subplot(grid[rows, :])  # the whole episode's reward, the frames above marked
+    strip.set_xlim(0, max(T - 1, 1))
+    top = float(np.nanmax(ep.intrinsic)) * 1.15 if T else 1.0
+    strip.set_ylim(0, top if math.isfinite(top) and top > 0 else 1.0)
+    _strip(ep, strip, T - 1)
+    for t in picks:
+        strip.axvline(t, color="grey", lw=0.5, ls=":")
+    strip.set_xlabel("step")
+    strip.set_ylabel("intrinsic reward")
+    fig.suptitle(f"{Path(ep.run_dir).name}: intrinsic reward along {T} steps"
+                 + (" (colour: the routed module; v: routed by a stored key)" if ep.slot is not None else ""), fontsize=10)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

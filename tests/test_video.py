@@ -1,6 +1,6 @@
 """`farc video`: the frames and their size, the strip's values against `farc probe`'s scores of
-the same steps, FAR's modules and a comparison run, the GIF fallback, the contact sheet, the
-MiniGrid view, and bad input in one sentence."""
+the same steps, FAR's modules and a comparison run, Atari's colour screens in step with the agent's
+observations, the GIF fallback, the contact sheet, the MiniGrid view, and bad input in one sentence."""
 
 import sys
 
@@ -25,6 +25,9 @@ def far_run(tmp_path_factory):
 def test_the_strip_shows_the_probe_s_scores_and_far_s_modules(far_run):
     ep = video.play(far_run, steps=24, compare=far_run)
     assert ep.obs.shape[0] == len(ep.intrinsic) == len(ep.slot) == 24 and ep.first[0]
+    # The emulator's colour screens, from a replay whose grey twin matched every observation.
+    assert ep.colour is not None and ep.colour.shape == (24, 210, 160, 3) and ep.colour_note == ""
+    assert video.game_image(ep, 3).shape == (210, 160, 3)
     with analysis.RunCheckpoints(far_run) as ck:  # farc probe's scoring of the same observations
         np.testing.assert_allclose(ep.intrinsic, ck.score(ck.state(None), ep.obs), rtol=1e-6)
         m = ck.modules(ck.state(None), ep.obs)
@@ -73,5 +76,5 @@ def test_the_minigrid_view_draws_cells():
     c = video.CELL
     assert img.shape == (7 * c, 7 * c, 3)
     assert tuple(img[c // 2, c // 2]) == (100, 100, 100)
-    assert tuple(img[2 * c + c // 2, 3 * c + c // 2]) == (0, 255, 0)
+    assert tuple(img[2 * c + 2, 3 * c + c // 2]) == (0, 255, 0) and tuple(img[2 * c + c // 2, 3 * c + c // 2]) == (255, 255, 255)
     assert tuple(img[6 * c + c // 2, 3 * c + c // 2]) == (255, 0, 0)  # the agent, bottom middle
