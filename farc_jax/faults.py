@@ -93,22 +93,30 @@ class StderrFilter:
 
 class LibraryNoise:
     """While a run trains, orbax's noise about a failed background save goes to the run's events.log,
-    not the terminal (the run raises its own one-sentence error): the warnings and errors it logs
-    through absl (each save thread logs its traceback) and the tracebacks its threads print
-    (`StderrFilter`)."""
+    not the terminal (the run raises its own one-sentence error): the errors it logs through absl
+    (each save thread logs its traceback) and the tracebacks its threads print (`StderrFilter`).
+    Its warnings reach the terminal as before, and events.log keeps to the run's own events."""
 
     def __init__(self, run_dir: Path):
         import logging
 
         self.run_dir = run_dir
         self.logger = logging.getLogger("absl")
-        self.handler = logging.FileHandler(run_dir / "events.log", delay=True)
-        self.handler.setLevel(logging.WARNING)
-        self.handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s: %(message)s",
-                                                    "%Y-%m-%dT%H:%M:%S"))
-        self.handler.handleError = lambda record: None  # a full disk must not print from here either
-        self.propagate = self.logger.propagate
+        self.format = logging.Formatter("%(asctime)s %(name)s %(levelname)s: %(message)s", "%Y-%m-%dT%H:%M:%S")
         self.stderr = None
+
+    def filter(self, record) -> bool:
+        """A logger filter: an error record goes to events.log and no further; others pass."""
+        import logging
+
+        if record.levelno < logging.ERROR:
+            return True
+        try:
+            with open(self.run_dir / "events.log", "a") as f:
+                f.write(self.format.format(record) + "\n")
+        except OSError:  # a full disk must not print from here either
+            pass
+        return False
 
     def _to_events(self, text: str) -> None:
         try:
@@ -117,8 +125,7 @@ class LibraryNoise:
             pass
 
     def __enter__(self):
-        self.logger.addHandler(self.handler)
-        self.logger.propagate = False
+        self.logger.addFilter(self)
         self.stderr = sys.stderr
         sys.stderr = StderrFilter(sys.stderr, self._to_events)
         return self
@@ -127,12 +134,7 @@ class LibraryNoise:
         filt, sys.stderr = sys.stderr, self.stderr
         if isinstance(filt, StderrFilter):
             filt.close_out()
-        self.logger.removeHandler(self.handler)
-        self.logger.propagate = self.propagate
-        try:
-            self.handler.close()
-        except OSError:
-            pass
+        self.logger.removeFilter(self)
 
 
 def is_write_error(e: BaseException, run_dir: Path) -> bool:

@@ -206,3 +206,24 @@ def test_the_stderr_filter_diverts_only_orbax_s_closed_loop_tracebacks():
     f.flush()
     assert diverted == [benign]
     assert real.getvalue() == "a warning\n" + other + "no newline yet"
+
+
+def test_orbax_errors_go_to_events_log_and_its_warnings_to_the_terminal(tmp_path):
+    """While a run trains, absl's error records (orbax's failed-save threads) go to events.log only;
+    its warnings still reach the terminal, and events.log keeps to the run's own events."""
+    import io
+    import logging
+
+    buf = io.StringIO()
+    handler = logging.StreamHandler(buf)
+    logging.getLogger().addHandler(handler)
+    try:
+        with faults.LibraryNoise(tmp_path):
+            logging.getLogger("absl").warning("a warning")
+            logging.getLogger("absl").error("a failed save")
+        logging.getLogger("absl").error("after the run")
+    finally:
+        logging.getLogger().removeHandler(handler)
+    assert buf.getvalue() == "a warning\nafter the run\n"
+    assert "absl ERROR: a failed save" in (tmp_path / "events.log").read_text()
+    assert "warning" not in (tmp_path / "events.log").read_text()
