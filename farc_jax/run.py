@@ -372,8 +372,9 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
     often (for logs and batch jobs). `stop_after_calls` ends the host loop early without writing
     done.json (an interruption, for tests). Raises `ConfigError` before anything compiles when the
     directory holds another run, cannot be resumed with `cfg` or is in use by another process
-    (`lock.RunInUse`, a ConfigError), and `RunStopped` when a loss
-    turned non-finite (the last good checkpoint is kept; `resume=True` continues from it). A jitted
+    (`lock.RunInUse`, a ConfigError), `RunStopped` when a loss turned non-finite (the last good
+    checkpoint is kept; `resume=True` continues from it), and `RunWriteError` when a write under the
+    run directory failed (a full disk: one sentence, what was written before kept). A jitted
     call past the hang watchdog's limit (`cfg.hang_*`) ends the whole process with exit status
     `HANG_EXIT`, since a wedged XLA call cannot be interrupted: set `hang_factor` 0 to turn it off.
     """

@@ -4,8 +4,8 @@
 it starts (or, on `--resume`, continues) one W&B run per run directory, named after it, with the
 run's config (and config.json as a file), and logs every metrics line under its JSONL keys with the
 line's `step` as the x axis. With several packed seeds each key is logged once per seed as
-`s<seed>/<key>`. `log_files(run_dir, paths)` adds files made later (a report's or a video's) to the
-W&B run of a run directory. `--wandb-mode offline` writes everything under `<run_dir>/wandb/` for
+`s<seed>/<key>`. `log_files(run_dir, paths)` adds files made later (a video's) to the W&B run of
+a run directory; `log_report` puts a report's files in a W&B run of their own (`farc report --wandb`). `--wandb-mode offline` writes everything under `<run_dir>/wandb/` for
 `wandb sync`. The package is the `wandb` extra (pip install -e '.[wandb]').
 """
 
@@ -95,4 +95,19 @@ def log_files(run_dir: Path, paths: list[Path], run=None) -> None:
         run.finish()
 
 
-__all__ = ["WandbSink", "check_available", "log_files", "run_id"]
+def log_report(out: Path, files: list[Path], project: str, entity: str = "", mode: str = "online", group: str = "") -> Path:
+    """A W&B run named `report` (in `group`, e.g. a sweep's) holding a report's files (report.md,
+    scores.csv, the PNGs), written under `out/wandb/`; returns that folder."""
+    check_available()
+    import wandb
+
+    out = Path(out)
+    run = wandb.init(project=project, entity=entity or None, group=group or None, mode=mode, name="report",
+                     job_type="report", dir=str(out), settings=wandb.Settings(silent=True, console="off"))
+    for p in files:
+        run.save(str(Path(p).resolve()), base_path=str(out.resolve()), policy="now")
+    run.finish()
+    return out / "wandb"
+
+
+__all__ = ["WandbSink", "check_available", "log_files", "log_report", "run_id"]

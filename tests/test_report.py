@@ -261,3 +261,14 @@ def test_heterogeneity_csv_fills_games_without_a_trajectory(runs_dir, tmp_path):
     rep = compute(load_runs(runs_dir), load_reference(), reps=50, heterogeneity_csv=csv_path)
     assert rep.heterogeneity["Pong"] == (pytest.approx(2.5), 1)  # its trajectory.npz wins
     assert rep.heterogeneity["Breakout"] == (4.0, 1)  # the checkpoint policy's row before the random one
+
+
+@pytest.mark.slow
+def test_report_files_go_to_a_wandb_run_offline(runs_dir, monkeypatch):
+    pytest.importorskip("wandb")
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    assert report_cmd.main([str(runs_dir), "--bootstrap", "50", "--wandb", "--wandb-mode", "offline",
+                            "--wandb-group", "smoke"]) == 0
+    (folder,) = list((runs_dir / "report" / "wandb").glob("offline-run-*"))
+    saved = {p.name for p in (folder / "files").iterdir()}
+    assert {"report.md", "scores.csv"} <= saved and any(n.endswith(".png") for n in saved)

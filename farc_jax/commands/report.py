@@ -11,7 +11,7 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Sequence
+from typing import Annotated, Literal, Sequence
 
 import tyro
 
@@ -38,6 +38,16 @@ class ReportArgs:
     """`farc heterogeneity`'s table (e.g. results/heterogeneity/heterogeneity.csv; `make report` passes
     it when it exists): its values fill the heterogeneity column of games without a trajectory.npz (a
     checkpoint policy's row before a random policy's)."""
+    wandb: bool = False
+    """Also put report.md, scores.csv and the PNGs in a Weights & Biases run named `report`."""
+    wandb_project: str = "farc_jax"
+    """W&B project."""
+    wandb_entity: str = ""
+    """W&B entity (empty: your default)."""
+    wandb_mode: Literal["online", "offline"] = "online"
+    """online, or offline (under the report folder's wandb/)."""
+    wandb_group: str = ""
+    """W&B group, e.g. the sweep's name (what `farc sweep` gives its runs)."""
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -53,6 +63,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                        args.heterogeneity or None)
     out = Path(args.out) if args.out else root / "report"
     print(f"wrote {out / 'report.md'}, {out / 'scores.csv'} and {len(rep.figures)} figures ({', '.join(rep.figures)})")
+    if args.wandb:
+        from ..wandb_sink import log_report
+
+        files = [out / "report.md", out / "scores.csv"] + [out / f for f in rep.figures]
+        print(f"W&B: {log_report(out, files, args.wandb_project, args.wandb_entity, args.wandb_mode, args.wandb_group)}")
     return 0
 
 

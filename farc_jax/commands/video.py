@@ -26,7 +26,8 @@ class VideoArgs:
     out: str = ""
     """The video's path (.mp4 or .gif); default RUN_DIR/video.mp4. The contact sheet goes beside it (.png)."""
     compare: str = ""
-    """A second run directory whose curiosity scores the same frames (e.g. the same run at another checkpoint's run)."""
+    """A second run directory whose curiosity (its newest checkpoint) scores the same frames, e.g. the same
+    configuration trained longer (the paper's RND@20M against RND@100M)."""
     fps: int = 30
     """Frames per second of the video."""
 
