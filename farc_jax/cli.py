@@ -7,6 +7,7 @@ only when used, so `farc report` does not pay for compiling a trainer.
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 
 COMMANDS = {
@@ -59,5 +60,18 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
+def run() -> None:
+    """The `farc` program: `main`, then exit with its status. A command that failed exits at once
+    (`os._exit` after flushing): the threads and coroutines orbax leaves behind after a failed save
+    or restore would otherwise print their tracebacks at interpreter shutdown, after the one
+    sentence the command ended with."""
+    code = main()
+    if code:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

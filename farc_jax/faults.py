@@ -38,6 +38,11 @@ BENIGN_TRACEBACKS = ("RuntimeError: Event loop is closed",)
 event loop closed): diverted from the terminal to events.log."""
 
 
+BENIGN_WARNINGS = ("was found in the checkpoint, but could not be restored",)
+"""orbax warnings dropped during a run: `checkpoint.Checkpointer` reads a checkpoint's metadata before
+its manager has restored anything, which orbax reports for every item, harmlessly."""
+
+
 class StderrFilter:
     """A stand-in for sys.stderr that passes everything through except the tracebacks whose last line
     is one of `BENIGN_TRACEBACKS`; those go to `sink` (events.log). Thread-safe: library threads
@@ -46,6 +51,7 @@ class StderrFilter:
     def __init__(self, real, sink):
         self.real, self.sink = real, sink
         self.block: list[str] | None = None
+        self.depth, self.benign = 0, True
         self.partial = ""
         self.mutex = threading.Lock()
 
@@ -58,19 +64,21 @@ class StderrFilter:
         return len(text)
 
     def _line(self, line: str) -> None:
+        start = line.startswith("Traceback (most recent call last):")
         if self.block is None:
-            if line.startswith("Traceback (most recent call last):"):
-                self.block = [line]
-            else:
+            if not start:
                 self.real.write(line)
-            return
+                return
+            self.block, self.depth, self.benign = [], 0, True
         self.block.append(line)
-        if not line[:1].isspace():  # the exception line ends the traceback
-            block, self.block = "".join(self.block), None
-            if line.strip() in BENIGN_TRACEBACKS:
-                self.sink(block)
-            else:
-                self.real.write(block)
+        if start:  # threads print at once: tracebacks may interleave line by line
+            self.depth += 1
+        elif not line[:1].isspace():  # an exception line ends one traceback
+            self.depth -= 1
+            self.benign = self.benign and line.strip() in BENIGN_TRACEBACKS
+            if self.depth == 0:
+                block, self.block = "".join(self.block), None
+                (self.sink if self.benign else self.real.write)(block)
 
     def flush(self) -> None:
         with self.mutex:
@@ -94,8 +102,10 @@ class StderrFilter:
 class LibraryNoise:
     """While a run trains, orbax's noise about a failed background save goes to the run's events.log,
     not the terminal (the run raises its own one-sentence error): the errors it logs through absl
-    (each save thread logs its traceback) and the tracebacks its threads print (`StderrFilter`).
-    Its warnings reach the terminal as before, and events.log keeps to the run's own events."""
+    (each save thread logs its traceback), the tracebacks its threads print (`StderrFilter`) and
+    the exceptions of its coroutines left unawaited by a failed restore (`sys.unraisablehook`).
+    Its warnings reach the terminal as before (but `BENIGN_WARNINGS`), and events.log keeps to the
+    run's own events."""
 
     def __init__(self, run_dir: Path):
         import logging
@@ -110,7 +120,7 @@ class LibraryNoise:
         import logging
 
         if record.levelno < logging.ERROR:
-            return True
+            return not any(b in record.getMessage() for b in BENIGN_WARNINGS)
         try:
             with open(self.run_dir / "events.log", "a") as f:
                 f.write(self.format.format(record) + "\n")
@@ -124,17 +134,30 @@ class LibraryNoise:
         except OSError:
             pass
 
+    def _unraisable(self, u) -> None:
+        """sys.unraisablehook: orbax's coroutines of a failed restore, collected unawaited."""
+        text = "".join(traceback.format_exception(u.exc_type, u.exc_value, u.exc_traceback)) if u.exc_type else ""
+        self._to_events(f"{u.err_msg or 'Exception ignored in'}: {u.object!r}\n{text}")
+
     def __enter__(self):
+        self.unraisable = sys.unraisablehook
+        sys.unraisablehook = self._unraisable
         self.logger.addFilter(self)
         self.stderr = sys.stderr
         sys.stderr = StderrFilter(sys.stderr, self._to_events)
         return self
 
     def __exit__(self, *exc) -> None:
+        self.logger.removeFilter(self)
+        if exc[0] is not None and isinstance(sys.stderr, StderrFilter):
+            # A run that failed: orbax's threads and coroutines of the failed save or restore may
+            # still print; the filter and the hook stay for the rest of the process (the filter
+            # passes everything else through).
+            return
+        sys.unraisablehook = self.unraisable
         filt, sys.stderr = sys.stderr, self.stderr
         if isinstance(filt, StderrFilter):
             filt.close_out()
-        self.logger.removeFilter(self)
 
 
 def is_write_error(e: BaseException, run_dir: Path) -> bool:
@@ -198,5 +221,5 @@ def warn_low_space(run_dir: Path, tree, copies: int, lines: int, log) -> None:
             pass
 
 
-__all__ = ["BENIGN_TRACEBACKS", "METRIC_LINE_BYTES", "WRITE_ERRNOS", "LibraryNoise", "StderrFilter", "event", "is_write_error",
+__all__ = ["BENIGN_TRACEBACKS", "BENIGN_WARNINGS", "METRIC_LINE_BYTES", "WRITE_ERRNOS", "LibraryNoise", "StderrFilter", "event", "is_write_error",
            "warn_low_space", "write_failure"]

@@ -202,9 +202,12 @@ def test_the_stderr_filter_diverts_only_orbax_s_closed_loop_tracebacks():
     for chunk in (benign[:30], benign[30:]):  # written in pieces, as print does
         f.write(chunk)
     f.write(other)
+    a, b = benign.splitlines(keepends=True), benign.replace("x.py", "z.py").splitlines(keepends=True)
+    for pair in zip(a, b):  # two threads printing at once, line by line
+        f.write("".join(pair))
     f.write("no newline yet")
     f.flush()
-    assert diverted == [benign]
+    assert len(diverted) == 2 and diverted[0] == benign and diverted[1].count("Event loop is closed") == 2
     assert real.getvalue() == "a warning\n" + other + "no newline yet"
 
 
@@ -220,6 +223,7 @@ def test_orbax_errors_go_to_events_log_and_its_warnings_to_the_terminal(tmp_path
     try:
         with faults.LibraryNoise(tmp_path):
             logging.getLogger("absl").warning("a warning")
+            logging.getLogger("absl").warning('Item "state" was found in the checkpoint, but could not be restored.')
             logging.getLogger("absl").error("a failed save")
         logging.getLogger("absl").error("after the run")
     finally:
