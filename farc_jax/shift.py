@@ -33,7 +33,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -416,8 +415,9 @@ class Phases:
         what = env.game + (f", floor {env.floor_colour}" if env.floor_colour else "")
         text = (f"phase switch at call {done_calls} (step {new.start_step} per seed): {old.label} -> {new.label} "
                 f"({what}); envs restarted")
-        with open(self.run_dir / "events.log", "a") as f:
-            f.write(f"{time.strftime('%Y-%m-%dT%H:%M:%S')} {text}\n")
+        from .faults import event
+
+        event(self.run_dir, text)
         self.log(text)
         return trainer, state
 

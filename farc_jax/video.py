@@ -77,12 +77,12 @@ def play(run_dir: str | Path, checkpoint: int | None = None, steps: int | None =
                 got = {k: v[: later[0] + 1] for k, v in got.items()}
         scores = ck.score(state, got["obs"])
         mods = ck.modules(state, got["obs"], required=False)
-        suite = ck.cfg.env.suite
+        suite, psi = ck.cfg.env.suite, ck.cfg.far.psi
     ep = Episode(str(run_dir), checkpoint, suite, got["obs"], got["first"], got["reward"], scores)
     if suite == "atari":
         ep.colour, ep.colour_note = atari_colour(ck.cfg, got["obs"], got["action"])
     if mods is not None:
-        ep.slot, ep.by_key = mods["chosen"], mods["similarity"] >= _psi(run_dir)
+        ep.slot, ep.by_key = mods["chosen"], mods["similarity"] >= psi
     if compare is not None:
         compare = Path(compare)
         if not (compare / "config.json").exists():
@@ -101,13 +101,12 @@ def atari_colour(cfg, obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray 
     actions); if it does not, no colour frames (and the note says at which step they parted)."""
     import envpool
 
+    from .envs.atari import envpool_settings
+
     e = cfg.env
-    common = dict(env_type="gymnasium", num_envs=1, batch_size=1, episodic_life=e.episodic_life, reward_clip=e.reward_clip,
-                  noop_max=e.noop_max, use_fire_reset=e.fire_reset, repeat_action_probability=e.sticky_actions,
-                  max_episode_steps=e.max_episode_steps, frame_skip=e.frame_skip, full_action_space=e.full_action_space,
-                  seed=int(cfg.seed) * e.num_envs)  # env 0 of the trainer's pool (envs/atari.py)
-    colour = envpool.make(f"{e.game}-v5", stack_num=1, img_height=210, img_width=160, gray_scale=False, **common)
-    grey = envpool.make(f"{e.game}-v5", stack_num=e.stack, **common)
+    common = envpool_settings(e, 1, cfg.seed)  # one env seeded as env 0 of the trainer's pool
+    colour = envpool.make(f"{e.game}-v5", **{**common, "stack_num": 1}, img_height=210, img_width=160, gray_scale=False)
+    grey = envpool.make(f"{e.game}-v5", **common)
     try:
         c, _ = colour.reset()
         g, _ = grey.reset()
@@ -123,12 +122,6 @@ def atari_colour(cfg, obs: np.ndarray, actions: np.ndarray) -> tuple[np.ndarray 
     finally:
         colour.close()
         grey.close()
-
-
-def _psi(run_dir: Path) -> float:
-    from .run import saved_config
-
-    return saved_config(run_dir)[0].far.psi
 
 
 # ----------------------------------------------------------------------------------------------

@@ -92,33 +92,28 @@ class AtariPool:
         return handle, new, out
 
 
-def make_pool(cfg: EnvConfig, num_envs: int, seed: int) -> AtariPool:
-    """Build the pool (host call); `num_envs` is S x N for S packed seeds (N = `cfg.num_envs`).
+def envpool_settings(cfg: EnvConfig, num_envs: int, seed: int) -> dict:
+    """The `envpool.make` arguments of a pool of `num_envs` envs of `cfg` (besides the task id).
 
     envpool seeds env i of a pool with `pool seed + i`; the pool seed is `seed * N`, so env n of
     packed seed s gets `(seed + s) * N + n`: the envs a single-seed run with seed `seed + s` has."""
+    return dict(env_type="gymnasium", num_envs=num_envs, batch_size=num_envs, episodic_life=cfg.episodic_life,
+                reward_clip=cfg.reward_clip, noop_max=cfg.noop_max, use_fire_reset=cfg.fire_reset,
+                repeat_action_probability=cfg.sticky_actions, max_episode_steps=cfg.max_episode_steps,
+                frame_skip=cfg.frame_skip, stack_num=cfg.stack, full_action_space=cfg.full_action_space,
+                seed=int(seed) * cfg.num_envs)
+
+
+def make_pool(cfg: EnvConfig, num_envs: int, seed: int) -> AtariPool:
+    """Build the pool (host call); `num_envs` is S x N for S packed seeds (N = `cfg.num_envs`),
+    seeded as `envpool_settings` says."""
     import envpool
 
     check_game(cfg.game)
-    env = envpool.make(
-        f"{cfg.game}-v5",
-        env_type="gymnasium",
-        num_envs=num_envs,
-        batch_size=num_envs,
-        episodic_life=cfg.episodic_life,
-        reward_clip=cfg.reward_clip,
-        noop_max=cfg.noop_max,
-        use_fire_reset=cfg.fire_reset,
-        repeat_action_probability=cfg.sticky_actions,
-        max_episode_steps=cfg.max_episode_steps,
-        frame_skip=cfg.frame_skip,
-        stack_num=cfg.stack,
-        full_action_space=cfg.full_action_space,
-        seed=int(seed) * cfg.num_envs,
-    )
+    env = envpool.make(f"{cfg.game}-v5", **envpool_settings(cfg, num_envs, seed))
     handle, _recv, _send, step = env.xla()
     return AtariPool(env=env, num_envs=num_envs, num_actions=int(env.action_space.n), xla_step=step, handle=handle,
                      obs_shape=(cfg.stack, 84, 84))
 
 
-__all__ = ["AtariPool", "EnvCarry", "StepOut", "atari_games", "check_game", "make_pool"]
+__all__ = ["AtariPool", "EnvCarry", "StepOut", "atari_games", "check_game", "envpool_settings", "make_pool"]
