@@ -15,7 +15,7 @@ GAMMA  ?= 0.9995
 RUN    ?=
 SUITE  ?= minigrid atari
 
-.PHONY: install test test-fast gpu-wheels video toy toy-bench rooms bench bench-ltm sweep report atari minigrid minigrid-fig3 minigrid-far shift heterogeneity probe clean
+.PHONY: install test test-fast slurm-test gpu-wheels video toy toy-bench rooms bench bench-ltm sweep report atari minigrid minigrid-fig3 minigrid-far shift heterogeneity probe clean
 
 install: $(STAMP)
 
@@ -26,7 +26,16 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest tests $(ARGS)
+	$(PY) -m pytest tests -m "not slurm" $(ARGS)
+
+# The sweep launcher against a live one-node SLURM cluster (experiments/slurm/cluster.sh: needs
+# root; installs slurm-wlm, munge and mariadb when missing), brought up here and stopped after.
+SLURM_DIR ?= /tmp/farc-slurm
+slurm-test: $(STAMP)
+	@start=$$(date +%s); export FARC_SLURM_DIR=$(SLURM_DIR); \
+	experiments/slurm/cluster.sh up --accounting >/dev/null || exit 1; \
+	SLURM_CONF=$(SLURM_DIR)/slurm.conf $(PY) -m pytest tests/test_slurm.py -m slurm -s $(ARGS); rc=$$?; \
+	experiments/slurm/cluster.sh down; echo "slurm-test: $$(( $$(date +%s) - start )) s"; exit $$rc
 
 # The core unit tests (ppo, rnd, stats, ltm, far and its reference, counts, config, nets, report
 # statistics, layout): every test not marked `slow`.

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import sys
 import threading
 import time
@@ -43,6 +44,61 @@ HANG_EXIT = 75
 
 class RunStopped(RuntimeError):
     """The run stopped before its end (a non-finite loss); its last good checkpoint is kept."""
+
+
+class RunInterrupted(RuntimeError):
+    """The run stopped on a signal (`StopRequest`) after checkpointing its last call; `--resume`
+    continues from there. `signum` is the signal; `farc train` exits with 128 + signum."""
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message)
+        self.signum = signum
+
+
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGUSR2, signal.SIGINT)
+"""What `farc train` takes as "checkpoint and stop": SIGTERM (a batch system's kill, `scontrol
+requeue`, a preemption's grace), SIGUSR2 (SLURM's `--signal` before the time limit or at a
+preemption) and SIGINT (Ctrl-C)."""
+
+
+class StopRequest:
+    """A stop asked for by a signal, read by the run loop between two jitted calls: it writes the
+    metrics line and the checkpoint of the last call and raises `RunInterrupted`. A second Ctrl-C
+    while the first waits (a call can take long, the first one compiles) stops at once; a repeated
+    SIGTERM or SIGUSR2 is ignored (a batch system sends both, and the checkpoint must not be cut;
+    its own SIGKILL ends a run that takes too long)."""
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._old: dict[int, object] = {}
+
+    def __bool__(self) -> bool:
+        return self.signum is not None
+
+    def request(self, signum: int) -> None:
+        self.signum = signum
+
+    def _handle(self, signum: int, frame) -> None:
+        if self.signum is not None:
+            if signum == signal.SIGINT:
+                self.restore()
+                raise KeyboardInterrupt
+            return
+        self.signum = signum
+        again = " (Ctrl-C again to stop at once)" if signum == signal.SIGINT else ""
+        print(f"farc train: {signal.Signals(signum).name}: stopping after the current call with a checkpoint{again}.",
+              file=sys.stderr, flush=True)
+
+    def install(self, signals=STOP_SIGNALS) -> "StopRequest":
+        """Handle `signals` in this (main) thread until `restore`."""
+        for sig in signals:
+            self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def restore(self) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old = {}
 
 
 class RunWriteError(RuntimeError):
@@ -365,12 +421,13 @@ def _wandb(cfg: TrainConfig, run_dir: Path):
 
 
 def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, stop_after_calls: int | None = None,
-          progress: bool = True, log=print, heartbeat_s: float | None = None) -> Path:
+          progress: bool = True, log=print, heartbeat_s: float | None = None, stop: StopRequest | None = None) -> Path:
     """Run (or continue) a training run into `cfg.run_dir/<name>`; returns the run directory.
 
     `progress` draws a progress bar; without it, `heartbeat_s` logs a one-line status at most that
     often (for logs and batch jobs). `stop_after_calls` ends the host loop early without writing
-    done.json (an interruption, for tests). Raises `ConfigError` before anything compiles when the
+    done.json (an interruption, for tests). A set `stop` (a signal, `StopRequest`) ends it after the
+    current call with that call's metrics line and checkpoint and raises `RunInterrupted`. Raises `ConfigError` before anything compiles when the
     directory holds another run, cannot be resumed with `cfg` or is in use by another process
     (`lock.RunInUse`, a ConfigError), `RunStopped` when a loss turned non-finite (the last good
     checkpoint is kept; `resume=True` continues from it), and `RunWriteError` when a write under the
@@ -391,7 +448,8 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
     took_over = lock.acquire()  # one writer per run directory, before anything reads or compiles (lock.py)
     try:
         with LibraryNoise(run_dir):
-            return _train(cfg, run_dir, took_over, preset_name, resume, stop_after_calls, progress, log, heartbeat_s)
+            return _train(cfg, run_dir, took_over, preset_name, resume, stop_after_calls, progress, log, heartbeat_s,
+                          stop if stop is not None else StopRequest())
     except OSError as e:  # checkpoint.CheckpointWriteError is one
         if not is_write_error(e, run_dir):
             raise
@@ -401,7 +459,7 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
 
 
 def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: str, resume: bool,
-           stop_after_calls: int | None, progress: bool, log, heartbeat_s: float | None) -> Path:
+           stop_after_calls: int | None, progress: bool, log, heartbeat_s: float | None, stop: StopRequest) -> Path:
     """`train` once its run directory is locked."""
     from . import checkpoint
     from .log import read_jsonl, save_config
@@ -490,6 +548,8 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
         for call in range(start_call, trainer.num_calls):
             if stop_after_calls is not None and call - start_call >= stop_after_calls:
                 return run_dir
+            if stop:  # before the first call: the checkpoint it resumed from (if any) stands
+                _interrupted(stop, run_dir, ckpt, call, log)
             watchdog.begin(call)
             state, metrics = trainer.step(state)
             watchdog.end()
@@ -505,7 +565,8 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
             phase_end = phases is not None and phases.is_end(done_calls)
             if phase_end:  # the probe set first, so that the phase's last line scores it too
                 phases.freeze_probe(trainer, state, done_calls)
-            if done_calls % cfg.log_every == 0 or done_calls == trainer.num_calls or phase_end:
+            stopping = bool(stop) and done_calls < trainer.num_calls
+            if done_calls % cfg.log_every == 0 or done_calls == trainer.num_calls or phase_end or stopping:
                 now = time.time()
                 iteration = int(state.iteration)
                 n_steps = (done_calls - (steps_last if steps_last is not None else start_call)) * cfg.iters_per_call
@@ -524,8 +585,10 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
                 if any(before < f <= frames for f in cfg.checkpoint_keep_at) and frames not in kept.steps():
                     kept.save(frames, checkpoint_tree(state), {"iteration": int(state.iteration), "call": done_calls,
                                                                "frames": frames})
-            if done_calls % cfg.checkpoint_every == 0 or done_calls == trainer.num_calls or phase_end:
+            if done_calls % cfg.checkpoint_every == 0 or done_calls == trainer.num_calls or phase_end or stopping:
                 ckpt.save(done_calls, checkpoint_tree(state), {"iteration": int(state.iteration), "call": done_calls})
+            if stopping:
+                _interrupted(stop, run_dir, ckpt, done_calls, log)
             if phase_end:
                 trainer, state = phases.switch(state, done_calls)
                 watchdog.compile_next()
@@ -549,6 +612,18 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
             raise failed[0]
 
 
-__all__ = ["ABSENT_MEANS", "HANG_EXIT", "RESUMABLE_CHANGES", "Watchdog", "MetricAccumulator", "RunStopped",
+def _interrupted(stop: StopRequest, run_dir: Path, ckpt, calls: int, log) -> None:
+    """End the run loop on a stop request: wait for the checkpoint, say so, raise RunInterrupted."""
+    ckpt.wait()
+    last = ckpt.latest()
+    name = signal.Signals(stop.signum).name
+    where = f"the newest checkpoint is {last}" if last is not None else "no checkpoint was written yet"
+    text = f"stopped by {name} after call {calls}; {where}. Continue with --resume {run_dir}."
+    event(run_dir, text)
+    log(text)
+    raise RunInterrupted(text, stop.signum)
+
+
+__all__ = ["ABSENT_MEANS", "HANG_EXIT", "RESUMABLE_CHANGES", "STOP_SIGNALS", "Watchdog", "MetricAccumulator", "RunInterrupted", "RunStopped", "StopRequest",
            "RunWriteError", "check_resumable", "config_change", "run_name",
            "run_path", "saved_config", "status", "train"]

@@ -209,3 +209,54 @@ def test_a_hung_call_exits_75_and_resume_finishes_the_run(tmp_path):
     assert train_cmd.main(["--resume", str(d)]) == 0
     assert [r["iteration"] for r in read_jsonl(d / "metrics.jsonl")] == [1, 2, 3, 4, 5, 6]
 
+
+
+def test_sigterm_checkpoints_the_last_call_and_resume_goes_on(tmp_path, monkeypatch, capsys):
+    """`farc train` on SIGTERM (a batch system's stop): the call under way finishes, its metrics
+    line (off the log_every grid) and checkpoint are written, the exit status is 143, and --resume
+    continues with no line missing or repeated. A second SIGTERM while it stops is ignored."""
+    import signal
+
+    real_call = trainer.Trainer.step
+    calls = {"n": 0}
+
+    def signalled_call(self, state):
+        out = real_call(self, state)
+        calls["n"] += 1
+        if calls["n"] == 2:
+            signal.raise_signal(signal.SIGTERM)
+            signal.raise_signal(signal.SIGTERM)
+        return out
+
+    monkeypatch.setattr(trainer.Trainer, "step", signalled_call)
+    before = signal.getsignal(signal.SIGTERM)
+    args = ["--preset", "test", "--method", "ppo", "--run-dir", str(tmp_path), "--name", "r",
+            "--total-frames", str(4 * 8 * 4 * 4), "--log-every", "3", "--checkpoint-every", "100"]
+    assert train_cmd.main(args) == 128 + signal.SIGTERM
+    assert signal.getsignal(signal.SIGTERM) is before  # the handler is gone again
+    err = capsys.readouterr().err
+    assert "stopped by SIGTERM after call 2; the newest checkpoint is 2" in err
+    run_dir = tmp_path / "r"
+    assert [r["iteration"] for r in read_jsonl(run_dir / "metrics.jsonl")] == [2]
+    assert "stopped by SIGTERM after call 2" in (run_dir / "events.log").read_text()
+    assert run.status(run_dir) == "resume"
+
+    monkeypatch.setattr(trainer.Trainer, "step", real_call)
+    assert train_cmd.main(["--resume", str(run_dir)]) == 0
+    assert [r["iteration"] for r in read_jsonl(run_dir / "metrics.jsonl")] == [2, 3, 4]
+    assert (run_dir / "done.json").exists()
+
+
+def test_a_second_ctrl_c_stops_at_once():
+    import signal
+
+    before = signal.getsignal(signal.SIGINT)
+    stop = run.StopRequest().install((signal.SIGINT,))
+    try:
+        signal.raise_signal(signal.SIGINT)
+        assert stop and stop.signum == signal.SIGINT
+        with pytest.raises(KeyboardInterrupt):
+            signal.raise_signal(signal.SIGINT)
+    finally:
+        stop.restore()
+    assert signal.getsignal(signal.SIGINT) is before

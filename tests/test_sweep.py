@@ -337,3 +337,135 @@ def test_a_run_another_process_writes_is_skipped_as_in_use(tmp_path):
     assert results["Pong_rnd_s0"].status == "ok"
     assert not (busy.path / "calls.jsonl").exists()  # not launched beside its writer
     assert any(line.startswith("[in use] Pong_far_s0") for line in echoed)
+
+
+def test_usr2_is_a_time_limit_only_near_the_limit():
+    """SLURM sends USR2 `signal_delay_s` before the limit (up to 60 s earlier); any earlier USR2 is
+    a preemption, also for limits far below submitit's own ~50-minute cut-off."""
+    assert not sweep.timed_out(60, timeout_min=30, signal_delay_s=120)
+    assert sweep.timed_out(30 * 60 - 120 - 50, timeout_min=30, signal_delay_s=120)
+    assert not sweep.timed_out(30 * 60 - 120 - 70, timeout_min=30, signal_delay_s=120)
+    assert sweep.timed_out(24 * 3600, timeout_min=48 * 60, signal_delay_s=120) is False
+    assert sweep.timed_out(0, timeout_min=2, signal_delay_s=60)  # a 2-minute job: every USR2 is its limit
+
+
+class _Paths:
+    def __init__(self, folder: Path, job_id: str):
+        self.result_pickle = folder / f"{job_id}_result.pkl"
+        self.stdout = folder / f"{job_id}_log.out"
+        self.stderr = folder / f"{job_id}_log.err"
+
+
+class _Job:
+    """What `collect` uses of a submitit job: its id, result file and `result()`."""
+
+    def __init__(self, folder: Path, job_id: str, outcome=None):
+        self.job_id, self.paths, self.outcome = job_id, _Paths(folder, job_id), outcome
+
+    def result(self):
+        if isinstance(self.outcome, Exception):
+            raise self.outcome
+        return self.outcome
+
+    def done(self):
+        return True
+
+
+def test_collect_reads_the_queue_and_never_waits_on_a_job_without_a_result(tmp_path, monkeypatch):
+    """A job that writes its result is ok; one that the queue shows requeued is echoed and waited
+    for; one that left the queue (or ended there) without a result is failed after the grace time,
+    with sacct's end state where there is accounting and squeue's otherwise; one whose run wrote
+    done.json before its job died counts as ok."""
+    from farc_jax.sweep import queue as q
+
+    spec = small_spec(tmp_path)
+    runs = list(spec.runs)
+    jobs = [_Job(tmp_path, f"7_{i}") for i in range(4)]
+    runs[3].path.mkdir(parents=True)
+    (runs[3].path / "done.json").write_text("{}")
+    polls = {"n": 0}
+
+    def squeue(ids):
+        polls["n"] += 1
+        n = polls["n"]
+        if n == 2:  # job 0 finishes with a result
+            jobs[0].outcome = {"status": "ok", "returncode": 0, "seconds": 1.0}
+            jobs[0].paths.result_pickle.write_text("x")
+        if n == 3:  # the controller does not answer for one poll
+            return None
+        out = {"7_0": q.QueueEntry("7_0", "RUNNING", 0, "None"),
+               "7_1": q.QueueEntry("7_1", "RUNNING" if n < 3 else "PENDING", 0 if n < 3 else 1, "BeginTime"),
+               "7_3": q.QueueEntry("7_3", "NODE_FAIL", 0, "None")}
+        if n >= 6:  # job 1 ran again and finished
+            jobs[1].outcome = {"status": "ok", "returncode": 0}
+            jobs[1].paths.result_pickle.write_text("x")
+        return out  # 7_2 is never in the queue: it left without a result
+
+    monkeypatch.setattr(q, "squeue", squeue)
+    monkeypatch.setattr(q, "sacct", lambda ids: {"7_2": "CANCELLED"})
+    echoed: list[str] = []
+    results = sweep.collect(runs, jobs, slurm=True, echo=echoed.append, poll_s=0.01, grace_s=0.03)
+    by = {r.name: r for r in results}
+    assert [r.name for r in results] == [r.name for r in runs]
+    assert by[runs[0].name].status == "ok" and by[runs[1].name].status == "ok"
+    assert by[runs[2].name].status == "failed" and "7_2: CANCELLED without a result" in by[runs[2].name].where
+    assert by[runs[3].name].status == "ok" and "NODE_FAIL, no result file; the run finished" in by[runs[3].name].where
+    assert any(line.startswith(f"[requeued] {runs[1].name} (job 7_1, restart 1)") for line in echoed)
+
+    # without accounting, squeue's end state; a controller that never answers ends the wait too
+    monkeypatch.setattr(q, "sacct", lambda ids: None)
+    monkeypatch.setattr(q, "squeue", lambda ids: {"8_0": q.QueueEntry("8_0", "CANCELLED", 0, "None")})
+    lone = [_Job(tmp_path, "8_0")]
+    (r,) = sweep.collect(runs[2:3], lone, slurm=True, echo=lambda *_: None, poll_s=0.01, grace_s=0.02)
+    assert r.status == "failed" and "8_0: CANCELLED without a result" in r.where
+    monkeypatch.setattr(q, "squeue", lambda ids: None)
+    (r,) = sweep.collect(runs[2:3], [_Job(tmp_path, "9_0")], slurm=True, echo=lambda *_: None, poll_s=0.01,
+                         grace_s=0.02, unreachable_s=0.05)
+    assert r.status == "failed" and "could not reach the controller" in r.where
+
+
+def test_a_failed_job_is_summed_up_in_one_line():
+    from farc_jax.sweep.slurm import _failure_reason
+
+    trace = ("Job (task=0) failed during processing with trace:\n----------------------\nTraceback (most recent call last):\n"
+             '  File "x.py", line 1, in <module>\nsubmitit.core.utils.UncompletedJobError: Job not requeued because: '
+             "timed-out too many times.\n----------------------\nYou can check full logs with 'job.stderr(0)'")
+    assert _failure_reason(RuntimeError(trace)) == "Job not requeued because: timed-out too many times."
+    assert _failure_reason(RuntimeError("run x exited with status 2; log: y")) == "run x exited with status 2; log: y"
+
+
+def test_status_reads_the_run_directories_and_the_queue(tmp_path, monkeypatch, capsys):
+    from farc_jax.sweep import queue as q
+    from farc_jax.sweep.slurm import record_jobs
+
+    spec = small_spec(tmp_path)
+    a, b, c, d = spec.runs
+    for r in (a, b, c):
+        (r.path / "checkpoints" / "3").mkdir(parents=True)
+        (r.path / "metrics.jsonl").write_text(json.dumps({"iteration": 3, "frames": 384}) + "\n")
+    (a.path / "done.json").write_text(json.dumps({"frames": 1024}))
+    record_jobs(spec, {a.name: "5_0", b.name: "5_1", c.name: "5_2", d.name: "5_3"}, "slurm")
+    entries = {"5_1": q.QueueEntry("5_1", "PENDING", 1, "BeginTime"), "5_2": q.QueueEntry("5_2", "RUNNING", 0, "None"),
+               "5_3": q.QueueEntry("5_3", "PENDING", 0, "Priority")}
+    monkeypatch.setattr(q, "squeue", lambda ids: entries)
+    monkeypatch.setattr(q, "sacct", lambda ids: None)
+    states = {s.name: s for s in sweep.status.run_states(spec, spec.runs)[0]}
+    assert {k: v.state for k, v in states.items()} == {a.name: "done", b.name: "requeued", c.name: "running", d.name: "queued"}
+    assert "iteration 3" in states[c.name].detail and "restart 1" in states[b.name].detail
+    # the queue forgot the jobs: the last summary's failure and the checkpoints speak
+    monkeypatch.setattr(q, "squeue", lambda ids: {})
+    summarize([sweep.Result(b.name, "failed", 3, "b.log", where="job 5_1")], spec, echo=lambda *_: None)
+    states = {s.name: s.state for s in sweep.status.run_states(spec, spec.runs)[0]}
+    assert states == {a.name: "done", b.name: "failed", c.name: "stopped", d.name: "new"}
+    monkeypatch.setattr(q, "squeue", lambda ids: None)
+    spec_file = tmp_path / "s.toml"
+    spec_file.write_text(f'name = "t"\npreset = "test"\ngames = ["Pong", "Breakout"]\nmethods = ["rnd", "far"]\n'
+                         f'seeds = [0]\nrun_dir = "{tmp_path / "runs"}"\n[overrides]\ntotal_frames = 256\n')
+    assert sweep_cmd.main([str(spec_file), "--status"]) == 0
+    out = capsys.readouterr().out
+    assert "sweep t: 1 done, 1 failed, 1 new, 1 stopped (4 runs)" in out and "could not be read" in out
+
+
+def test_unknown_slurm_keys_are_refused():
+    with pytest.raises(SpecError, match=r"\[slurm\] has no key 'time_limit'"):
+        expand({"games": ["Pong"], "methods": ["far"], "seeds": [0], "slurm": {"time_limit": 5}})

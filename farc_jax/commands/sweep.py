@@ -8,7 +8,8 @@ Backends:
   cluster sweep without a cluster.
 
 Finished runs are skipped, interrupted ones resumed, runs in use by another process listed and left
-alone; a failing run does not stop the others. `--dry-run` prints the plan and launches nothing.
+alone; a failing run does not stop the others. `--dry-run` prints the plan and launches nothing;
+`--status` shows where each run stands (queued, running, requeued, done, failed, ...).
 """
 
 from __future__ import annotations
@@ -21,7 +22,9 @@ from typing import Annotated, Literal, Sequence
 
 import tyro
 
-from ..sweep import SpecError, default_prefix, detect_gpus, load_spec, local_slots, plan, run_local, run_submitit, summarize
+from ..sweep import (
+    SpecError, default_prefix, detect_gpus, load_spec, local_slots, plan, run_local, run_submitit, status_lines, summarize,
+)
 
 
 @dataclass(frozen=True)
@@ -32,6 +35,9 @@ class SweepArgs:
     """Path of the TOML sweep spec (e.g. experiments/sweeps/smoke.toml)."""
     dry_run: bool = False
     """Print each run's name, status, destination and command; launch nothing."""
+    status: bool = False
+    """Print each run's state (queued, running, requeued, done, failed, stopped, new) from the run
+    directories and the SLURM queue; launch nothing."""
     backend: Literal["local", "slurm", "submitit-local"] = "local"
     """local: subprocess queue here; slurm: submitit job array; submitit-local: submitit on this machine."""
     jobs: int = 0
@@ -80,6 +86,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     runs_per_gpu = args.runs_per_gpu or int(local.get("runs_per_gpu", 1))
     slots = local_slots(gpus, runs_per_gpu, jobs)
 
+    if args.status:
+        for line in status_lines(spec, runs):
+            print(line)
+        return 0
     if args.dry_run:
         for line in plan(spec, runs, prefix, args.backend, slots):
             print(line)
@@ -95,7 +105,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         cluster = "slurm" if args.backend == "slurm" else "local"
         try:
-            results = run_submitit(runs, prefix, spec=spec, cluster=cluster, wait=args.wait or cluster == "local")
+            results = run_submitit(runs, prefix, spec=spec, cluster=cluster, wait=args.wait or cluster == "local",
+                                   grace_s=float(spec.slurm.get("result_grace_s", 60)))
+        except KeyboardInterrupt:
+            print(f"farc sweep: stopped waiting; the jobs go on. See them with: farc sweep {args.spec} --status",
+                  file=sys.stderr)
+            return 130
         except (RuntimeError, ValueError, OSError) as e:
             print(f"farc sweep: cannot submit with submitit ({args.backend}): {e}", file=sys.stderr)
             return 2

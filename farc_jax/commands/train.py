@@ -53,9 +53,14 @@ def parse_args(argv: list[str]) -> tuple[TrainConfig, str, Path | None]:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
+    stop = run.StopRequest().install()  # SIGTERM, SIGUSR2, Ctrl-C: checkpoint the last call and stop
     try:
         cfg, name, resume = parse_args(argv)
-        run_dir = run.train(cfg, name, resume=resume is not None, progress=sys.stdout.isatty(), heartbeat_s=30.0)
+        run_dir = run.train(cfg, name, resume=resume is not None, progress=sys.stdout.isatty(), heartbeat_s=30.0,
+                            stop=stop)
+    except run.RunInterrupted as e:
+        print(f"farc train: {e}", file=sys.stderr)
+        return 128 + e.signum
     except ConfigError as e:
         print(f"farc train: {e}", file=sys.stderr)
         return 2
@@ -65,6 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     except run.RunWriteError as e:
         print(f"farc train: {e}", file=sys.stderr)
         return 1
+    finally:
+        stop.restore()
     print(f"run written to {run_dir}")
     return 0
 

@@ -99,10 +99,13 @@ _CHILDREN: set[subprocess.Popen] = set()
 
 
 def _launch(run: "Run", prefix: Sequence[str], extra_env: dict[str, str], where: str, timeout_s: float | None = None,
-            echo=print) -> tuple[int, float]:
-    """Start (or resume) `run` and resume it after each hang exit; returns (last exit status, seconds)."""
-    total, hangs = 0.0, 0
+            echo=print, stop=lambda: False) -> tuple[int, float]:
+    """Start (or resume) `run` and resume it after each hang exit; returns (last exit status, seconds).
+    Once `stop()` is true (the job was told to stop) nothing more starts: status 143 if nothing ran."""
+    total, hangs, rc = 0.0, 0, 128 + signal.SIGTERM
     while True:
+        if stop():
+            return rc, total
         stale = run.prepare()
         if stale is not None:
             echo(f"[restart] {run.name}: it stopped before its first checkpoint; old directory moved to {stale}")
@@ -134,7 +137,7 @@ def _run_process(cmd: list[str], log: Path, extra_env: dict[str, str], where: st
         _CHILDREN.add(proc)
         try:
             try:
-                rc = proc.wait(timeout=timeout_s)
+                rc = _poll(proc, timeout_s)
             except subprocess.TimeoutExpired:
                 _kill_group(proc, signal.SIGTERM)
                 try:
@@ -144,10 +147,24 @@ def _run_process(cmd: list[str], log: Path, extra_env: dict[str, str], where: st
                     proc.wait()
                 f.write(f"# stopped by the sweep at its time limit of {timeout_s:g} s\n")
                 rc = TIMEOUT_STATUS
+        except BaseException:  # the launcher itself stops (Ctrl-C, a job's requeue exit)
+            f.write(f"# the launcher stopped after {time.time() - t0:.1f} s; training process exit status {proc.poll()}\n")
+            raise
         finally:
             _CHILDREN.discard(proc)
         f.write(f"# exit status {rc} after {time.time() - t0:.1f} s\n")
     return rc, time.time() - t0
+
+
+def _poll(proc: subprocess.Popen, timeout_s: float | None, every_s: float = 0.25) -> int:
+    """`proc.wait(timeout_s)` by polling: a blocking wait holds the process's wait lock, and a signal
+    handler of this process (a job told to stop) must be able to wait for the child itself."""
+    t0 = time.monotonic()
+    while (rc := proc.poll()) is None:
+        if timeout_s is not None and time.monotonic() - t0 >= timeout_s:
+            raise subprocess.TimeoutExpired(proc.args, timeout_s)
+        time.sleep(every_s)
+    return rc
 
 
 def _kill_group(proc: subprocess.Popen, sig: int) -> None:

@@ -30,6 +30,15 @@ _GROUP_KEYS = {"games", "methods", "seeds", "preset", "overrides", "grid", "tag"
 _TOP_KEYS = _GROUP_KEYS | {"name", "run_dir", "description", "groups", "local", "slurm"}
 
 
+LOCAL_KEYS = ("jobs", "gpus", "runs_per_gpu", "timeout_min")
+"""Keys of a spec's `[local]` table (docs/sweep.md)."""
+
+SLURM_KEYS = ("partition", "account", "qos", "constraint", "exclude", "time_min", "gpus_per_job", "cpus_per_task",
+              "mem_gb", "array_parallelism", "signal_delay_s", "max_requeue", "setup", "additional_parameters",
+              "result_grace_s")
+"""Keys of a spec's `[slurm]` table (docs/sweep.md)."""
+
+
 class SpecError(ValueError):
     """A sweep spec that cannot be expanded; the message is one sentence for the user."""
 
@@ -269,6 +278,10 @@ def expand(data: dict, *, default_name: str = "sweep", run_dir: str | None = Non
                         seen_cfg[key] = rname
                         seen_names[rname] = run
                         runs.append(run)
+    for table, known in (("local", LOCAL_KEYS), ("slurm", SLURM_KEYS)):
+        unknown = sorted(set(data.get(table, {})) - set(known))
+        if unknown:
+            raise SpecError(f"[{table}] has no key {unknown[0]!r} (it knows {', '.join(sorted(known))}).")
     return Spec(
         name=name,
         run_dir=root,

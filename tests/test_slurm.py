@@ -1,0 +1,377 @@
+"""`farc sweep --backend slurm` against a live SLURM cluster (`make slurm-test` brings up the local
+one of experiments/slurm/cluster.sh): real sbatch, slurmctld, preemption, time limits, requeues and
+cancelled jobs, with the real trainer (`--preset test`).
+
+One module fixture launches two sweeps at once and disturbs them as a cluster would:
+- A (partition batch, preemptible): Pong and Breakout x PPO and RND, plus a run that fails (an
+  unknown game); once a run is under way, a job on partition `high` preempts every running A job;
+- C (partition steady, never preempted): one run gets `scontrol requeue` (SIGTERM) mid-run, one is
+  `scancel`led, and a third has its time limit cut (`scontrol update TimeLimit`) to expire a minute
+  or so later, then restored once its job was requeued.
+The tests then read what each case left behind; the last one switches accounting off and cancels a
+job again.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+
+from farc_jax.sweep import load_spec, queue, status as sweep_status
+
+pytestmark = [pytest.mark.slow, pytest.mark.slurm]
+
+ROOT = Path(__file__).resolve().parents[1]
+CLUSTER = ROOT / "experiments" / "slurm" / "cluster.sh"
+
+
+def _why_no_cluster() -> str | None:
+    if shutil.which("sbatch") is None:
+        return "no SLURM here (sbatch missing): `make slurm-test` installs and starts a local cluster"
+    conf = os.environ.get("SLURM_CONF", "")
+    try:
+        first = Path(conf).read_text().splitlines()[0] if conf else ""
+    except OSError:
+        first = ""
+    if "experiments/slurm/cluster.sh" not in first:
+        return "SLURM_CONF is not the local test cluster's (these tests submit to its partitions): run `make slurm-test`"
+    if subprocess.run(["scontrol", "ping"], capture_output=True, text=True).returncode != 0:
+        return "the local SLURM cluster does not answer: run `make slurm-test` (it brings it up)"
+    return None
+
+
+if _why_no_cluster():
+    pytest.skip(_why_no_cluster(), allow_module_level=True)
+
+CPUS = int(subprocess.run(["sinfo", "-h", "-o", "%c"], capture_output=True, text=True).stdout.split()[0])
+"""The node's CPUs: job slots of one CPU each."""
+
+
+def _spec(path: Path, runs_dir: Path, body: str) -> Path:
+    path.write_text(f'run_dir = "{runs_dir}"\npreset = "test"\nseeds = [0]\n' + body)
+    return path
+
+
+SPEC_A = """
+name = "a"
+games = ["Pong", "Breakout"]
+methods = ["ppo", "rnd"]
+[overrides]
+total_frames = 5120          # 40 calls of 4 envs x 8 steps x frame skip 4
+log_every = 1
+checkpoint_every = 16        # a stopped run writes its own checkpoint of its last call
+[[groups]]                   # the four above
+[[groups]]
+games = ["NoSuchGame"]
+methods = ["ppo"]
+[slurm]
+partition = "batch"
+time_min = 30
+signal_delay_s = 30
+gpus_per_job = 0
+cpus_per_task = 1
+result_grace_s = 5
+"""
+
+SPEC_C = """
+name = "c"
+games = ["Pong", "Breakout"]
+methods = ["ppo"]
+[overrides]
+total_frames = 5120          # 40 calls
+log_every = 1
+checkpoint_every = 16
+[[groups]]                   # Pong_ppo_s0: requeued by `scontrol requeue`; Breakout_ppo_s0: cancelled
+[[groups]]                   # Pong_ppo_limit_s0: its time limit is cut short while it runs
+games = ["Pong"]
+tag = "limit"
+overrides = { total_frames = 19200 }  # 150 calls
+[slurm]
+partition = "steady"
+time_min = 30
+signal_delay_s = 30
+gpus_per_job = 0
+cpus_per_task = 1
+result_grace_s = 5
+"""
+
+
+SPEC_D = """
+name = "d"
+games = ["Pong"]
+methods = ["ppo"]
+[slurm]
+partition = "steady"
+time_min = 30
+gpus_per_job = 0
+cpus_per_task = 1
+result_grace_s = 5
+"""
+
+
+@dataclass
+class Sweep:
+    """One `farc sweep --backend slurm --wait` subprocess and its timestamped output."""
+
+    spec: Path
+    proc: subprocess.Popen
+    lines: list[tuple[float, str]] = field(default_factory=list)
+
+    @classmethod
+    def start(cls, spec: Path) -> "Sweep":
+        proc = subprocess.Popen([sys.executable, "-m", "farc_jax.cli", "sweep", str(spec), "--backend", "slurm", "--wait"],
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+        sweep = cls(spec, proc)
+        threading.Thread(target=sweep._read, daemon=True).start()
+        return sweep
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            self.lines.append((time.time(), line.rstrip("\n")))
+
+    @property
+    def text(self) -> str:
+        return "\n".join(line for _, line in self.lines)
+
+    def jobs(self) -> dict[str, str]:
+        path = load_spec(self.spec).run_dir + "/_sweep/jobs.json"
+        try:
+            return {k: v["job_id"] for k, v in json.loads(Path(path).read_text()).items()}
+        except (OSError, ValueError):
+            return {}
+
+
+def _lines(run_dir: Path) -> list[int]:
+    path = run_dir / "metrics.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(l)["iteration"] for l in path.read_text().splitlines() if l.strip()]
+
+
+def _state(job_id: str) -> str:
+    if not job_id:
+        return ""
+    entry = (queue.squeue([job_id]) or {}).get(job_id)
+    return entry.state if entry else ""
+
+
+@dataclass
+class Launched:
+    a: Sweep
+    c: Sweep
+    runs: Path
+    events: dict[str, float]
+    states: list[dict[str, str]]
+    seconds: float
+
+
+def _used_s(job_id: str) -> float:
+    return queue.time_limit(job_id)[1]
+
+
+@pytest.fixture(scope="module")
+def launched(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("slurm")
+    runs = tmp / "runs"
+    specs = {k: _spec(tmp / f"{k}.toml", runs / k, body) for k, body in (("a", SPEC_A), ("c", SPEC_C))}
+    t0 = time.time()
+    c = Sweep.start(specs["c"])  # the steady one first: its jobs start at once
+    time.sleep(3)
+    a = Sweep.start(specs["a"])
+    sweeps = (a, c)
+    spec_a = load_spec(specs["a"])
+    events: dict[str, float] = {}
+    states: list[dict[str, str]] = []
+    try:
+        while any(s.proc.poll() is None for s in sweeps):
+            if time.time() - t0 > 600:
+                pytest.fail("the sweeps did not end within 10 minutes:\n" + "\n".join(s.text for s in sweeps))
+            jobs_c, jobs_a = c.jobs(), a.jobs()
+            # C: cancel Breakout once its job runs; requeue Pong (SIGTERM) once it has 8 lines
+            if "scancel" not in events and _state(jobs_c.get("Breakout_ppo_s0", "")) == "RUNNING":
+                time.sleep(2)
+                subprocess.run(["scancel", jobs_c["Breakout_ppo_s0"]], check=True)
+                events["scancel"] = time.time()
+            if "requeue" not in events and len(_lines(runs / "c" / "Pong_ppo_s0")) >= 8:
+                subprocess.run(["scontrol", "requeue", jobs_c["Pong_ppo_s0"]], check=True)
+                events["requeue"] = time.time()
+            # C: the limit run's job may run one minute or so more once it has 10 lines; 30 again once requeued
+            limit_job = jobs_c.get("Pong_ppo_limit_s0", "")
+            if "cut" not in events and len(_lines(runs / "c" / "Pong_ppo_limit_s0")) >= 3:
+                # limits are whole minutes: cut once the new one ends at most 25 s after USR2 is due
+                used = _used_s(limit_job)
+                minutes = math.ceil((used + 35) / 60)
+                if minutes * 60 - used <= 30 + 25:
+                    subprocess.run(["scontrol", "update", f"JobId={limit_job}", f"TimeLimit={minutes}"], check=True)
+                    events["cut"] = time.time()
+            if "cut" in events and "restore" not in events:
+                entry = (queue.squeue([limit_job]) or {}).get(limit_job)
+                if entry is not None and entry.restarts >= 1:
+                    subprocess.run(["scontrol", "update", f"JobId={limit_job}", "TimeLimit=30"], check=True)
+                    events["restore"] = time.time()
+            # A: once one of its runs has 8 lines, a `high` job asks for one CPU more than is free,
+            # which only preempting a batch job gives
+            if "preempt" not in events and any(len(_lines(r.path)) >= 8 for r in spec_a.runs):
+                busy = subprocess.run(["squeue", "-h", "-t", "R", "-o", "%C"], capture_output=True, text=True).stdout.split()
+                cpus = CPUS - sum(int(x) for x in busy) + 1
+                subprocess.run(["sbatch", "-p", "high", "-c", str(cpus), "-J", "preemptor", "-o", str(tmp / "preemptor.out"),
+                                "--wrap", "sleep 3"], check=True, capture_output=True)
+                events["preempt"] = time.time()
+            if jobs_a:
+                states.append({s.name: s.state for s in sweep_status.run_states(spec_a, spec_a.runs)[0]})
+            time.sleep(1)
+    finally:
+        for s in sweeps:
+            if s.proc.poll() is None:
+                s.proc.kill()
+        ids = [j for s in sweeps for j in s.jobs().values()]
+        if ids:
+            subprocess.run(["scancel", *{j.split("_")[0] for j in ids}], capture_output=True)
+    time.sleep(0.5)  # the reader threads take the last lines
+    return Launched(a, c, runs, events, states, time.time() - t0)
+
+
+def _resumed_where_stopped(run_dir: Path, signal_name: str) -> list[int]:
+    """The calls at which the run stopped on `signal_name`; each stop is followed by a resume from
+    the checkpoint of that very call (no work lost, none done twice)."""
+    lines = (run_dir / "events.log").read_text().splitlines()
+    stops = []
+    for i, line in enumerate(lines):
+        m = re.search(rf"stopped by {signal_name} after call (\d+); the newest checkpoint is (\d+)", line)
+        if m:
+            assert m.group(1) == m.group(2), line
+            resumed = next(l for l in lines[i + 1:] if "resumed at iteration" in l)
+            assert f"resumed at iteration {m.group(1)}:" in resumed, (line, resumed)
+            stops.append(int(m.group(1)))
+    return stops
+
+
+def _assert_complete(run_dir: Path) -> list[int]:
+    """done.json, and metrics lines 1..N: none missing, none repeated."""
+    assert (run_dir / "done.json").exists(), f"{run_dir} did not finish"
+    iterations = _lines(run_dir)
+    total = json.loads((run_dir / "done.json").read_text())["iteration"]
+    assert iterations == list(range(1, total + 1))
+    return iterations
+
+
+def test_the_job_array_trains_the_runs_the_local_backend_would(launched):
+    """Every run of spec A that can train finished, with the config `farc train` makes of the
+    local backend's command for it."""
+    from farc_jax.commands import train as train_cmd
+    from farc_jax.config import to_dict
+
+    spec = load_spec(launched.a.spec)
+    good = [r for r in spec.runs if "NoSuchGame" not in r.name]
+    assert len(good) == 4
+    finished = {p.parent.name for p in (launched.runs / "a").glob("*/done.json")}
+    assert finished == {r.name for r in good}
+    for run in good:
+        _assert_complete(run.path)
+        saved = json.loads((run.path / "config.json").read_text())
+        saved.pop("preset")
+        cfg, _, _ = train_cmd.parse_args(run.train_args())
+        assert saved == to_dict(cfg)
+    print(f"\narray: {len(good)} runs done; all sweeps ended after {launched.seconds:.0f} s")
+
+
+def test_a_preempted_run_checkpoints_is_requeued_and_resumes(launched):
+    spec = load_spec(launched.a.spec)
+    preempted = [r for r in spec.runs if (r.path / "events.log").exists()
+                 and "stopped by SIGUSR2" in (r.path / "events.log").read_text()]
+    assert preempted, launched.a.text
+    for run in preempted:
+        lines = _assert_complete(run.path)
+        (stop,) = _resumed_where_stopped(run.path, "SIGUSR2")
+        assert 0 < stop < len(lines)
+    assert "[requeued]" in launched.a.text
+    logs = "\n".join(p.read_text() for p in (launched.runs / "a" / "_sweep" / "submitit").glob("*_log.out"))
+    assert "this job is preempted" in logs and "this job is timed-out" not in logs  # preemptions use no timeout
+    print(f"\npreempted: {[r.name for r in preempted]} (stopped at call {stop}), "
+          f"{launched.a.text.count('[requeued]')} requeue lines")
+
+
+def test_a_run_past_its_time_limit_is_requeued_and_resumes(launched):
+    run = launched.runs / "c" / "Pong_ppo_limit_s0"
+    _assert_complete(run)
+    stops = _resumed_where_stopped(run, "SIGUSR2")
+    assert stops
+    job = launched.c.jobs()["Pong_ppo_limit_s0"]
+    limit_log = (launched.runs / "c" / "_sweep" / "submitit" / f"{job}_0_log.out").read_text()
+    assert "this job is timed-out" in limit_log and "Requeued job" in limit_log
+    print(f"\ntime limit: {len(stops)} requeue(s), stopped at calls {stops}")
+
+
+def test_sigterm_requeue_resumes_from_the_checkpoint_instead_of_starting_over(launched):
+    run = launched.runs / "c" / "Pong_ppo_s0"
+    _assert_complete(run)
+    assert len(_resumed_where_stopped(run, "SIGTERM")) == 1
+    starts = [l for l in (launched.runs / "c" / "_sweep" / "logs" / "Pong_ppo_s0.log").read_text().splitlines()
+              if l.startswith("# ") and " on slurm job " in l]
+    assert len(starts) >= 2 and "--resume" not in starts[0] and all("--resume" in s for s in starts[1:])
+    print(f"\nSIGTERM: {len(starts)} starts, the later ones resuming")
+
+
+def test_a_failing_run_fails_alone_and_the_summary_names_its_log(launched):
+    assert launched.a.proc.returncode == 1
+    summary = json.loads((launched.runs / "a" / "_sweep" / "summary.json").read_text())
+    by = {r["name"]: r for r in summary["runs"]}
+    assert by["NoSuchGame_ppo_s0"]["status"] == "failed" and by["NoSuchGame_ppo_s0"]["returncode"] == 2
+    assert sum(r["status"] == "ok" for r in summary["runs"]) == 4
+    log = by["NoSuchGame_ppo_s0"]["log"]
+    assert "unknown Atari game" in Path(log).read_text()
+    assert re.search(r"NoSuchGame_ppo_s0: exit 2, log " + re.escape(log), launched.a.text)
+
+
+def test_a_cancelled_job_is_reported_failed_within_a_bounded_time(launched):
+    assert launched.c.proc.returncode == 1
+    fail = [(t, l) for t, l in launched.c.lines if l.startswith("[FAIL] Breakout_ppo_s0")]
+    assert fail and "CANCELLED without a result" in fail[0][1]
+    waited = fail[0][0] - launched.events["scancel"]
+    assert waited < 5 + 2 * 5 + 15  # result_grace_s + two polls + slack
+    print(f"\ncancelled job reported after {waited:.0f} s")
+
+
+def test_status_shows_queued_running_requeued_done_and_failed(launched):
+    seen = {state for snapshot in launched.states for state in snapshot.values()}
+    assert {"queued", "running", "requeued"} <= seen, seen
+    out = subprocess.run([sys.executable, "-m", "farc_jax.cli", "sweep", str(launched.a.spec), "--status"],
+                         capture_output=True, text=True, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    rows = {l.split()[0]: l.split()[1] for l in out.stdout.splitlines()[1:-1]}
+    assert rows == {"Pong_ppo_s0": "done", "Pong_rnd_s0": "done", "Breakout_ppo_s0": "done", "Breakout_rnd_s0": "done",
+                    "NoSuchGame_ppo_s0": "failed"}, out.stdout
+
+
+def test_without_accounting_a_cancelled_job_still_ends_the_wait(launched, tmp_path):
+    """The last test: the controller restarts without slurmdbd (sacct fails, as on a cluster
+    without accounting) and a cancelled job must still be reported."""
+    subprocess.run([str(CLUSTER), "up"], check=True, capture_output=True)
+    assert queue.sacct(["1"]) is None  # no accounting now
+    spec = _spec(tmp_path / "d.toml", tmp_path / "runs", SPEC_D)
+    sweep = Sweep.start(spec)
+    t0 = time.time()
+    cancelled = None
+    while sweep.proc.poll() is None and time.time() - t0 < 180:
+        job = sweep.jobs().get("Pong_ppo_s0", "")
+        if cancelled is None and _state(job) == "RUNNING":
+            subprocess.run(["scancel", job], check=True)
+            cancelled = time.time()
+        time.sleep(0.5)
+    assert sweep.proc.poll() is not None, "the launcher still waits on a cancelled job"
+    time.sleep(0.5)
+    fail = [(t, l) for t, l in sweep.lines if l.startswith("[FAIL] Pong_ppo_s0")]
+    assert cancelled is not None and fail and "without a result" in fail[0][1], sweep.text
+    assert fail[0][0] - cancelled < 5 + 2 * 5 + 15
+    print(f"\nno accounting: cancelled job reported after {fail[0][0] - cancelled:.0f} s ({fail[0][1]})")
