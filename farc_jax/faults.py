@@ -102,8 +102,9 @@ class StderrFilter:
 class LibraryNoise:
     """While a run trains, orbax's noise about a failed background save goes to the run's events.log,
     not the terminal (the run raises its own one-sentence error): the errors it logs through absl
-    (each save thread logs its traceback), the tracebacks its threads print (`StderrFilter`) and
-    the exceptions of its coroutines left unawaited by a failed restore (`sys.unraisablehook`).
+    (each save thread logs its traceback), the tracebacks its threads print (`StderrFilter`), the
+    exceptions of its coroutines left unawaited by a failed restore (`sys.unraisablehook`) and of
+    its futures never retrieved (asyncio's error records).
     Its warnings reach the terminal as before (but `BENIGN_WARNINGS`), and events.log keeps to the
     run's own events."""
 
@@ -111,7 +112,8 @@ class LibraryNoise:
         import logging
 
         self.run_dir = run_dir
-        self.logger = logging.getLogger("absl")
+        # absl: orbax's own records; asyncio: the futures of a failed restore, collected later
+        self.loggers = [logging.getLogger("absl"), logging.getLogger("asyncio")]
         self.format = logging.Formatter("%(asctime)s %(name)s %(levelname)s: %(message)s", "%Y-%m-%dT%H:%M:%S")
         self.stderr = None
 
@@ -142,18 +144,20 @@ class LibraryNoise:
     def __enter__(self):
         self.unraisable = sys.unraisablehook
         sys.unraisablehook = self._unraisable
-        self.logger.addFilter(self)
+        for logger in self.loggers:
+            logger.addFilter(self)
         self.stderr = sys.stderr
         sys.stderr = StderrFilter(sys.stderr, self._to_events)
         return self
 
     def __exit__(self, *exc) -> None:
-        self.logger.removeFilter(self)
         if exc[0] is not None and isinstance(sys.stderr, StderrFilter):
             # A run that failed: orbax's threads and coroutines of the failed save or restore may
-            # still print; the filter and the hook stay for the rest of the process (the filter
-            # passes everything else through).
+            # still print or log; the filters and the hook stay for the rest of the process (they
+            # pass everything else through).
             return
+        for logger in self.loggers:
+            logger.removeFilter(self)
         sys.unraisablehook = self.unraisable
         filt, sys.stderr = sys.stderr, self.stderr
         if isinstance(filt, StderrFilter):

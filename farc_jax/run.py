@@ -66,7 +66,8 @@ class StopRequest:
     metrics line and the checkpoint of the last call and raises `RunInterrupted`. A second Ctrl-C
     while the first waits (a call can take long, the first one compiles) stops at once; a repeated
     SIGTERM or SIGUSR2 is ignored (a batch system sends both, and the checkpoint must not be cut;
-    its own SIGKILL ends a run that takes too long)."""
+    its own SIGKILL ends a run that takes too long). Code that runs `train` in a thread of its own
+    stops it with `request(signum)`."""
 
     def __init__(self):
         self.signum: int | None = None
@@ -427,8 +428,8 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
     `progress` draws a progress bar; without it, `heartbeat_s` logs a one-line status at most that
     often (for logs and batch jobs). `stop_after_calls` ends the host loop early without writing
     done.json (an interruption, for tests). A set `stop` (a signal, `StopRequest`) ends it after the
-    current call with that call's metrics line and checkpoint and raises `RunInterrupted`. Raises `ConfigError` before anything compiles when the
-    directory holds another run, cannot be resumed with `cfg` or is in use by another process
+    current call with that call's metrics line and checkpoint and raises `RunInterrupted`. Raises
+    `ConfigError` before anything compiles when the directory holds another run, cannot be resumed with `cfg` or is in use by another process
     (`lock.RunInUse`, a ConfigError), `RunStopped` when a loss turned non-finite (the last good
     checkpoint is kept; `resume=True` continues from it), and `RunWriteError` when a write under the
     run directory failed (a full disk: one sentence, what was written before kept). A jitted

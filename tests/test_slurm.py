@@ -2,14 +2,16 @@
 one of experiments/slurm/cluster.sh): real sbatch, slurmctld, preemption, time limits, requeues and
 cancelled jobs, with the real trainer (`--preset test`).
 
-One module fixture launches two sweeps at once and disturbs them as a cluster would:
+One module fixture launches three sweeps at once and disturbs them as a cluster would:
 - A (partition batch, preemptible): Pong and Breakout x PPO and RND, plus a run that fails (an
-  unknown game); once a run is under way, a job on partition `high` preempts every running A job;
-- C (partition steady, never preempted): one run gets `scontrol requeue` (SIGTERM) mid-run, one is
-  `scancel`led, and a third has its time limit cut (`scontrol update TimeLimit`) to expire a minute
-  or so later, then restored once its job was requeued.
-The tests then read what each case left behind; the last one switches accounting off and cancels a
-job again.
+  unknown game); once a run is under way, a job on partition `high` asks for one CPU more than is
+  free, which SLURM frees by preempting a running A job;
+- C (partition steady, never preempted): Pong gets `scontrol requeue` (SIGTERM) mid-run, then, in
+  its next job, its time limit cut (`scontrol update TimeLimit`) to expire within the minute; the
+  limit is restored once that job was requeued. Breakout's job is `scancel`led;
+- D (steady), launched with a client config whose accounting is off, so that the launcher's sacct
+  fails as on a cluster without accounting: its one job is `scancel`led.
+The tests then read what each case left behind.
 """
 
 from __future__ import annotations
@@ -89,14 +91,9 @@ name = "c"
 games = ["Pong", "Breakout"]
 methods = ["ppo"]
 [overrides]
-total_frames = 5120          # 40 calls
+total_frames = 19200         # 150 calls
 log_every = 1
 checkpoint_every = 16
-[[groups]]                   # Pong_ppo_s0: requeued by `scontrol requeue`; Breakout_ppo_s0: cancelled
-[[groups]]                   # Pong_ppo_limit_s0: its time limit is cut short while it runs
-games = ["Pong"]
-tag = "limit"
-overrides = { total_frames = 19200 }  # 150 calls
 [slurm]
 partition = "steady"
 time_min = 30
@@ -120,6 +117,14 @@ result_grace_s = 5
 """
 
 
+def _without_accounting(conf: Path) -> Path:
+    """A copy of the cluster's client config with accounting off: sacct then fails for whoever
+    uses it, as on a cluster without slurmdbd."""
+    lines = [l for l in Path(os.environ["SLURM_CONF"]).read_text().splitlines() if not l.startswith(("Accounting", "JobComp"))]
+    conf.write_text("\n".join(lines + ["AccountingStorageType=accounting_storage/none"]) + "\n")
+    return conf
+
+
 @dataclass
 class Sweep:
     """One `farc sweep --backend slurm --wait` subprocess and its timestamped output."""
@@ -129,9 +134,10 @@ class Sweep:
     lines: list[tuple[float, str]] = field(default_factory=list)
 
     @classmethod
-    def start(cls, spec: Path) -> "Sweep":
+    def start(cls, spec: Path, env: dict[str, str] | None = None) -> "Sweep":
         proc = subprocess.Popen([sys.executable, "-m", "farc_jax.cli", "sweep", str(spec), "--backend", "slurm", "--wait"],
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT)
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+                                env={**os.environ, **(env or {})})
         sweep = cls(spec, proc)
         threading.Thread(target=sweep._read, daemon=True).start()
         return sweep
@@ -170,7 +176,9 @@ def _state(job_id: str) -> str:
 class Launched:
     a: Sweep
     c: Sweep
+    d: Sweep
     runs: Path
+    noacct: Path
     events: dict[str, float]
     states: list[dict[str, str]]
     seconds: float
@@ -180,46 +188,54 @@ def _used_s(job_id: str) -> float:
     return queue.time_limit(job_id)[1]
 
 
+def _restarts(job_id: str) -> int:
+    entry = (queue.squeue([job_id]) or {}).get(job_id) if job_id else None
+    return entry.restarts if entry is not None else -1
+
+
 @pytest.fixture(scope="module")
 def launched(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("slurm")
     runs = tmp / "runs"
-    specs = {k: _spec(tmp / f"{k}.toml", runs / k, body) for k, body in (("a", SPEC_A), ("c", SPEC_C))}
+    specs = {k: _spec(tmp / f"{k}.toml", runs / k, body) for k, body in (("a", SPEC_A), ("c", SPEC_C), ("d", SPEC_D))}
+    noacct = _without_accounting(tmp / "noacct.conf")
     t0 = time.time()
-    c = Sweep.start(specs["c"])  # the steady one first: its jobs start at once
+    c = Sweep.start(specs["c"])  # the steady ones first: their jobs start at once
+    d = Sweep.start(specs["d"], {"SLURM_CONF": str(noacct)})
     time.sleep(3)
     a = Sweep.start(specs["a"])
-    sweeps = (a, c)
+    sweeps = (a, c, d)
     spec_a = load_spec(specs["a"])
+    pong = runs / "c" / "Pong_ppo_s0"
     events: dict[str, float] = {}
     states: list[dict[str, str]] = []
     try:
         while any(s.proc.poll() is None for s in sweeps):
             if time.time() - t0 > 600:
                 pytest.fail("the sweeps did not end within 10 minutes:\n" + "\n".join(s.text for s in sweeps))
-            jobs_c, jobs_a = c.jobs(), a.jobs()
-            # C: cancel Breakout once its job runs; requeue Pong (SIGTERM) once it has 8 lines
-            if "scancel" not in events and _state(jobs_c.get("Breakout_ppo_s0", "")) == "RUNNING":
-                time.sleep(2)
-                subprocess.run(["scancel", jobs_c["Breakout_ppo_s0"]], check=True)
-                events["scancel"] = time.time()
-            if "requeue" not in events and len(_lines(runs / "c" / "Pong_ppo_s0")) >= 8:
-                subprocess.run(["scontrol", "requeue", jobs_c["Pong_ppo_s0"]], check=True)
+            jobs_a, jobs_c, jobs_d = a.jobs(), c.jobs(), d.jobs()
+            # C and D: cancel a job as soon as it runs
+            for name, jobs, key in (("Breakout_ppo_s0", jobs_c, "scancel"), ("Pong_ppo_s0", jobs_d, "scancel_noacct")):
+                if key not in events and _state(jobs.get(name, "")) == "RUNNING":
+                    time.sleep(2)
+                    subprocess.run(["scancel", jobs[name]], check=True)
+                    events[key] = time.time()
+            # C, Pong: `scontrol requeue` at 8 lines; in the next job, at 16 lines, a time limit that
+            # ends within the minute (limits are whole minutes: cut once it ends at most 25 s after
+            # USR2 is due); the old limit again once that job was requeued
+            job = jobs_c.get("Pong_ppo_s0", "")
+            if "requeue" not in events and len(_lines(pong)) >= 8:
+                subprocess.run(["scontrol", "requeue", job], check=True)
                 events["requeue"] = time.time()
-            # C: the limit run's job may run one minute or so more once it has 10 lines; 30 again once requeued
-            limit_job = jobs_c.get("Pong_ppo_limit_s0", "")
-            if "cut" not in events and len(_lines(runs / "c" / "Pong_ppo_limit_s0")) >= 3:
-                # limits are whole minutes: cut once the new one ends at most 25 s after USR2 is due
-                used = _used_s(limit_job)
+            if "requeue" in events and "cut" not in events and len(_lines(pong)) >= 16 and _state(job) == "RUNNING":
+                used = _used_s(job)
                 minutes = math.ceil((used + 35) / 60)
                 if minutes * 60 - used <= 30 + 25:
-                    subprocess.run(["scontrol", "update", f"JobId={limit_job}", f"TimeLimit={minutes}"], check=True)
+                    subprocess.run(["scontrol", "update", f"JobId={job}", f"TimeLimit={minutes}"], check=True)
                     events["cut"] = time.time()
-            if "cut" in events and "restore" not in events:
-                entry = (queue.squeue([limit_job]) or {}).get(limit_job)
-                if entry is not None and entry.restarts >= 1:
-                    subprocess.run(["scontrol", "update", f"JobId={limit_job}", "TimeLimit=30"], check=True)
-                    events["restore"] = time.time()
+            if "cut" in events and "restore" not in events and _restarts(job) >= 2:
+                subprocess.run(["scontrol", "update", f"JobId={job}", "TimeLimit=30"], check=True)
+                events["restore"] = time.time()
             # A: once one of its runs has 8 lines, a `high` job asks for one CPU more than is free,
             # which only preempting a batch job gives
             if "preempt" not in events and any(len(_lines(r.path)) >= 8 for r in spec_a.runs):
@@ -239,7 +255,7 @@ def launched(tmp_path_factory):
         if ids:
             subprocess.run(["scancel", *{j.split("_")[0] for j in ids}], capture_output=True)
     time.sleep(0.5)  # the reader threads take the last lines
-    return Launched(a, c, runs, events, states, time.time() - t0)
+    return Launched(a, c, d, runs, noacct, events, states, time.time() - t0)
 
 
 def _resumed_where_stopped(run_dir: Path, signal_name: str) -> list[int]:
@@ -297,20 +313,10 @@ def test_a_preempted_run_checkpoints_is_requeued_and_resumes(launched):
         assert 0 < stop < len(lines)
     assert "[requeued]" in launched.a.text
     logs = "\n".join(p.read_text() for p in (launched.runs / "a" / "_sweep" / "submitit").glob("*_log.out"))
-    assert "this job is preempted" in logs and "this job is timed-out" not in logs  # preemptions use no timeout
+    assert "this job is preempted" in logs and "this job is timed-out" not in logs
+    assert "(10 remaining timeouts)" in logs  # a preemption uses none of max_requeue (10)
     print(f"\npreempted: {[r.name for r in preempted]} (stopped at call {stop}), "
           f"{launched.a.text.count('[requeued]')} requeue lines")
-
-
-def test_a_run_past_its_time_limit_is_requeued_and_resumes(launched):
-    run = launched.runs / "c" / "Pong_ppo_limit_s0"
-    _assert_complete(run)
-    stops = _resumed_where_stopped(run, "SIGUSR2")
-    assert stops
-    job = launched.c.jobs()["Pong_ppo_limit_s0"]
-    limit_log = (launched.runs / "c" / "_sweep" / "submitit" / f"{job}_0_log.out").read_text()
-    assert "this job is timed-out" in limit_log and "Requeued job" in limit_log
-    print(f"\ntime limit: {len(stops)} requeue(s), stopped at calls {stops}")
 
 
 def test_sigterm_requeue_resumes_from_the_checkpoint_instead_of_starting_over(launched):
@@ -319,8 +325,19 @@ def test_sigterm_requeue_resumes_from_the_checkpoint_instead_of_starting_over(la
     assert len(_resumed_where_stopped(run, "SIGTERM")) == 1
     starts = [l for l in (launched.runs / "c" / "_sweep" / "logs" / "Pong_ppo_s0.log").read_text().splitlines()
               if l.startswith("# ") and " on slurm job " in l]
-    assert len(starts) >= 2 and "--resume" not in starts[0] and all("--resume" in s for s in starts[1:])
+    assert len(starts) == 3 and "--resume" not in starts[0] and all("--resume" in s for s in starts[1:])
     print(f"\nSIGTERM: {len(starts)} starts, the later ones resuming")
+
+
+def test_a_run_past_its_time_limit_is_requeued_and_resumes(launched):
+    run = launched.runs / "c" / "Pong_ppo_s0"
+    _assert_complete(run)
+    (stop,) = _resumed_where_stopped(run, "SIGUSR2")
+    job = launched.c.jobs()["Pong_ppo_s0"]
+    log = (launched.runs / "c" / "_sweep" / "submitit" / f"{job}_0_log.out").read_text()
+    assert "this job is timed-out" in log and "(9 remaining timeouts)" in log and "preempted" not in log
+    print(f"\ntime limit: stopped at call {stop}, cut to expire {launched.events['restore'] - launched.events['cut']:.0f} s "
+          "before the requeued job's limit was restored")
 
 
 def test_a_failing_run_fails_alone_and_the_summary_names_its_log(launched):
@@ -354,24 +371,12 @@ def test_status_shows_queued_running_requeued_done_and_failed(launched):
                     "NoSuchGame_ppo_s0": "failed"}, out.stdout
 
 
-def test_without_accounting_a_cancelled_job_still_ends_the_wait(launched, tmp_path):
-    """The last test: the controller restarts without slurmdbd (sacct fails, as on a cluster
-    without accounting) and a cancelled job must still be reported."""
-    subprocess.run([str(CLUSTER), "up"], check=True, capture_output=True)
-    assert queue.sacct(["1"]) is None  # no accounting now
-    spec = _spec(tmp_path / "d.toml", tmp_path / "runs", SPEC_D)
-    sweep = Sweep.start(spec)
-    t0 = time.time()
-    cancelled = None
-    while sweep.proc.poll() is None and time.time() - t0 < 180:
-        job = sweep.jobs().get("Pong_ppo_s0", "")
-        if cancelled is None and _state(job) == "RUNNING":
-            subprocess.run(["scancel", job], check=True)
-            cancelled = time.time()
-        time.sleep(0.5)
-    assert sweep.proc.poll() is not None, "the launcher still waits on a cancelled job"
-    time.sleep(0.5)
-    fail = [(t, l) for t, l in sweep.lines if l.startswith("[FAIL] Pong_ppo_s0")]
-    assert cancelled is not None and fail and "without a result" in fail[0][1], sweep.text
-    assert fail[0][0] - cancelled < 5 + 2 * 5 + 15
-    print(f"\nno accounting: cancelled job reported after {fail[0][0] - cancelled:.0f} s ({fail[0][1]})")
+def test_without_accounting_a_cancelled_job_still_ends_the_wait(launched):
+    assert subprocess.run(["sacct", "-j", "1"], capture_output=True, env={**os.environ, "SLURM_CONF": str(launched.noacct)}
+                          ).returncode != 0  # as without slurmdbd
+    assert launched.d.proc.returncode == 1
+    fail = [(t, l) for t, l in launched.d.lines if l.startswith("[FAIL] Pong_ppo_s0")]
+    assert fail and "CANCELLED without a result" in fail[0][1], launched.d.text
+    waited = fail[0][0] - launched.events["scancel_noacct"]
+    assert waited < 5 + 2 * 5 + 15
+    print(f"\nno accounting: cancelled job reported after {waited:.0f} s")

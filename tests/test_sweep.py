@@ -469,3 +469,10 @@ def test_status_reads_the_run_directories_and_the_queue(tmp_path, monkeypatch, c
 def test_unknown_slurm_keys_are_refused():
     with pytest.raises(SpecError, match=r"\[slurm\] has no key 'time_limit'"):
         expand({"games": ["Pong"], "methods": ["far"], "seeds": [0], "slurm": {"time_limit": 5}})
+
+
+def test_slurm_durations_parse():
+    from farc_jax.sweep.queue import seconds
+
+    assert [seconds(t) for t in ("45", "1:30", "30:00", "2:03:04", "1-02:00:00", "UNLIMITED", "")] == \
+        [45.0, 90.0, 1800.0, 7384.0, 93600.0, None, None]

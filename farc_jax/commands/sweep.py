@@ -108,8 +108,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             results = run_submitit(runs, prefix, spec=spec, cluster=cluster, wait=args.wait or cluster == "local",
                                    grace_s=float(spec.slurm.get("result_grace_s", 60)))
         except KeyboardInterrupt:
-            print(f"farc sweep: stopped waiting; the jobs go on. See them with: farc sweep {args.spec} --status",
-                  file=sys.stderr)
+            if cluster == "slurm":
+                print(f"farc sweep: stopped waiting; the jobs go on. See them with: farc sweep {args.spec} --status",
+                      file=sys.stderr)
+            else:
+                print("farc sweep: interrupted. Run the same command to resume.", file=sys.stderr)
             return 130
         except (RuntimeError, ValueError, OSError) as e:
             print(f"farc sweep: cannot submit with submitit ({args.backend}): {e}", file=sys.stderr)
