@@ -179,7 +179,7 @@ class Launched:
     d: Sweep
     runs: Path
     noacct: Path
-    events: dict[str, float]
+    events: dict
     states: list[dict[str, str]]
     seconds: float
 
@@ -207,7 +207,7 @@ def launched(tmp_path_factory):
     sweeps = (a, c, d)
     spec_a = load_spec(specs["a"])
     pong = runs / "c" / "Pong_ppo_s0"
-    events: dict[str, float] = {}
+    events: dict = {}
     states: list[dict[str, str]] = []
     try:
         while any(s.proc.poll() is None for s in sweeps):
@@ -221,15 +221,16 @@ def launched(tmp_path_factory):
                     subprocess.run(["scancel", jobs[name]], check=True)
                     events[key] = time.time()
             # C, Pong: `scontrol requeue` at 8 lines; in the next job, at 16 lines, a time limit that
-            # ends within the minute (limits are whole minutes: cut once it ends at most 25 s after
-            # USR2 is due); the old limit again once that job was requeued
+            # ends 15-55 s later (limits are whole minutes; USR2 is due 30 s before the end, up to
+            # 30 s earlier); the old limit again once that job was requeued
             job = jobs_c.get("Pong_ppo_s0", "")
             if "requeue" not in events and len(_lines(pong)) >= 8:
                 subprocess.run(["scontrol", "requeue", job], check=True)
                 events["requeue"] = time.time()
             if "requeue" in events and "cut" not in events and len(_lines(pong)) >= 16 and _state(job) == "RUNNING":
                 used = _used_s(job)
-                minutes = math.ceil((used + 35) / 60)
+                minutes = math.ceil((used + 15) / 60)  # at least 15 s to stop, checkpoint and requeue
+                events.setdefault("cut_tries", []).append(used)
                 if minutes * 60 - used <= 30 + 25:
                     subprocess.run(["scontrol", "update", f"JobId={job}", f"TimeLimit={minutes}"], check=True)
                     events["cut"] = time.time()
@@ -332,12 +333,13 @@ def test_sigterm_requeue_resumes_from_the_checkpoint_instead_of_starting_over(la
 def test_a_run_past_its_time_limit_is_requeued_and_resumes(launched):
     run = launched.runs / "c" / "Pong_ppo_s0"
     _assert_complete(run)
+    assert "cut" in launched.events, f"the limit was never cut (run times seen: {launched.events.get('cut_tries')})"
     (stop,) = _resumed_where_stopped(run, "SIGUSR2")
     job = launched.c.jobs()["Pong_ppo_s0"]
     log = (launched.runs / "c" / "_sweep" / "submitit" / f"{job}_0_log.out").read_text()
     assert "this job is timed-out" in log and "(9 remaining timeouts)" in log and "preempted" not in log
-    print(f"\ntime limit: stopped at call {stop}, cut to expire {launched.events['restore'] - launched.events['cut']:.0f} s "
-          "before the requeued job's limit was restored")
+    print(f"\ntime limit: stopped at call {stop}; {launched.events['restore'] - launched.events['cut']:.0f} s from the "
+          "cut to the requeued job")
 
 
 def test_a_failing_run_fails_alone_and_the_summary_names_its_log(launched):
