@@ -165,10 +165,12 @@ def _lines(run_dir: Path) -> list[int]:
     return [json.loads(l)["iteration"] for l in path.read_text().splitlines() if l.strip()]
 
 
+def _entry(job_id: str) -> queue.QueueEntry | None:
+    return (queue.squeue([job_id]) or {}).get(job_id) if job_id else None
+
+
 def _state(job_id: str) -> str:
-    if not job_id:
-        return ""
-    entry = (queue.squeue([job_id]) or {}).get(job_id)
+    entry = _entry(job_id)
     return entry.state if entry else ""
 
 
@@ -189,7 +191,7 @@ def _used_s(job_id: str) -> float:
 
 
 def _restarts(job_id: str) -> int:
-    entry = (queue.squeue([job_id]) or {}).get(job_id) if job_id else None
+    entry = _entry(job_id)
     return entry.restarts if entry is not None else -1
 
 

@@ -35,6 +35,16 @@ class QueueEntry:
         return self.state in ACTIVE_STATES
 
 
+def _run(cmd: list[str], timeout_s: float) -> subprocess.CompletedProcess | None:
+    """Run a SLURM client; None when it is missing or does not answer in time."""
+    if shutil.which(cmd[0]) is None:
+        return None
+    try:
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
 def _main_ids(job_ids: Iterable[str]) -> list[str]:
     return sorted({str(j).split("_")[0] for j in job_ids})
 
@@ -46,12 +56,9 @@ def squeue(job_ids: Iterable[str], timeout_s: float = 30) -> dict[str, QueueEntr
     ids = _main_ids(job_ids)
     if not ids:
         return {}
-    if shutil.which("squeue") is None:
-        return None
-    cmd = ["squeue", "-h", "-r", "-t", "all", "-j", ",".join(ids), "-O", "JobArrayID:40,State:24,RestartCnt:8,Reason:80"]
-    try:
-        out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
-    except (OSError, subprocess.SubprocessError):
+    out = _run(["squeue", "-h", "-r", "-t", "all", "-j", ",".join(ids), "-O", "JobArrayID:40,State:24,RestartCnt:8,Reason:80"],
+               timeout_s)
+    if out is None:
         return None
     if out.returncode != 0:
         if "Invalid job id" in out.stderr:  # every id has left the queue
@@ -86,16 +93,10 @@ def seconds(text: str) -> float | None:
 def time_limit(job_id: str, timeout_s: float = 20) -> tuple[float, float] | None:
     """(time limit, time used) of a job in seconds, as the controller has them now (a limit changed
     with `scontrol update` included); None when unknown."""
-    if shutil.which("squeue") is None:
-        return None
-    try:
-        out = subprocess.run(["squeue", "-h", "-j", str(job_id), "-O", "TimeLimit:24,TimeUsed:24"], capture_output=True,
-                             text=True, timeout=timeout_s)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    lines = out.stdout.strip().splitlines()
+    out = _run(["squeue", "-h", "-j", str(job_id), "-O", "TimeLimit:24,TimeUsed:24"], timeout_s)
+    lines = out.stdout.strip().splitlines() if out is not None else []
     parts = lines[0].split() if len(lines) == 1 else []
-    if out.returncode != 0 or len(parts) != 2:
+    if out is None or out.returncode != 0 or len(parts) != 2:
         return None
     limit, used = seconds(parts[0]), seconds(parts[1])
     return (limit, used) if limit is not None and used is not None else None
@@ -105,14 +106,8 @@ def sacct(job_ids: Iterable[str], timeout_s: float = 30) -> dict[str, str] | Non
     """Each job's state from accounting (`<array job>_<task>` -> state), or None where the cluster
     has no accounting (sacct fails) or sacct is missing."""
     ids = _main_ids(job_ids)
-    if not ids or shutil.which("sacct") is None:
-        return None
-    cmd = ["sacct", "-n", "-X", "-P", "-o", "JobID,State", "-j", ",".join(ids)]
-    try:
-        out = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout_s)
-    except (OSError, subprocess.SubprocessError):
-        return None
-    if out.returncode != 0:
+    out = _run(["sacct", "-n", "-X", "-P", "-o", "JobID,State", "-j", ",".join(ids)], timeout_s) if ids else None
+    if out is None or out.returncode != 0:
         return None
     states = {}
     for line in out.stdout.splitlines():

@@ -65,16 +65,9 @@ class TrainJob:
         self._signalled: int | None = None
         self._start = time.time()
 
-    def __getstate__(self):
-        return {k: v for k, v in self.__dict__.items() if k not in ("_signalled", "_start")}
-
-    def __setstate__(self, state):
-        self.__dict__.update(state)
-        self._signalled, self._start = None, time.time()
-
     def __call__(self) -> dict:
         run = self.run
-        self._start = time.time()
+        self._signalled, self._start = None, time.time()
         self._take_signals()
         if run.status() == "done":
             return {"name": run.name, "status": "skipped", "returncode": None, "log": str(log_path(run))}

@@ -88,8 +88,8 @@ def run_states(spec: Spec, runs: Sequence[Run]) -> tuple[list[RunState], str]:
                 again = entry.restarts > 0 or entry.state.startswith("REQUEUE") or status == "resume"
                 state = "requeued" if again else "queued"
                 detail = ", ".join(x for x in (f"{entry.state.lower()} ({entry.reason})", restarts, progress) if x)
-        elif held_by(run.path):
-            state, detail = "running", ", ".join(x for x in (progress, held_by(run.path) or "") if x)
+        elif holder := held_by(run.path):
+            state, detail = "running", ", ".join(x for x in (progress, holder) if x)
         elif last.get("status") == "failed":
             state, detail = "failed", f"{last.get('where', '')}; log {last.get('log', log_path(run))}".lstrip("; ")
         elif job and (entry is not None or job in acct):
