@@ -51,9 +51,10 @@ def _when(t: float) -> str:
 
 
 class RunLock:
-    def __init__(self, run_dir: str | os.PathLike, lease_s: float = LEASE_S):
+    def __init__(self, run_dir: str | os.PathLike, lease_s: float = LEASE_S, record_wait_s: float = 2.0):
         self.path = Path(run_dir) / "lock"
         self.lease_s = lease_s
+        self.record_wait_s = record_wait_s
         self.fd: int | None = None
         self.record: dict | None = None
         self._mutex = threading.Lock()
@@ -76,7 +77,7 @@ class RunLock:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
-            raise RunInUse(self._in_use(self.holder())) from None
+            raise RunInUse(self._in_use(self._wait_for_record())) from None
         old, host, now = self.holder(), socket.gethostname(), time.time()
         note = None
         if old:
@@ -100,6 +101,14 @@ class RunLock:
         self._thread = threading.Thread(target=self._renew, name="farc-run-lock", daemon=True)
         self._thread.start()
         return note
+
+    def _wait_for_record(self) -> dict | None:
+        """The holder's record; a holder that has just taken the OS lock writes it a moment later,
+        so an empty file is read again for up to `record_wait_s` seconds."""
+        deadline = time.monotonic() + self.record_wait_s
+        while (rec := self.holder()) is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return rec
 
     def _renew(self) -> None:
         while not self._stop.wait(self.lease_s / 6):

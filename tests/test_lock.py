@@ -43,6 +43,29 @@ def test_a_second_writer_is_refused_while_the_first_holds_the_run(tmp_path):
     assert RunLock(tmp_path).acquire() is None  # a clean release leaves no record to take over
 
 
+def test_a_writer_that_has_just_taken_the_lock_is_named_once_its_record_lands(tmp_path):
+    """Between a holder's flock and its record there is an instant with an empty lock file (two
+    resumes started together meet there): the refused writer reads the record again and names the
+    holder instead of an anonymous "another process"."""
+    import fcntl
+    import threading
+
+    fd = os.open(tmp_path / "lock", os.O_RDWR | os.O_CREAT, 0o644)
+    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)  # held, record not yet written
+    rec = {"host": "node-a", "pid": 777, "started": time.time(), "refreshed": time.time()}
+    late = threading.Timer(0.3, lambda: os.pwrite(fd, json.dumps(rec).encode(), 0))
+    late.start()
+    try:
+        with pytest.raises(RunInUse, match="in use by pid 777 on node-a since"):
+            RunLock(tmp_path).acquire()
+        os.ftruncate(fd, 0)  # a holder that never writes: after the patience, the anonymous sentence
+        with pytest.raises(RunInUse, match="in use by another process"):
+            RunLock(tmp_path, record_wait_s=0.1).acquire()
+    finally:
+        late.join()
+        os.close(fd)
+
+
 def test_a_lease_from_another_host_holds_until_it_runs_out(tmp_path):
     now = time.time()
     (tmp_path / "lock").write_text(json.dumps({"host": "other-node", "pid": 4242, "started": now - 50, "refreshed": now - 5}))
