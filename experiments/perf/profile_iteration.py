@@ -1,7 +1,8 @@
 """Op-by-op profile of one compiled training iteration (`Trainer.step`), the bench's config
 (docs/perf.md section 11).
 
-    python experiments/perf/profile_iteration.py rnd [--full-nets] [--calls 2] [--top 25] [--out DIR]
+    python experiments/perf/profile_iteration.py rnd|ppo|far|far-start [--full-nets] [--capacity 800]
+        [--calls 2] [--top 25] [--out DIR]
 
 Builds the method's trainer, compiles it (one call), then runs `--calls` calls under
 `jax.profiler.trace`. XLA:CPU records one trace event per executed HLO instruction (thunk); every
@@ -177,12 +178,12 @@ def main() -> None:
         return type(default)(args[args.index(flag) + 1]) if flag in args else default
 
     calls, top = opt("--calls", 2), opt("--top", 25)
-    method = next(a for a in args if a in ("ppo", "rnd", "far"))
+    method = next(a for a in args if a in ("ppo", "rnd", "far", "far-start"))
     full = "--full-nets" in args
     out = Path(opt("--out", f"results/perf_profile/{method}{'_full' if full else ''}"))
     out.mkdir(parents=True, exist_ok=True)
 
-    cfg = bench.BenchConfig(full_nets=full)
+    cfg = bench.BenchConfig(full_nets=full, capacity=opt("--capacity", 800))
     trainer = make_train(bench.train_config(cfg, method))
     state = trainer.init()
     hlo = trainer._step.lower(state).compile().as_text()
