@@ -185,8 +185,8 @@ def write_markdown(path: Path, res: dict) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--cleanrl", required=True, type=Path, help="CleanRL's cleanrl/ppo_rnd_envpool.py")
-    ap.add_argument("--torch-python", required=True, help="a Python with torch, envpool, gymnasium, tyro, tensorboard")
+    ap.add_argument("--cleanrl", type=Path, help="CleanRL's cleanrl/ppo_rnd_envpool.py")
+    ap.add_argument("--torch-python", help="a Python with torch, envpool, gymnasium, tyro, tensorboard")
     ap.add_argument("--pairs", type=int, default=3)
     ap.add_argument("--iterations", type=int, default=15)
     ap.add_argument("--out", type=Path, default=Path("results/perf_cleanrl"))
@@ -196,6 +196,8 @@ def main() -> None:
         write_markdown(a.out / "ab.md", json.loads((a.out / "ab.json").read_text()))
         print((a.out / "ab.md").read_text())
         return
+    if a.cleanrl is None or a.torch_python is None:
+        ap.error("--cleanrl and --torch-python are needed (unless --markdown-only)")
     if not a.cleanrl.is_file():
         raise SystemExit(f"cleanrl_ab: {a.cleanrl} is not a file (clone CleanRL and give its ppo_rnd_envpool.py).")
     a.out.mkdir(parents=True, exist_ok=True)
