@@ -43,6 +43,7 @@ def _xla_gflop(fn, *args) -> float:
     return float(cost["flops"]) / 1e9
 
 
+@pytest.mark.slow  # compiles the full-size nets (about 20 s)
 def test_the_hand_count_agrees_with_xla_on_the_full_size_nets():
     frames = 4
     hand = cleanrl_ab.hand_count_gflop(envs=frames, steps=1, epochs=1, sample_share=1.0)
