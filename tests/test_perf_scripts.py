@@ -16,6 +16,7 @@ sys.path.insert(0, str(ROOT / "experiments" / "perf"))
 import cleanrl_ab  # noqa: E402
 
 from farc_jax import nets  # noqa: E402
+from farc_jax.commands import bench  # noqa: E402
 
 
 def test_every_adaptation_applies_once_or_the_run_stops_naming_it():
@@ -38,9 +39,7 @@ def test_training_steps_per_second_leaves_out_the_first_iteration():
 
 
 def _xla_gflop(fn, *args) -> float:
-    cost = jax.jit(fn).lower(*args).compile().cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    return float(cost["flops"]) / 1e9
+    return bench.compiled_flops(jax.jit(fn).lower(*args).compile()) / 1e9
 
 
 @pytest.mark.slow  # compiles the full-size nets (about 20 s)

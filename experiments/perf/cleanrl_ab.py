@@ -142,9 +142,9 @@ def run_cleanrl(python: str, script: Path, iterations: int, seed: int, log: Path
 def run_farc(out: Path) -> dict:
     cmd = [sys.executable, "-m", "farc_jax.cli", "bench", "--full-nets", "--methods", "rnd", "--phase-methods", "rnd",
            "--rounds", "3", "--iterations", "2", "--ltm-capacities", "--out-dir", str(out)]
+    out.mkdir(parents=True, exist_ok=True)
     load0, t0 = os.getloadavg()[0], time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True)
-    (out / "bench.log").parent.mkdir(parents=True, exist_ok=True)
     (out / "bench.log").write_text(p.stdout + p.stderr)
     if p.returncode != 0:
         raise SystemExit(f"cleanrl_ab: farc bench exited {p.returncode}; its output is in {out / 'bench.log'}.")

@@ -15,23 +15,30 @@ from farc_jax.commands import bench
 from farc_jax.trainer import make_train
 
 
+def time_calls(cfg: bench.BenchConfig, method: str, calls: int) -> tuple[list[float], list[float]]:
+    """Build the method's trainer in this process, compile it (one call), then time `calls` calls:
+    (seconds, CPU seconds of this process) per call."""
+    trainer = make_train(bench.train_config(cfg, method))
+    state = trainer.init()
+    state, _ = trainer.step(state)
+    times, cpu = [], []
+    for _ in range(calls):
+        t, c = time.perf_counter(), time.process_time()
+        state, _ = trainer.step(state)
+        times.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    trainer.close()
+    return times, cpu
+
+
 def main() -> None:
     args = sys.argv[1:]
     calls = int(args[args.index("--calls") + 1]) if "--calls" in args else 3
     cfg = bench.BenchConfig(full_nets="--full-nets" in args)
     methods = [a for a in args if a in ("ppo", "rnd", "far", "far-start")]
     for m in methods:
-        trainer = make_train(bench.train_config(cfg, m))
-        state = trainer.init()
-        state, _ = trainer.step(state)
-        times = []
-        for _ in range(calls):
-            t = time.perf_counter()
-            state, _ = trainer.step(state)
-            times.append(time.perf_counter() - t)
+        times, _ = time_calls(cfg, m, calls)
         print(f"{m} in-process: {np.round(times, 2).tolist()} s per iteration", flush=True)
-        trainer.close()
-        del state, trainer
 
 
 if __name__ == "__main__":

@@ -38,18 +38,9 @@ def inner(mode: str, method: str, full: bool, calls: int) -> dict:
         c0 = time.process_time()
         r = bench.time_trainers(cfg)["methods"][method]
         return {"times": r["iteration_s_all"], "cpu_median": r["iteration_cpu_s"], "parent_cpu_s": time.process_time() - c0}
-    from farc_jax.trainer import make_train
+    from trainer_in_process import time_calls  # this script's folder
 
-    trainer = make_train(bench.train_config(cfg, method))
-    state = trainer.init()
-    state, _ = trainer.step(state)
-    times, cpu = [], []
-    for _ in range(calls):
-        t, c = time.perf_counter(), time.process_time()
-        state, _ = trainer.step(state)
-        times.append(time.perf_counter() - t)
-        cpu.append(time.process_time() - c)
-    trainer.close()
+    times, cpu = time_calls(cfg, method, calls)
     return {"times": times, "cpu_median": float(np.median(cpu))}
 
 

@@ -159,13 +159,19 @@ def matmul_peak(n: int = 2048, repeats: int = 5) -> dict:
     return {"n": n, "gflop_per_s": 2 * n**3 / best / 1e9}
 
 
+def compiled_flops(compiled) -> float:
+    """XLA's FLOP count of a compiled program (each loop body counted once); NaN when XLA gives no
+    cost analysis."""
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return math.nan if cost is None else float(cost.get("flops", 0.0))  # no "flops": nothing to count
+
+
 def _time_and_flops(fn, arg, repeats: int) -> tuple[float, float, object]:
     """Compile `fn(arg)` once; its median time over `repeats` calls (after a first one), XLA's FLOP
     count of the compiled program (each loop body counted once) and the first call's result."""
     compiled = jax.jit(fn).lower(arg).compile()
-    cost = compiled.cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    flops = math.nan if cost is None else float(cost.get("flops", 0.0))  # no "flops": nothing to count
+    flops = compiled_flops(compiled)
     out = jax.block_until_ready(compiled(arg))
     times = []
     for _ in range(repeats):
