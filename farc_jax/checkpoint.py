@@ -15,12 +15,25 @@ import os
 import re
 import shutil
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 import orbax.checkpoint as ocp
+
+
+
+def quiet_unawaited_reads() -> None:
+    """A read that fails inside orbax leaves some of its read coroutines un-awaited; Python says so
+    when the garbage collector meets them, at any later line, as three lines of stderr after the
+    command's one sentence. The failure itself is reported as `CheckpointDamaged`, and farc has no
+    coroutines of its own, so that warning is silenced (on import)."""
+    warnings.filterwarnings("ignore", message=r"coroutine '.*' was never awaited", category=RuntimeWarning)
+
+
+quiet_unawaited_reads()
 
 
 class Checkpointer:

@@ -1,14 +1,16 @@
 """Checkpoints that cannot be read: the newest intact one is used, a checkpoint of another config is
 told apart from damaged data, and a damaged one is moved aside so that its number can be reused."""
 
+import gc
 import os
+import warnings
 from pathlib import Path
 
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from farc_jax.checkpoint import CheckpointDamaged, CheckpointMismatch, Checkpointer
+from farc_jax.checkpoint import CheckpointDamaged, CheckpointMismatch, Checkpointer, quiet_unawaited_reads
 
 pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
 
@@ -56,3 +58,25 @@ def test_another_config_is_a_mismatch_and_all_damaged_says_so(tmp_path):
     with pytest.raises(CheckpointDamaged, match=r"no checkpoint in .* can be read \(found: 2, 1"):
         ck.restore_intact(_tree(0))
     ck.close()
+
+
+def test_read_coroutines_left_unawaited_by_a_failed_read_are_not_reported():
+    """Such a coroutine, collected after the command's one sentence, printed three more lines to
+    stderr; with the module's filter it says nothing (and without it, it does: the control)."""
+
+    async def _read_array_index_and_device_put():
+        return None
+
+    def collect_one() -> list[str]:
+        c = _read_array_index_and_device_put()
+        del c
+        gc.collect()
+        return [str(w.message) for w in said if issubclass(w.category, RuntimeWarning)]
+
+    with warnings.catch_warnings(record=True) as said:
+        warnings.resetwarnings()
+        warnings.simplefilter("default")
+        assert collect_one(), "the control: an un-awaited coroutine is reported"
+        said.clear()
+        quiet_unawaited_reads()
+        assert collect_one() == []
