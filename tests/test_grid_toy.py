@@ -100,6 +100,7 @@ def reduced_run():
     return cfg, run_experiment(cfg)
 
 
+@pytest.mark.optimized  # 400k steps: 70 s optimized, 377 s without XLA's optimizations
 def test_measurement_points(reduced_run):
     cfg, cols = reduced_run
     for name, every in (("reset_free", cfg.measure_every), ("fixed", cfg.fixed_len)):
@@ -118,6 +119,7 @@ def _mean_curve(cfg, cols, name, n_bins=20):
     return mean
 
 
+@pytest.mark.optimized  # builds `reduced_run` when run alone
 def test_paper_directions(reduced_run):
     """Fixed episodes: the start error falls. Reset-free and growing: it rises from its minimum."""
     cfg, cols = reduced_run

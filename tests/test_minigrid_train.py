@@ -13,7 +13,9 @@ from farc_jax import curiosity, trainer
 from farc_jax.commands import minigrid
 from farc_jax.config import ConfigError, preset, replace
 
-pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
+# Trainers, commands or subprocesses: not in `make test-fast`. Several train to a learning threshold,
+# long enough that the program's speed matters: optimized (tests/conftest.py).
+pytestmark = [pytest.mark.slow, pytest.mark.optimized]
 
 
 def _cfg(**kw):
