@@ -24,7 +24,6 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 
-
 def quiet_unawaited_reads() -> None:
     """A read that fails inside orbax leaves some of its read coroutines un-awaited; Python says so
     when the garbage collector meets them, at any later line, as three lines of stderr after the
