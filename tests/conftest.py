@@ -21,18 +21,25 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 # user's run does. FARC_TEST_OPTIMIZE=1 compiles every test as users' runs do. The switch is made
 # per test below, and through the environment for the CLI subprocesses a test starts.
 OPTIMIZE_ALL = os.environ.get("FARC_TEST_OPTIMIZE", "") not in ("", "0")
-os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "0" if OPTIMIZE_ALL else "1"
 
 # Importing the package first applies its XLA CPU settings before any test touches JAX.
 importlib.import_module("farc_jax")
 
-import jax  # noqa: E402 - after the environment above
+import jax  # noqa: E402 - after the package's settings
 import pytest  # noqa: E402
+
+
+def compile_quick(quick: bool) -> None:
+    """Compile without most of XLA's optimizations (`quick`) or with them, here and in the
+    subprocesses started from now on."""
+    jax.config.update("jax_disable_most_optimizations", quick)
+    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1" if quick else "0"
+
+
+compile_quick(not OPTIMIZE_ALL)  # what is compiled before the first test (collection)
 
 
 @pytest.hookimpl(tryfirst=True)
 def pytest_runtest_setup(item):
     """Before the test's fixtures (a module's fixtures are built at its first test's setup)."""
-    quick = not OPTIMIZE_ALL and item.get_closest_marker("optimized") is None
-    jax.config.update("jax_disable_most_optimizations", quick)
-    os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1" if quick else "0"
+    compile_quick(not OPTIMIZE_ALL and item.get_closest_marker("optimized") is None)

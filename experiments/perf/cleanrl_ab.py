@@ -124,37 +124,38 @@ def training_sps(sps: list[int], steps_per_iteration: int) -> float:
     return (len(sps) - 1) * steps_per_iteration / (elapsed[-1] - elapsed[0])
 
 
+def _timed_run(cmd: list[str], log: Path, who: str, cwd: Path | None = None) -> tuple[str, dict]:
+    """Run `cmd`, its output kept in `log`; stop naming `who` when it fails. Returns its stdout and
+    its wall seconds with the load average before and after."""
+    load0, t0 = os.getloadavg()[0], time.perf_counter()
+    p = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd)
+    log.write_text(p.stdout + p.stderr)
+    if p.returncode != 0:
+        raise SystemExit(f"cleanrl_ab: {who} exited {p.returncode}; its output is in {log}.")
+    return p.stdout, {"wall_s": time.perf_counter() - t0, "load_before": load0, "load_after": os.getloadavg()[0]}
+
+
 def run_cleanrl(python: str, script: Path, iterations: int, seed: int, log: Path) -> dict:
     envs, steps = 8, 128
     cmd = [python, str(script), "--env-id", "Riverraid-v5", "--num-envs", str(envs), "--num-steps", str(steps),
            "--total-timesteps", str(envs * steps * iterations), "--num-iterations-obs-norm-init", "1",
            "--no-cuda", "--seed", str(seed)]
-    load0, t0 = os.getloadavg()[0], time.perf_counter()
-    p = subprocess.run(cmd, capture_output=True, text=True, cwd=log.parent)
-    log.write_text(p.stdout + p.stderr)
-    if p.returncode != 0:
-        raise SystemExit(f"cleanrl_ab: CleanRL exited {p.returncode}; its output is in {log}.")
-    sps = [int(s) for s in SPS.findall(p.stdout)]
-    return {"sps_lines": sps, "steps_per_s": training_sps(sps, envs * steps), "wall_s": time.perf_counter() - t0,
-            "load_before": load0, "load_after": os.getloadavg()[0], "command": " ".join(cmd)}
+    stdout, timing = _timed_run(cmd, log, "CleanRL", cwd=log.parent)
+    sps = [int(s) for s in SPS.findall(stdout)]
+    return {"sps_lines": sps, "steps_per_s": training_sps(sps, envs * steps), **timing, "command": " ".join(cmd)}
 
 
 def run_farc(out: Path) -> dict:
     cmd = [sys.executable, "-m", "farc_jax.cli", "bench", "--full-nets", "--methods", "rnd", "--phase-methods", "rnd",
            "--rounds", "3", "--iterations", "2", "--ltm-capacities", "--out-dir", str(out)]
     out.mkdir(parents=True, exist_ok=True)
-    load0, t0 = os.getloadavg()[0], time.perf_counter()
-    p = subprocess.run(cmd, capture_output=True, text=True)
-    (out / "bench.log").write_text(p.stdout + p.stderr)
-    if p.returncode != 0:
-        raise SystemExit(f"cleanrl_ab: farc bench exited {p.returncode}; its output is in {out / 'bench.log'}.")
+    _, timing = _timed_run(cmd, out / "bench.log", "farc bench")
     res = json.loads((out / "bench.json").read_text())
     rnd = res["trainer"]["methods"]["rnd"]
     return {"steps_per_s": rnd["steps_per_s"], "iteration_s": rnd["iteration_s"],
             "iteration_s_all": rnd["iteration_s_all"], "gflop_per_iteration": rnd.get("gflop_per_iteration"),
             "share_of_matmul_peak": rnd.get("share_of_matmul_peak"), "matmul_gflop_per_s": res["matmul"]["gflop_per_s"],
-            "wall_s": time.perf_counter() - t0, "load_before": load0, "load_after": os.getloadavg()[0],
-            "command": " ".join(cmd[1:])}
+            **timing, "command": " ".join(cmd[1:])}
 
 
 def write_markdown(path: Path, res: dict) -> None:
