@@ -168,8 +168,8 @@ def score_observations(trainer, state, obs: np.ndarray) -> np.ndarray:
     (`Curiosity.probe_scores`: RND by its predictor and `rew_rms`; FAR by the module recall would
     pick, i.e. the stored key most similar to the observation's features if that similarity is >=
     psi, else env 0's active module, with that module's reward statistics)."""
-    cur, x, phi = _curiosity_inputs(trainer, state, obs)
-    return np.asarray(trainer.curiosity.probe_scores(cur, x, phi))
+    cur, x, phi, key_phi = _curiosity_inputs(trainer, state, obs)
+    return np.asarray(trainer.curiosity.probe_scores(cur, x, phi, key_phi))
 
 
 def module_scores(trainer, state, obs: np.ndarray, required: bool = True) -> dict[str, np.ndarray] | None:
@@ -179,21 +179,24 @@ def module_scores(trainer, state, obs: np.ndarray, required: bool = True) -> dic
     (surprisal samples it has seen), `scores` [M, T] (its error / its own reward std), `active`
     (env 0's active slot), `similarity` [T] (the best stored key's cosine) and `chosen` [T] (the
     rule's slot). A method without module memory: None, or with `required` a ConfigError."""
-    cur, x, phi = _curiosity_inputs(trainer, state, obs)
-    out = trainer.curiosity.probe_modules(cur, x, phi)
+    cur, x, phi, key_phi = _curiosity_inputs(trainer, state, obs)
+    out = trainer.curiosity.probe_modules(cur, x, phi, key_phi)
     if out is None and required:
         raise ConfigError(f"a {trainer.cfg.method} run has no module memory (only far runs have).")
     return out
 
 
 def _curiosity_inputs(trainer, state, obs: np.ndarray):
-    """Seed 0's curiosity state and the curiosity's normalized inputs and target features of obs."""
+    """Seed 0's curiosity state and the curiosity's normalized inputs, target features and key
+    features (`Curiosity.key_features`: what FAR's keys compare) of obs."""
     import jax
     import jax.numpy as jnp
 
     agent = jax.tree.map(lambda x: x[0], state.agent)
-    x, phi = trainer.curiosity.features(agent.target, agent.obs_rms, jnp.asarray(obs)[:, None])  # [T, 1, ...]
-    return agent.curiosity, x[:, 0], phi[:, 0]
+    o = jnp.asarray(obs)[:, None]
+    x, phi = trainer.curiosity.features(agent.target, agent.obs_rms, o)  # [T, 1, ...]
+    key_phi = trainer.curiosity.key_features(agent.curiosity, agent.target, agent.obs_rms, o, phi)
+    return agent.curiosity, x[:, 0], phi[:, 0], key_phi[:, 0]
 
 
 # --------------------------------------------------------------------------------------------

@@ -215,6 +215,26 @@ class FARConfig:
     """From an env's event on, its samples in that rollout are scored by, normalized by and train the
     module it switched to (the paper's rule, `far.score_and_decide`). False: the start module scores
     the whole rollout and samples from an event on train no module (the trainer before this option)."""
+    held_fire: Literal["skip", "join"] = "skip"
+    """What a fragmentation test that fired but was held by the cosine gate does: `skip` (the paper:
+    nothing, the env stays on its module) or `join`: the env moves to the module of the stored key
+    that held it (a `JOIN` event; the surprise is real and its regime already has a module), so it
+    stops training its old module on the new regime (docs/far.md, "Departures")."""
+    key_mode: Literal["entry", "centroid"] = "entry"
+    """A module's key: `entry` (the paper: phi of the observation it was made at) or `centroid`: the
+    unit running mean of the unit phi of every observation the module owns (scores and trains),
+    updated after each rollout's decisions; recall and the cosine gate compare against it."""
+    key_stats: Literal["running", "frozen"] = "running"
+    """The observation statistics the key features are computed under: `running` (the paper: the
+    same phi as the error, under RND's running statistics, which move on as new observations come)
+    or `frozen`: a snapshot of the statistics taken at the end of the warm-up, kept for the run, so a
+    stored key and the same observation seen later stay comparable (a second target pass per
+    rollout)."""
+    query_window: int = 1
+    """What an env compares with the keys (recall, the cosine gate) and what a new module's key is:
+    1 (the paper) the unit phi of the current observation alone; k > 1 the unit running mean of the
+    env's recent unit features at rate 1/k, carried across rollouts (`far.window_queries`): one
+    frame is a noisy address of a regime, k frames of it much less (docs/shift.md, "Keys")."""
     storage_dtype: Literal["float32", "bfloat16"] = "float32"
     """LTM storage of the modules' params and Adam moments. bfloat16 halves the LTM (800 full-size
     modules: 10.6 GB instead of 21.2 GB); modules are trained in float32 and written back with
@@ -322,6 +342,11 @@ class TrainConfig:
                f"env.noop_max must be at least 1 (envpool runs 1 to noop_max no-ops), got {self.env.noop_max}.")
         _check(0.0 <= self.env.sticky_actions < 1.0, f"sticky_actions must be in [0, 1), got {self.env.sticky_actions}.")
         _check(self.far.test in ("ratio", "zscore"), f"far.test must be 'ratio' or 'zscore', got {self.far.test!r}.")
+        _check(self.far.held_fire in ("skip", "join"), f"far.held_fire must be 'skip' or 'join', got {self.far.held_fire!r}.")
+        _check(self.far.key_mode in ("entry", "centroid"),
+               f"far.key_mode must be 'entry' or 'centroid', got {self.far.key_mode!r}.")
+        _check(self.far.key_stats in ("running", "frozen"),
+               f"far.key_stats must be 'running' or 'frozen', got {self.far.key_stats!r}.")
         _check(self.method in METHODS, f"method must be one of {', '.join(METHODS)}, got {self.method!r}.")
         _check(self.env.suite in ("atari", "minigrid"), f"env.suite must be atari or minigrid, got {self.env.suite!r}.")
         if self.env.suite == "minigrid":
@@ -393,6 +418,7 @@ class TrainConfig:
             ("far.warmup", f.warmup, 0, inf, False, False),
             ("far.min_std", f.min_std, 0.0, inf, False, False),
             ("far.events_per_rollout", f.events_per_rollout, 0, inf, False, False),
+            ("far.query_window", f.query_window, 1, inf, False, False),
             ("count.gamma", c.gamma, 0.0, 1.0, True, False),
             ("seed", self.seed, 0, inf, False, False),
             ("hang_factor", self.hang_factor, 0.0, inf, False, False),

@@ -43,6 +43,8 @@ class Context(NamedTuple):
     """[T, N, ...] uint8 the observation after each step (the policy's input format)."""
     iteration: jax.Array
     """int32 index of this iteration (the clock of decaying counts)."""
+    target: Any = None
+    """The shared target's params (FAR's key features under frozen statistics run it again)."""
 
 
 class Scored(NamedTuple):
@@ -73,8 +75,11 @@ class Curiosity(Protocol):
     def update_obs_stats(self, obs_rms: RunningMeanStd, next_obs) -> RunningMeanStd: ...
     def summary(self, state, scored: Scored) -> dict: ...
     # Probes of a checkpoint (`analysis`): `state` is one seed's curiosity state, x/phi [T, ...].
-    def probe_scores(self, state, x, phi) -> jax.Array: ...
-    def probe_modules(self, state, x, phi) -> dict | None: ...
+    def key_features(self, state, target, obs_rms: RunningMeanStd, obs, phi) -> jax.Array: ...
+    """What FAR's keys compare for observations obs [T, N, ...] whose target features are phi
+    (the others: phi)."""
+    def probe_scores(self, state, x, phi, key_phi=None) -> jax.Array: ...
+    def probe_modules(self, state, x, phi, key_phi=None) -> dict | None: ...
     """`trainer.Metrics` fields of the method's state (n_modules, ...); the ones left out are NaN."""
 
 
@@ -125,11 +130,14 @@ class NoCuriosity:
     def summary(self, state, scored):
         return {}
 
-    def probe_scores(self, state, x, phi):
+    def key_features(self, state, target, obs_rms, obs, phi):
+        return phi
+
+    def probe_scores(self, state, x, phi, key_phi=None):
         """[T] intrinsic reward the curiosity would give each sample (a probe's score)."""
         raise ConfigError(f"a {self.cfg.method} run has no curiosity to probe (only rnd and far runs have).")
 
-    def probe_modules(self, state, x, phi):
+    def probe_modules(self, state, x, phi, key_phi=None):
         """How every module of a module memory scores the samples (`analysis.module_scores`), or
         None for a method without one."""
         return None
@@ -260,7 +268,7 @@ class RNDCuriosity(_TargetCuriosity):
         (params, opt), losses = jax.lax.scan(step, (state.params, state.opt_state), (idx, keys))
         return state.replace(params=params, opt_state=opt), {"predictor_loss": jnp.mean(losses)}
 
-    def probe_scores(self, state, x, phi):
+    def probe_scores(self, state, x, phi, key_phi=None):
         """Prediction error / sqrt(rew_rms.var + 1e-8): the policy's reward for the samples."""
         return rnd.prediction_error(phi, self.spec.apply(state.params, x)) / jnp.sqrt(state.rew_rms.var + 1e-8)
 
@@ -273,6 +281,9 @@ class RNDCuriosity(_TargetCuriosity):
 class FARCurState:
     ltm: Any
     far: Any
+    key_rms: RunningMeanStd
+    """The observation statistics at the end of the warm-up: the key features' under
+    `far.key_stats` frozen (kept, unused, under running)."""
 
 
 class FARCuriosity(_TargetCuriosity):
@@ -296,19 +307,30 @@ class FARCuriosity(_TargetCuriosity):
     def init(self, key, target, obs_rms, obs0):
         phi0 = self._first_key(target, obs_rms, obs0)
         ltm_state = ltm_lib.init(self.spec, key, self.cfg.far.capacity, self.cfg.rnd.width, initial_key=phi0)
-        return FARCurState(ltm_state, far.init_state(self.cfg.env.num_envs))
+        return FARCurState(ltm_state, far.init_state(self.cfg.env.num_envs, self.cfg.rnd.width), obs_rms)
 
     def after_warmup(self, state, target, obs_rms, obs0):
-        """The first module's key: phi of the first observation under the warmed-up statistics."""
+        """The first module's key: phi of the first observation under the warmed-up statistics, which
+        are also the snapshot frozen keys are computed under."""
         phi0 = self._first_key(target, obs_rms, obs0)
-        return state.replace(ltm=ltm_lib.set_key(state.ltm, 0, phi0))
+        return state.replace(ltm=ltm_lib.set_key(state.ltm, 0, phi0), key_rms=obs_rms)
+
+    def key_features(self, state, target, obs_rms, obs, phi):
+        """The features FAR's keys compare for observations `obs` [T, N, ...] whose target features
+        under `obs_rms` are `phi`: `phi` itself (`far.key_stats` running), or the target's features
+        under the warm-up's snapshot `state.key_rms` (frozen)."""
+        if self.cfg.far.key_stats == "running":
+            return phi
+        return self.features(target, state.key_rms, obs)[1]
 
     def score(self, state, x, phi, filt, key, ctx):
         cfg = self.cfg
+        key_phi = self.key_features(state, ctx.target, None, ctx.next_obs, phi)
         ltm_state, far_state, filt, err, reward, decision = far.score_and_decide(
-            cfg.far, self.spec, state.ltm, state.far, x, phi, filt, cfg.ppo.gamma_int, key, cfg.far.rescore_after_event
+            cfg.far, self.spec, state.ltm, state.far, x, phi, filt, cfg.ppo.gamma_int, key, cfg.far.rescore_after_event,
+            key_feats=key_phi,
         )
-        return FARCurState(ltm_state, far_state), filt, Scored(reward, err, decision)
+        return state.replace(ltm=ltm_state, far=far_state), filt, Scored(reward, err, decision)
 
     def learn(self, state, x, phi, scored, key):
         cfg = self.cfg
@@ -335,10 +357,11 @@ class FARCuriosity(_TargetCuriosity):
         counted = far.summary(state.ltm, scored.aux)
         return counted
 
-    def _probe_rule(self, state, phi):
-        """The probe's rule: (best key similarity [T], env 0's active slot, chosen slot [T]); the
-        best key's slot where its similarity is >= psi, else the active slot."""
-        sim, best = ltm_lib.best_key(state.ltm, phi)
+    def _probe_rule(self, state, key_phi):
+        """The probe's rule on the samples' key features: (best key similarity [T], env 0's active
+        slot, chosen slot [T]); the best key's slot where its similarity is >= psi, else the active
+        slot."""
+        sim, best = ltm_lib.best_key(state.ltm, key_phi)
         active = state.far.slot[0]
         return sim, active, jnp.where(sim >= self.cfg.far.psi, best, active).astype(jnp.int32)
 
@@ -350,15 +373,16 @@ class FARCuriosity(_TargetCuriosity):
             err = jnp.where(slots == k, e, err)
         return err
 
-    def probe_scores(self, state, x, phi):
+    def probe_scores(self, state, x, phi, key_phi=None):
         """The module recall would pick (the most similar stored key if its cosine is >= psi, else
-        env 0's active module) scores each sample, under that module's reward statistics."""
-        _, _, slots = self._probe_rule(state, phi)
+        env 0's active module) scores each sample, under that module's reward statistics. key_phi:
+        the samples' key features (`key_features`; default phi)."""
+        _, _, slots = self._probe_rule(state, phi if key_phi is None else key_phi)
         return self._errors_by_slot(state.ltm, slots, x, phi) / far.reward_std(state.ltm, slots)
 
-    def probe_modules(self, state, x, phi):
+    def probe_modules(self, state, x, phi, key_phi=None):
         mem = state.ltm
-        sim, active, chosen = self._probe_rule(state, phi)
+        sim, active, chosen = self._probe_rule(state, phi if key_phi is None else key_phi)
         slots = np.flatnonzero(np.asarray(mem.live))
         scores = []
         for k in slots.tolist():

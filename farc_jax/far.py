@@ -23,7 +23,9 @@ from .ltm import LTM, ModuleSpec
 from .rnd import prediction_error, sample_indices
 from .stats import RunningMeanStd, forward_filter
 
-NONE, FRAGMENT, RECALL = 0, 1, 2
+NONE, FRAGMENT, RECALL, JOIN = 0, 1, 2, 3
+"""Events of `Decision.event`. JOIN (`FARConfig.held_fire` join): a fired test held by the cosine
+gate moves the env to the module of the key that held it."""
 TESTED, COS_BLOCKED, FIRES = 1, 2, 4
 """Bits of `Decision.gate`: the fragmentation test was made (the env could have an event, no
 recall, fresh, its module warm with std >= min_std); the best key's similarity was >= cos_skip (the
@@ -37,18 +39,35 @@ class FARState:
     """[N] int32 each env's active module."""
     events: jax.Array
     """[N] int32 fragmentation-or-recall events of each env in the current rollout."""
+    query: Any = None
+    """[N, F] each env's running mean of its recent unit key features (`FARConfig.query_window`),
+    carried from rollout to rollout; None: zeros."""
 
 
-def init_state(num_envs: int) -> FARState:
-    """Every env on slot 0 (the module `ltm.init` makes), no events."""
+def init_state(num_envs: int, feature_dim: int = 0) -> FARState:
+    """Every env on slot 0 (the module `ltm.init` makes), no events; a zero query [N, feature_dim]
+    when feature_dim > 0."""
     z = jnp.zeros((num_envs,), jnp.int32)
-    return FARState(slot=z, events=z)
+    return FARState(slot=z, events=z, query=jnp.zeros((num_envs, feature_dim), jnp.float32) if feature_dim else None)
+
+
+def window_queries(u: jax.Array, query0: jax.Array, window: int) -> tuple[jax.Array, jax.Array]:
+    """The env's query at every step: q_t = (1 - a) q_{t-1} + a u_t with a = 1 / window over unit
+    features u [T, N, F] from q_{-1} = query0 [N, F]. Returns (unit queries [T, N, F], q_{T-1})."""
+    a = 1.0 / window
+
+    def step(q, x):
+        q = (1.0 - a) * q + a * x
+        return q, q
+
+    last, qs = jax.lax.scan(step, query0.astype(jnp.float32), u)
+    return ltm_lib.unit(qs), last
 
 
 @struct.dataclass
 class Decision:
     event: jax.Array
-    """[T, N] int8: NONE, FRAGMENT or RECALL at step t."""
+    """[T, N] int8: NONE, FRAGMENT, RECALL or JOIN at step t."""
     src: jax.Array
     """[T, N] int32 slot of env n before step t."""
     dst: jax.Array
@@ -90,25 +109,32 @@ def decide(
     """Fragmentation and recall decisions for a rollout: surprisal [T, N], phi [T, N, F].
 
     `surprisal[t, n]` is the intrinsic reward env n's module at the start of the call gave sample
-    (t, n); `phi[t, n]` the shared target's features of that observation. Order within step t, for
-    all envs at once:
+    (t, n); `phi[t, n]` the key features of that observation (the shared target's features, under
+    the statistics `FARConfig.key_stats` names). Order within step t, for all envs at once:
 
-    1. best cosine similarity of phi(o_t) to the valid keys as they stood at the start of step t;
+    1. best cosine similarity of the env's query to the valid keys as they stood at the start of
+       step t; the query is unit phi(o_t) (the paper), or with `query_window` k > 1 the unit running
+       mean of the env's last unit features at rate 1/k (`window_queries`);
     2. an env may have an event only if `events_per_rollout == 0` or its events < the cap;
     3. recall if best >= psi and the best key's slot is not the env's slot;
     4. otherwise fragment if the env's surprisals are still fresh (no event earlier in this call),
        its module has >= warmup samples and std >= min_std, best < cos_skip, and the test fires
        against the module's statistics as they stood before step t;
+    4b. `held_fire` join: a tested env whose test fired but was held by the cosine gate (best >=
+       cos_skip) joins the best key's slot if it is not the env's own (a JOIN event);
     5. fragmenting envs get `ltm.allocate_lru` slots in env order; protected are the envs' slots
-       before the step, the call's start slots, this step's recall targets and every slot allocated
-       earlier in this call; an env left without a slot does not fragment;
+       before the step, the call's start slots, this step's recall and join targets and every slot
+       allocated earlier in this call; an env left without a slot does not fragment;
     6. samples of fresh envs without an event are merged into their pre-step module's statistics,
        pooled over the envs on that slot (an event's own sample is counted nowhere);
-    7. new modules get fresh statistics, key = unit phi(o_t), parent, created = clock, live; envs
+    7. new modules get fresh statistics, key = the env's query, parent, created = clock, live; envs
        switch; last_used of each env's slot before and after := clock; events += 1; clock += 1.
 
     After the scan the modules fragmented into get fresh params, optimizer state and reward
-    statistics (`ltm.fresh_modules`). Returns (ltm, state, Decision).
+    statistics (`ltm.fresh_modules`), and their centroids restart at their keys. Then every
+    module's centroid merges the observations it owns in this rollout (`ltm.merge_centroids` with
+    owner `dst[t, n]`); with `key_mode` centroid the centroids' unit vectors become the keys (entry
+    keys stay as they are). Returns (ltm, state, Decision).
     """
     limits = _Limits(
         rho=jnp.asarray(cfg.rho, jnp.float32),
@@ -119,8 +145,10 @@ def decide(
         cap=jnp.asarray(cfg.events_per_rollout, jnp.int32),
         zscore=jnp.asarray(cfg.test == "zscore"),
         reset_events=jnp.asarray(reset_events),
+        join=jnp.asarray(cfg.held_fire == "join"),
+        centroid=jnp.asarray(cfg.key_mode == "centroid"),
     )
-    return _decide(spec, limits, ltm, state, surprisal, phi, rng)
+    return _decide(spec, limits, ltm, state, surprisal, phi, rng, cfg.query_window)
 
 
 @struct.dataclass
@@ -135,10 +163,12 @@ class _Limits:
     cap: jax.Array
     zscore: jax.Array
     reset_events: jax.Array
+    join: jax.Array
+    centroid: jax.Array
 
 
-@functools.partial(jax.jit, static_argnums=(0,))
-def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal, phi, rng):
+@functools.partial(jax.jit, static_argnums=(0, 7))
+def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal, phi, rng, window: int = 1):
     T, N = surprisal.shape
     C = ltm.capacity
     start = state.slot.astype(jnp.int32)
@@ -149,7 +179,13 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
     # written during the call (at most one new module per env) live in a small [N, F] buffer; the
     # slots they went to are masked out of the precomputed similarities.
     u_all = ltm_lib.unit(phi.astype(jnp.float32))
-    sim0 = jnp.einsum("tnf,cf->tnc", u_all, ltm.key, precision=_HIGHEST)
+    query = state.query
+    if window > 1:
+        q0 = jnp.zeros((N, phi.shape[-1]), jnp.float32) if query is None else query
+        q_all, query = window_queries(u_all, q0, window)
+    else:
+        q_all = u_all
+    sim0 = jnp.einsum("tnf,cf->tnc", q_all, ltm.key, precision=_HIGHEST)
     sim0 = jnp.where(ltm.key_valid[None, None, :], sim0, -jnp.inf)
     view = ltm.replace(params=None, opt_state=None)
 
@@ -173,16 +209,18 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
         tested = can & ~recall & fresh & (n_k >= cfg.warmup) & (std_k >= cfg.min_std)
         cos_blocked = best >= cfg.cos_skip
         want = tested & ~cos_blocked & fires
+        join = cfg.join & tested & cos_blocked & fires & (best_slot != slot) & (best_slot < C)
+        moves = recall | join  # to the best key's slot
         gate = jnp.where(tested, TESTED + COS_BLOCKED * cos_blocked + FIRES * fires, 0).astype(jnp.int8)
         stat = jnp.where(tested, jnp.where(cfg.zscore, z, s / jnp.maximum(mu_k, 1e-30)), -jnp.inf)
 
         def allocate(_):
-            protected = start_prot | alloc_prot | _onehot_mask(C, slot) | _onehot_mask(C, jnp.where(recall, best_slot, C))
+            protected = start_prot | alloc_prot | _onehot_mask(C, slot) | _onehot_mask(C, jnp.where(moves, best_slot, C))
             return ltm_lib.allocate_lru(view.replace(last_used=meta["last_used"]), want, protected)
 
         none = (jnp.full((N,), C, jnp.int32), jnp.zeros((N,), bool))
         new_slot, frag = jax.lax.cond(jnp.any(want), allocate, lambda _: none, None)
-        has_event = recall | frag
+        has_event = moves | frag
         contributes = fresh & ~has_event
 
         # Surprisal statistics of each env's pre-step module, pooled over the envs on that slot.
@@ -214,13 +252,13 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
         new_parent = jnp.where(frag, slot, new_parent)
         new_created = jnp.where(frag, clock, new_created)
 
-        after = jnp.where(recall, best_slot, jnp.where(frag, new_slot, slot)).astype(jnp.int32)
+        after = jnp.where(moves, best_slot, jnp.where(frag, new_slot, slot)).astype(jnp.int32)
         stamp = jnp.full((N,), clock, jnp.int32)
         meta["last_used"] = meta["last_used"].at[slot].set(stamp).at[after].set(stamp)
         meta["clock"] = clock + 1
         alloc_prot = alloc_prot | _onehot_mask(C, idx)
         frag_slot = jnp.where(frag, new_slot, frag_slot)
-        event = jnp.where(recall, RECALL, jnp.where(frag, FRAGMENT, NONE)).astype(jnp.int8)
+        event = jnp.where(recall, RECALL, jnp.where(join, JOIN, jnp.where(frag, FRAGMENT, NONE))).astype(jnp.int8)
         out = (event, slot, after, contributes, gate, stat)
         carry = (meta, after, events + has_event.astype(events.dtype), contributes, alloc_prot, frag_slot,
                  new_key, new_parent, new_created)
@@ -232,24 +270,28 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
     carry0 = (meta0, start, events0, jnp.ones((N,), bool), jnp.zeros((C,), bool), jnp.full((N,), C, jnp.int32),
               jnp.zeros((N, F), jnp.float32), minus1, minus1)
     (meta, slot, events, _, _, frag_slot, new_key, new_parent, new_created), (event, src, dst, scored, gate, stat) = jax.lax.scan(
-        step, carry0, (surprisal, u_all, sim0)
+        step, carry0, (surprisal, q_all, sim0)
     )
     put = lambda x, v: x.at[frag_slot].set(v, mode="drop")  # noqa: E731
     ltm = ltm.replace(
         **meta,
         key=put(ltm.key, new_key),
         key_valid=put(ltm.key_valid, jnp.ones((N,), bool)),
+        centroid=put(ltm.centroid, new_key),
+        key_count=put(ltm.key_count, jnp.zeros((N,), jnp.float32)),
         parent=put(ltm.parent, new_parent),
         created=put(ltm.created, new_created),
         live=put(ltm.live, jnp.ones((N,), bool)),
     )
+    merged = ltm_lib.merge_centroids(ltm, dst, u_all)
+    ltm = merged.replace(key=jnp.where(cfg.centroid, merged.key, ltm.key))
     fragmented = frag_slot < C
     # Only the N new modules' inits sit in a conditional; the write is unconditional (nothing is
     # written without a fragmentation), so XLA updates the LTM in place instead of copying it.
     copies = ltm_lib.fresh_copies(spec, N, rng, draw=jnp.any(fragmented))
     ltm = ltm_lib.fresh_modules(spec, ltm, frag_slot, fragmented, rng, copies)
     decision = Decision(event=event, src=src, dst=dst, scored=scored, start_slot=start, gate=gate, stat=stat)
-    return ltm, FARState(slot=slot, events=events), decision
+    return ltm, FARState(slot=slot, events=events, query=query), decision
 
 
 def prediction_errors(spec: ModuleSpec, ltm: LTM, slots: jax.Array, inputs: jax.Array, targets: jax.Array) -> jax.Array:
@@ -381,7 +423,7 @@ def _over_later_segments(body, init, seg, cap: int):
 
 def score_and_decide(
     cfg: FARConfig, spec: ModuleSpec, ltm: LTM, state: FARState, inputs: jax.Array, targets: jax.Array,
-    filter_state: jax.Array, gamma: float, rng: jax.Array, rescore: bool = True,
+    filter_state: jax.Array, gamma: float, rng: jax.Array, rescore: bool = True, key_feats: jax.Array | None = None,
 ) -> tuple[LTM, FARState, jax.Array, jax.Array, jax.Array, Decision]:
     """Score a rollout, decide its fragmentations and recalls, and score it again from each event on.
 
@@ -397,17 +439,19 @@ def score_and_decide(
        over all envs and segments on it; rewards = errors / that module's std after the merge.
        Without events this equals the decision pass.
     With `rescore` False, the decision pass's errors, statistics and rewards are final (the start
-    module scores the whole rollout). Returns (ltm, state, filter_state, errors, rewards, decision).
+    module scores the whole rollout). `key_feats` [T, N, F]: the features `decide` compares with the
+    keys (default `targets`). Returns (ltm, state, filter_state, errors, rewards, decision).
     """
+    key_feats = targets if key_feats is None else key_feats
     start = state.slot
     err0 = prediction_errors(spec, ltm, start, inputs, targets)
     filt_after0, filtered0 = forward_filter(filter_state, err0, gamma)
     provisional = update_reward_stats(ltm, start, filtered0, jnp.ones_like(err0, bool))
     surprisal = err0 / reward_std(provisional, start)[None]
     if not rescore:
-        ltm, state, decision = decide(cfg, spec, provisional, state, surprisal, targets, rng)
+        ltm, state, decision = decide(cfg, spec, provisional, state, surprisal, key_feats, rng)
         return ltm, state, filt_after0, err0, surprisal, decision
-    ltm, state, decision = decide(cfg, spec, ltm, state, surprisal, targets, rng)
+    ltm, state, decision = decide(cfg, spec, ltm, state, surprisal, key_feats, rng)
     seg = event_segments(decision)
 
     def rescore_segment(k, c, active):
@@ -507,7 +551,7 @@ def update_reward_stats(ltm: LTM, slots: jax.Array, values: jax.Array, mask: jax
 
 
 def summary(ltm: LTM, decision: Decision) -> dict[str, Any]:
-    """Per-rollout counters for logging: fragmentations, recalls, live modules, and the test's
+    """Per-rollout counters for logging: fragmentations, recalls, joins, live modules, and the test's
     gates: samples tested, samples whose test fired, fired samples the cosine gate held back, and
     the largest statistic of a tested sample (-inf if none was tested)."""
     gate = decision.gate
@@ -515,6 +559,7 @@ def summary(ltm: LTM, decision: Decision) -> dict[str, Any]:
     return {
         "fragmentations": jnp.sum(decision.event == FRAGMENT),
         "recalls": jnp.sum(decision.event == RECALL),
+        "joins": jnp.sum(decision.event == JOIN),
         "n_modules": ltm_lib.n_live(ltm),
         "frag_tested": jnp.sum((gate & TESTED) != 0),
         "frag_fired": jnp.sum(fired),
@@ -529,6 +574,7 @@ __all__ = [
     "FARState",
     "FIRES",
     "FRAGMENT",
+    "JOIN",
     "NONE",
     "RECALL",
     "TESTED",

@@ -119,6 +119,11 @@ class LTM:
     """[C, F] unit-norm phi feature of each module's entry observation."""
     key_valid: jax.Array
     """[C] the key may be matched (recall, cosine skip)."""
+    centroid: jax.Array
+    """[C, F] running mean of the unit phi of the observations each module owns since its key was
+    set (`far.FARConfig.key_mode` centroid: its unit vector is the key; unused by entry keys)."""
+    key_count: jax.Array
+    """[C] observations merged into `centroid`."""
     last_used: jax.Array
     """[C] int32 clock of the last step an env used the slot; -1 = never used."""
     parent: jax.Array
@@ -230,6 +235,8 @@ def init(
         rew=RunningMeanStd(mean=zeros, var=jnp.ones((capacity,), jnp.float32), count=jnp.full((capacity,), 1e-4, jnp.float32)),
         key=jnp.zeros((capacity, feature_dim), jnp.float32),
         key_valid=jnp.zeros((capacity,), bool),
+        centroid=jnp.zeros((capacity, feature_dim), jnp.float32),
+        key_count=zeros,
         last_used=never.at[0].set(0),
         parent=never,
         created=never.at[0].set(0),
@@ -244,9 +251,29 @@ def init(
 
 
 def set_key(ltm: LTM, slot: int | jax.Array, feature: jax.Array) -> LTM:
-    """Store `unit(feature)` ([F], any norm) as the key of `slot` and mark it valid."""
-    key = ltm.key.at[slot].set(unit(jnp.asarray(feature, jnp.float32)))
-    return ltm.replace(key=key, key_valid=ltm.key_valid.at[slot].set(True))
+    """Store `unit(feature)` ([F], any norm) as the key of `slot` and mark it valid; the slot's
+    centroid restarts there with no observations merged."""
+    u = unit(jnp.asarray(feature, jnp.float32))
+    return ltm.replace(key=ltm.key.at[slot].set(u), key_valid=ltm.key_valid.at[slot].set(True),
+                       centroid=ltm.centroid.at[slot].set(u), key_count=ltm.key_count.at[slot].set(0.0))
+
+
+def merge_centroids(ltm: LTM, owner: jax.Array, feats: jax.Array) -> LTM:
+    """Merge observations into the centroids of the modules that own them and make each updated
+    centroid's unit vector its module's key: owner [...] int32 slots (out of range: merged nowhere),
+    feats [..., F] their phi (any norm; the unit vectors are averaged). centroid <- (count x centroid
+    + sum of the new unit vectors) / (count + new), count += new; slots with no new observation are
+    left as they are."""
+    u = unit(feats.astype(jnp.float32)).reshape(-1, feats.shape[-1])
+    idx = owner.reshape(-1).astype(jnp.int32)
+    sums = jnp.zeros_like(ltm.centroid).at[idx].add(u, mode="drop")
+    n = jnp.zeros_like(ltm.key_count).at[idx].add(1.0, mode="drop")
+    tot = ltm.key_count + n
+    got = n > 0
+    centroid = jnp.where(got[:, None], (ltm.key_count[:, None] * ltm.centroid + sums) / jnp.maximum(tot, 1.0)[:, None],
+                         ltm.centroid)
+    key = jnp.where(got[:, None], unit(centroid), ltm.key)
+    return ltm.replace(centroid=centroid, key_count=tot, key=key)
 
 
 def unit(x: jax.Array) -> jax.Array:
@@ -378,6 +405,7 @@ __all__ = [
     "gather",
     "grid_spec",
     "init",
+    "merge_centroids",
     "mlp_spec",
     "n_live",
     "nbytes",

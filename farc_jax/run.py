@@ -247,8 +247,8 @@ class MetricAccumulator:
             }
             if np.all(np.isfinite(m["table_load"])):
                 row["table_load"] = _finite(m["table_load"][s])
-            if not np.isnan(m["frag_tested"][s]):  # FAR: the fragmentation test's gates
-                for k in ("frag_tested", "frag_fired", "frag_cos_blocked"):
+            if not np.isnan(m["frag_tested"][s]):  # FAR: the fragmentation test's gates, and joins
+                for k in ("frag_tested", "frag_fired", "frag_cos_blocked", "joins"):
                     row[k] = _count(m[k][s])
                 row["frag_stat_max"] = _finite(m["frag_stat_max"][s])
             for k in LOSS_KEYS:

@@ -133,6 +133,7 @@ class Metrics:
     n_modules: jax.Array = _metric("last", "live curiosity modules at the end")
     fragmentations: jax.Array = _metric("sum", "FAR fragmentations")
     recalls: jax.Array = _metric("sum", "FAR recalls")
+    joins: jax.Array = _metric("sum", "FAR joins (far.held_fire join: a held fire moved the env to the holding key's module)")
     frag_tested: jax.Array = _metric("sum", "FAR samples the fragmentation test was made on")
     frag_fired: jax.Array = _metric("sum", "FAR tested samples whose test fired against rho")
     frag_cos_blocked: jax.Array = _metric("sum", "FAR fired samples the cosine gate (cos_skip) held back")
@@ -380,7 +381,7 @@ class Trainer:
             return {**c, "keys": jax.random.split(agent.rng, 4), "next_obs": next_obs, "x": x, "phi": phi}
 
         def score(c):
-            ctx = Context(next_obs=c["next_obs"], iteration=c["iteration"])
+            ctx = Context(next_obs=c["next_obs"], iteration=c["iteration"], target=c["agent"].target)
             cstate, rew_filter, scored = cur.score(c["agent"].curiosity, c["x"], c["phi"], c["agent"].rew_filter,
                                                    c["keys"][1], ctx)
             return {**c, "cstate": cstate, "rew_filter": rew_filter, "scored": scored}

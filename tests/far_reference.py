@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-NONE, FRAGMENT, RECALL = 0, 1, 2
+NONE, FRAGMENT, RECALL, JOIN = 0, 1, 2, 3
 
 
 @dataclass
@@ -23,6 +23,9 @@ class Slot:
     m2: float = 0.0
     key: np.ndarray | None = None
     key_valid: bool = False
+    centroid: np.ndarray | None = None
+    """Mean of the unit phi of the observations the module owned since its key was set."""
+    key_count: float = 0.0
     last_used: int = -1
     parent: int = -1
     created: int = -1
@@ -42,6 +45,7 @@ class RefLTM:
         slots[0].live, slots[0].last_used, slots[0].created = True, 0, 0
         if initial_key is not None:
             slots[0].key, slots[0].key_valid = _unit(initial_key), True
+            slots[0].centroid = slots[0].key.copy()
         return cls(slots=slots)
 
     @property
@@ -57,6 +61,7 @@ def from_ltm(l) -> RefLTM:
         slots[c] = Slot(
             count=float(l.count[c]), mean=float(l.mean[c]), m2=float(l.m2[c]),
             key=np.asarray(l.key[c], np.float64), key_valid=bool(l.key_valid[c]),
+            centroid=np.asarray(l.centroid[c], np.float64), key_count=float(l.key_count[c]),
             last_used=int(l.last_used[c]), parent=int(l.parent[c]), created=int(l.created[c]), live=bool(l.live[c]),
         )
     return RefLTM(slots=slots, clock=int(l.clock))
@@ -96,13 +101,27 @@ def best_key(ltm: RefLTM, feat) -> tuple[float, int, float]:
     return best, slot, gap
 
 
-def decide(cfg, ltm: RefLTM, slots: list[int], events: list[int], surprisal, phi, reset_events: bool = True):
+def decide(cfg, ltm: RefLTM, slots: list[int], events: list[int], surprisal, phi, reset_events: bool = True,
+           queries: list | None = None):
     """Run the decisions of one call on `ltm` (mutated in place).
 
     surprisal: [T][N]; phi: [T][N][F]. Returns (slots, events, records, margin) where records[t][n] =
     (event, src, dst, scored, gate, stat) and margin is the smallest distance of any compared value to its
     threshold (ties of the best key included).
+
+    `cfg.held_fire` join: a tested env whose test fired but was held by the cosine gate moves to the
+    best key's slot when that is not its own (JOIN). After the steps, every module's centroid takes
+    in the unit phi of the samples it owns (the env's slot after each step) and, with `cfg.key_mode`
+    centroid, its unit vector becomes the key. `cfg.query_window` k > 1: what is compared with the
+    keys, and a new module's key, is the unit of the env's running query q <- (1 - 1/k) q + unit
+    phi / k; `queries` [N] holds each env's q (zeros if None) and is updated in place.
     """
+    window = getattr(cfg, "query_window", 1)
+    if queries is None:
+        queries = [np.zeros(len(phi[0][0])) for _ in slots]
+    join_mode = getattr(cfg, "held_fire", "skip") == "join"
+    centroid_mode = getattr(cfg, "key_mode", "entry") == "centroid"
+    owned: list[tuple[int, np.ndarray]] = []
     T, N = len(surprisal), len(slots)
     cap = cfg.events_per_rollout
     start = list(slots)
@@ -116,9 +135,17 @@ def decide(cfg, ltm: RefLTM, slots: list[int], events: list[int], surprisal, phi
     for t in range(T):
         s = [float(v) for v in surprisal[t]]
         recall, want, best_slot = [False] * N, [False] * N, [-1] * N
+        join = [False] * N
         gate, stat = [0] * N, [-math.inf] * N
+        query = []
         for n in range(N):
-            best, bslot, gap = best_key(ltm, phi[t][n])
+            if window > 1:
+                queries[n] = (1.0 - 1.0 / window) * queries[n] + _unit(phi[t][n]) / window
+                query.append(_unit(queries[n]))
+            else:
+                query.append(_unit(phi[t][n]))
+        for n in range(N):
+            best, bslot, gap = best_key(ltm, query[n])
             best_slot[n] = bslot
             can = cap == 0 or events[n] < cap
             if not can:
@@ -151,10 +178,11 @@ def decide(cfg, ltm: RefLTM, slots: list[int], events: list[int], surprisal, phi
             fires = lhs >= rhs
             gate[n] = 1 + 2 * blocked + 4 * fires
             want[n] = fires and not blocked
+            join[n] = join_mode and fires and blocked and bslot != slots[n]
 
-        protected = set(start) | allocated | set(slots) | {best_slot[n] for n in range(N) if recall[n]}
+        protected = set(start) | allocated | set(slots) | {best_slot[n] for n in range(N) if recall[n] or join[n]}
         new, frag = allocate_lru([ltm.slots[c].last_used for c in range(ltm.capacity)], want, protected)
-        has_event = [recall[n] or frag[n] for n in range(N)]
+        has_event = [recall[n] or join[n] or frag[n] for n in range(N)]
         contributes = [fresh[n] and not has_event[n] for n in range(N)]
 
         # Pooled statistics of each pre-step slot (Chan's merge of this step's batch).
@@ -174,13 +202,13 @@ def decide(cfg, ltm: RefLTM, slots: list[int], events: list[int], surprisal, phi
 
         after = list(slots)
         for n in range(N):
-            if recall[n]:
+            if recall[n] or join[n]:
                 after[n] = best_slot[n]
             elif frag[n]:
                 d = new[n]
                 ltm.slots[d] = Slot(
-                    count=0.0, mean=0.0, m2=0.0, key=_unit(phi[t][n]), key_valid=True,
-                    last_used=ltm.slots[d].last_used, parent=slots[n], created=ltm.clock, live=True,
+                    count=0.0, mean=0.0, m2=0.0, key=query[n], key_valid=True, centroid=query[n],
+                    key_count=0.0, last_used=ltm.slots[d].last_used, parent=slots[n], created=ltm.clock, live=True,
                 )
                 allocated.add(d)
                 fragmented_into.append(d)
@@ -191,11 +219,12 @@ def decide(cfg, ltm: RefLTM, slots: list[int], events: list[int], surprisal, phi
             ltm.slots[after[n]].last_used = ltm.clock
         records.append(
             [
-                (RECALL if recall[n] else FRAGMENT if frag[n] else NONE, slots[n], after[n], contributes[n], gate[n],
-                 stat[n])
+                (RECALL if recall[n] else JOIN if join[n] else FRAGMENT if frag[n] else NONE, slots[n], after[n],
+                 contributes[n], gate[n], stat[n])
                 for n in range(N)
             ]
         )
+        owned += [(after[n], _unit(phi[t][n])) for n in range(N)]
         for n in range(N):
             if has_event[n]:
                 events[n] += 1
@@ -205,7 +234,21 @@ def decide(cfg, ltm: RefLTM, slots: list[int], events: list[int], surprisal, phi
     for d in fragmented_into:
         ltm.slots[d].count, ltm.slots[d].mean, ltm.slots[d].m2 = 0.0, 0.0, 0.0
         ltm.fresh_inits.append(d)
+    merge_centroids(ltm, owned, centroid_mode)
     return slots, events, records, margin
+
+
+def merge_centroids(ltm: RefLTM, owned: list[tuple[int, np.ndarray]], as_keys: bool) -> None:
+    """Each slot's centroid becomes the mean of its old centroid (weighted by its count) and the unit
+    features `owned` assigns to it; with `as_keys` the updated centroids' unit vectors become keys."""
+    for c in sorted({c for c, _ in owned}):
+        new = [u for k, u in owned if k == c]
+        slot = ltm.slots[c]
+        old = np.zeros_like(new[0]) if slot.centroid is None else slot.centroid
+        slot.centroid = (slot.key_count * old + np.sum(new, axis=0)) / (slot.key_count + len(new))
+        slot.key_count += len(new)
+        if as_keys:
+            slot.key = _unit(slot.centroid)
 
 
 def pooled_groups(slots: list[int]) -> dict[int, list[int]]:

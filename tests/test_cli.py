@@ -51,6 +51,8 @@ BAD_INPUTS = [
     (["probe", "no/such/run"], "no/such/run is not a run directory"),
     (["train", "--hang-floor-s", "0"], "hang_floor_s must be > 0.0, got 0.0"),
     (["train", "--checkpoint-keep-at", "0"], "checkpoint_keep_at[0] must be at least 1, got 0"),
+    (["train", "--far.query-window", "0"], "far.query_window must be at least 1, got 0"),
+    (["shift", "--set", "far.held_fire=always"], "far.held_fire must be 'skip' or 'join', got 'always'"),
 ]
 
 

@@ -68,6 +68,10 @@ def assert_same_ltm(l: L.LTM, r: ref.RefLTM):
     for c in range(C):
         if r.slots[c].key_valid:
             np.testing.assert_allclose(np.asarray(l.key[c]), r.slots[c].key, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(l.key_count), [r.slots[c].key_count for c in range(C)])
+    for c in range(C):
+        if r.slots[c].key_count > 0:
+            np.testing.assert_allclose(np.asarray(l.centroid[c]), r.slots[c].centroid, atol=1e-5)
     assert int(l.clock) == r.clock
 
 
@@ -83,7 +87,7 @@ def check_invariants(l: L.LTM, state: far.FARState, d: far.Decision):
     start = np.asarray(d.start_slot)
     allocated = set()
     for t in range(ev.shape[0]):
-        in_use = set(src[t]) | set(start) | set(dst[t][ev[t] == far.RECALL]) | allocated
+        in_use = set(src[t]) | set(start) | set(dst[t][np.isin(ev[t], [far.RECALL, far.JOIN])]) | allocated
         for n in np.flatnonzero(ev[t] == far.FRAGMENT):
             assert dst[t, n] not in in_use, "a fragmentation evicted a slot in use"
         new = dst[t][ev[t] == far.FRAGMENT]
@@ -107,8 +111,8 @@ def run_and_compare(cfg, capacity, N, T, calls, seed, reset_events, use_initial_
     l = L.init(SPEC, jax.random.PRNGKey(seed), capacity, K, initial_key=None if init_key is None else jnp.asarray(init_key))
     r = ref.RefLTM.create(capacity, init_key)
     assert_same_ltm(l, r)
-    state = far.init_state(N)
-    r_slots, r_events = [0] * N, [0] * N
+    state = far.init_state(N, K)
+    r_slots, r_events, r_queries = [0] * N, [0] * N, [np.zeros(K) for _ in range(N)]
     decide = _decide(cfg, reset_events)
     n_events = 0
     for call in range(calls):
@@ -116,7 +120,7 @@ def run_and_compare(cfg, capacity, N, T, calls, seed, reset_events, use_initial_
         r_before = ref_from_jax(l)
         params_before = _flat_params(l)
         l, state, d = decide(l, state, s, phi, jax.random.PRNGKey(1000 + call))
-        r_slots, r_events, records, margin = ref.decide(cfg, r_before, r_slots, r_events, s, phi, reset_events)
+        r_slots, r_events, records, margin = ref.decide(cfg, r_before, r_slots, r_events, s, phi, reset_events, r_queries)
         assume(margin > 1e-4)  # a float32 tie at a threshold is not a disagreement
         rec = np.asarray(records)  # [T, N, 6]
         np.testing.assert_array_equal(np.asarray(d.event), rec[..., 0])
@@ -127,6 +131,7 @@ def run_and_compare(cfg, capacity, N, T, calls, seed, reset_events, use_initial_
         np.testing.assert_allclose(np.asarray(d.stat), rec[..., 5], rtol=1e-3, atol=1e-3)  # -inf where untested
         np.testing.assert_array_equal(np.asarray(state.slot), r_slots)
         np.testing.assert_array_equal(np.asarray(state.events), r_events)
+        np.testing.assert_allclose(np.asarray(state.query), np.asarray(r_queries), atol=1e-5)
         assert_same_ltm(l, r_before)
         check_invariants(l, state, d)
         # Exactly the slots fragmented into got a fresh predictor; the others kept theirs.

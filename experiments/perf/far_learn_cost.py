@@ -7,6 +7,7 @@ import json, os, sys, time
 import numpy as np
 import jax, jax.numpy as jnp
 from farc_jax import curiosity, far, ltm
+from farc_jax.stats import RunningMeanStd
 from farc_jax.commands import bench
 cap, dtype = int(sys.argv[1]), sys.argv[2]
 cfg = bench.train_config(bench.BenchConfig(full_nets="--small" not in sys.argv, capacity=cap, far_storage_dtype=dtype), "far")
@@ -18,6 +19,7 @@ phi = jnp.asarray(rng.normal(size=(T, N, cfg.rnd.width)), jnp.float32)
 state = curiosity.FARCurState(
     jax.jit(lambda k: ltm.init(cur.spec, k, cfg.far.capacity, cfg.rnd.width, initial_key=phi[0, 0]))(jax.random.PRNGKey(0)),
     far.init_state(N),
+    RunningMeanStd.create((84, 84, 1)),
 )
 slots = jnp.arange(N, dtype=jnp.int32) % 4
 dec = far.Decision(event=jnp.zeros((T, N), jnp.int8), src=jnp.zeros((T, N), jnp.int32), dst=jnp.zeros((T, N), jnp.int32),
