@@ -24,8 +24,14 @@ what the curiosity still knows of each phase.
     routed module's reward std);
   - FAR only: `error_saved` (the error of the module each observation's env had active when the
     set was saved), `route_key` (share routed by a stored key), `route_saved` (share routed to that
-    saved module) and `active_saved` (share of the seed's envs whose active module now is the one
-    most envs had when the set was saved: has recall brought it back?).
+    saved module: the routing accuracy), `active_saved` (share of the seed's envs whose active
+    module now is the one most envs had when the set was saved: has recall brought it back?),
+    `key_drift` (mean cosine between an observation's key features when the set was saved and
+    now: 1 when keys stay comparable) and `routes` (the share routed to each module,
+    `route_shares`: a row of the phase-by-module confusion table);
+  - FAR, over all saved sets: `probe_route_purity` and `probe_route_nmi`, the purity and NMI of
+    the routed modules against the sets (`stats.purity_nmi`: the RL analogue of the rooms toy's
+    fragment quality).
 """
 
 from __future__ import annotations
@@ -39,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import ConfigError, EnvConfig, TrainConfig, override, replace
+from .stats import purity_nmi
 
 PHASE_NAMES = ("A", "B")
 """A: the run's env; B: the env with `shift.b`'s changes."""
@@ -277,14 +284,40 @@ class ProbeScorer:
             xc, phic = cur.features(agent.target, agent.obs_rms, obs[:, None])
             return xf[:, 0], phif[:, 0], xc[:, 0], phic[:, 0]
 
+        def keys(agent, obs, phif, phic, mean, var, count):
+            """The observations' key features now (what recall compares, `far.key_stats`) and the
+            cosine between their key features when the set was saved and now: the drift of a key
+            written at the save."""
+            frozen = RunningMeanStd(mean=mean, var=var, count=count)
+            o = obs[:, None]
+            key_then = cur.key_features(agent.curiosity, agent.target, frozen, o, phif[:, None])[:, 0]
+            key_now = cur.key_features(agent.curiosity, agent.target, agent.obs_rms, o, phic[:, None])[:, 0]
+            drift = jnp.sum(ltm_lib.unit(key_then) * ltm_lib.unit(key_now), axis=-1)
+            return queries(key_now), drift
+
+        def queries(feats):
+            """What recall compares for each probe observation: its unit key features, or with
+            `far.query_window` k > 1 its env's running query over the set's own sequence of that
+            env's observations (the set is step-major: observation p is env p % N's step p // N),
+            from a zero query."""
+            window = cfg.far.query_window if cfg.method == "far" else 1
+            if window <= 1:
+                return feats
+            P, F = feats.shape
+            N = trainer.N
+            rows = -(-P // N)
+            u = ltm_lib.unit(jnp.pad(feats, ((0, rows * N - P), (0, 0)))).reshape(rows, N, F)
+            q, _ = far.window_queries(u, jnp.zeros((N, F), jnp.float32), window)
+            return q.reshape(rows * N, F)[:P]
+
         def rnd_scores(agent, xf, phif, xc, phic):
             err_f = rnd.prediction_error(phif, cur.spec.apply(agent.curiosity.params, xf))
             err_c = rnd.prediction_error(phic, cur.spec.apply(agent.curiosity.params, xc))
             return err_f, err_c / jnp.sqrt(agent.curiosity.rew_rms.var + 1e-8)
 
-        def route(agent, phic, env_index):
+        def route(agent, key_now, env_index):
             mem = agent.curiosity.ltm
-            sim, best = ltm_lib.best_key(mem, phic)
+            sim, best = ltm_lib.best_key(mem, key_now)
             by_key = sim >= cfg.far.psi
             active_now = agent.curiosity.far.slot[env_index]
             return jnp.where(by_key, best, active_now).astype(jnp.int32), by_key, agent.curiosity.far.slot
@@ -299,12 +332,15 @@ class ProbeScorer:
             return ef, ec / far.reward_std(mem, k)[0]
 
         self.feats = jax.jit(over(feats))
+        self.keys = jax.jit(over(keys))
         self.rnd_scores = jax.jit(over(rnd_scores))
         self.route = jax.jit(over(route))
         self.slot_errors = jax.jit(over(slot_errors))
 
-    def evaluate(self, state, probe: ProbeSet) -> list[dict]:
-        """One dict of `probe_<label>_<field>` values per packed seed (module docstring)."""
+    def evaluate(self, state, probe: ProbeSet, routes: dict | None = None) -> list[dict]:
+        """One dict of `probe_<label>_<field>` values per packed seed (module docstring). FAR:
+        `routes[probe.label]`, when `routes` is given, receives the slot each observation is routed
+        to ([S, P])."""
         import jax.numpy as jnp
 
         method = self.trainer.cfg.method
@@ -312,15 +348,19 @@ class ProbeScorer:
             return [{} for _ in range(self.trainer.S)]
         agent = state.agent
         obs = jnp.asarray(probe.obs)
-        xf, phif, xc, phic = self.feats(agent, obs, jnp.asarray(probe.rms_mean), jnp.asarray(probe.rms_var),
-                                        jnp.asarray(probe.rms_count))
+        rms = jnp.asarray(probe.rms_mean), jnp.asarray(probe.rms_var), jnp.asarray(probe.rms_count)
+        xf, phif, xc, phic = self.feats(agent, obs, *rms)
         p = f"probe_{probe.label}_"
         if method == "rnd":
             err, rew = (np.asarray(v, np.float64) for v in self.rnd_scores(agent, xf, phif, xc, phic))
             return [{p + "error": float(err[s].mean()), p + "reward": float(rew[s].mean())} for s in range(err.shape[0])]
         S, P = probe.obs.shape[:2]
         env_index = jnp.broadcast_to(jnp.asarray(probe.env_index), (S, P))
-        chosen, by_key, slots_now = (np.asarray(v) for v in self.route(agent, phic, env_index))
+        key_now, drift = self.keys(agent, obs, phif, phic, *rms)
+        chosen, by_key, slots_now = (np.asarray(v) for v in self.route(agent, key_now, env_index))
+        drift = np.asarray(drift, np.float64)
+        if routes is not None:
+            routes[probe.label] = chosen
         saved = probe.active
         wanted = [np.unique(np.concatenate([chosen[s], saved[s]])) for s in range(S)]
         err_chosen, rew_chosen, err_saved = (np.zeros((S, P)) for _ in range(3))
@@ -337,8 +377,22 @@ class ProbeScorer:
             out.append({p + "error": float(err_chosen[s].mean()), p + "reward": float(rew_chosen[s].mean()),
                         p + "error_saved": float(err_saved[s].mean()), p + "route_key": float(by_key[s].mean()),
                         p + "route_saved": float((chosen[s] == saved[s]).mean()),
-                        p + "active_saved": float((slots_now[s] == mode).mean())})
+                        p + "active_saved": float((slots_now[s] == mode).mean()),
+                        p + "key_drift": float(drift[s].mean()), p + "routes": route_shares(chosen[s])})
         return out
+
+
+def route_shares(slots: np.ndarray) -> str:
+    """The share of a probe set routed to each module, as `slot:share` items by share (largest first,
+    ties by slot), e.g. "3:0.750 0:0.250": one row of the phase-by-module confusion table."""
+    values, counts = np.unique(np.asarray(slots), return_counts=True)
+    order = sorted(range(len(values)), key=lambda i: (-counts[i], values[i]))
+    return " ".join(f"{int(values[i])}:{counts[i] / counts.sum():.3f}" for i in order)
+
+
+def parse_route_shares(text: str | None) -> dict[int, float]:
+    """`route_shares`' text -> {slot: share} (empty for None or empty text)."""
+    return {int(k): float(v) for k, v in (item.split(":") for item in (text or "").split())}
 
 
 # --------------------------------------------------------------------------------------------
@@ -430,9 +484,15 @@ class Phases:
         if self.probes and (self.lines % self.cfg.shift.probe_every == 0 or self.is_end(done_calls) or last):
             if phase.name not in self.scorers:
                 self.scorers[phase.name] = ProbeScorer(trainer)
+            routes: dict[str, np.ndarray] = {}
             for probe in self.probes:
-                for row, extra in zip(rows, self.scorers[phase.name].evaluate(state, probe)):
+                for row, extra in zip(rows, self.scorers[phase.name].evaluate(state, probe, routes)):
                     row.update(extra)
+            if len(routes) > 1:  # FAR: how well the modules the sets are routed to separate the phases
+                for s, row in enumerate(rows):
+                    labels = np.concatenate([routes[k][s] for k in routes])
+                    sets = np.concatenate([np.full(routes[k].shape[1], i) for i, k in enumerate(routes)])
+                    row["probe_route_purity"], row["probe_route_nmi"] = purity_nmi(labels, sets)
         return rows
 
     def close(self) -> None:
@@ -441,4 +501,5 @@ class Phases:
 
 
 __all__ = ["PHASE_NAMES", "Phase", "Phases", "ProbeScorer", "ProbeSet", "check_schedule", "collect", "parse_length",
-           "parse_phases", "phase_at", "phase_config", "phase_env", "schedule", "schedule_frames"]
+           "parse_phases", "parse_route_shares", "phase_at", "phase_config", "phase_env", "route_shares", "schedule",
+           "schedule_frames"]

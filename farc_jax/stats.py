@@ -5,12 +5,14 @@
 * `forward_filter`: RND's discounted "forward filter" of intrinsic rewards. It runs over the TIME
   axis of each env separately (r_t <- gamma r_{t-1} + x_t, per env); the std of its outputs is what
   intrinsic rewards are divided by. Filtering across envs instead of over time is a known mistake.
+* `purity_nmi`: how well a clustering (modules) matches classes (rooms, phases).
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 
@@ -83,3 +85,21 @@ def normalize_intrinsic(
     filter_state, filtered = forward_filter(filter_state, errors, gamma)
     rms = rms.update(filtered.reshape(-1))
     return errors / jnp.sqrt(rms.var + 1e-8), rms, filter_state
+
+
+def purity_nmi(labels: np.ndarray, classes: np.ndarray) -> tuple[float, float]:
+    """Purity and NMI (arithmetic normalization) of a clustering `labels` against `classes`."""
+    _, li = np.unique(labels, return_inverse=True)
+    _, ci = np.unique(classes, return_inverse=True)
+    table = np.zeros((li.max() + 1, ci.max() + 1))
+    np.add.at(table, (li, ci), 1.0)
+    n = table.sum()
+    purity = table.max(axis=1).sum() / n
+    p = table / n
+    pl, pc = p.sum(1), p.sum(0)
+    nz = p > 0
+    mi = float((p[nz] * np.log(p[nz] / (pl[:, None] * pc[None, :])[nz])).sum())
+    h = lambda q: float(-(q[q > 0] * np.log(q[q > 0])).sum())  # noqa: E731
+    hl, hc = h(pl), h(pc)
+    nmi = 1.0 if hl + hc == 0 else 2 * mi / (hl + hc)
+    return float(purity), float(nmi)

@@ -194,6 +194,7 @@ def test_far_routing_on_the_probe_set_equals_the_reference(shift_out):
         state = rc.state()
         scorer = shift.ProbeScorer(rc.trainer)
         psi = rc.cfg.far.psi
+        routed = {}
         for label in ("A1", "B1"):
             probe = shift.ProbeSet.load(run_dir / "probes" / f"{label}.npz")
             obs = jnp.asarray(probe.obs)
@@ -213,6 +214,25 @@ def test_far_routing_on_the_probe_set_equals_the_reference(shift_out):
                 np.testing.assert_array_equal(by_key[s], want_key)
                 assert last[s][f"probe_{label}_route_key"] == pytest.approx(np.mean(want_key))
                 assert last[s][f"probe_{label}_route_saved"] == pytest.approx(np.mean(np.asarray(want) == probe.active[s]))
+                # A row of the confusion table: the share of the set routed to each module, by hand.
+                shares = shift.parse_route_shares(last[s][f"probe_{label}_routes"])
+                assert shares == {k: pytest.approx(want.count(k) / len(want), abs=5e-4) for k in set(want)}
+                assert list(shares.values()) == sorted(shares.values(), reverse=True)
+                routed[label] = want
+                # Paper keys under the running statistics: the key of an observation drifts as they move.
+                assert 0.0 < last[s][f"probe_{label}_key_drift"] < 1.0
+        # Purity and NMI of the routed modules against the sets, by hand: 2 x M counts.
+        both = routed["A1"] + routed["B1"]
+        mods = sorted(set(both))
+        table = np.array([[routed[k].count(m) for m in mods] for k in ("A1", "B1")], float)
+        n = table.sum()
+        purity = table.max(axis=0).sum() / n
+        p, ps, pm = table / n, table.sum(1) / n, table.sum(0) / n
+        nz = p > 0
+        mi = (p[nz] * np.log(p[nz] / np.outer(ps, pm)[nz])).sum()
+        h = lambda q: -(q[q > 0] * np.log(q[q > 0])).sum()  # noqa: E731
+        assert last[0]["probe_route_purity"] == pytest.approx(purity)
+        assert last[0]["probe_route_nmi"] == pytest.approx(2 * mi / (h(ps) + h(pm)) if h(ps) + h(pm) > 0 else 1.0)
     # The fixture's FAR settings make events, so that routing has modules to choose from.
     rows = read_jsonl(run_dir / "metrics.jsonl")
     assert sum(r["fragmentations"] for r in rows) > 0

@@ -37,6 +37,7 @@ from .. import ltm as ltm_lib
 from ..config import ConfigError, FARConfig
 from ..log import save_config
 from ..nets import MLPTarget
+from ..stats import purity_nmi
 
 
 @dataclass(frozen=True)
@@ -196,24 +197,6 @@ def make_run(cfg: RoomsConfig):
         return outs
 
     return jax.jit(run)
-
-
-def purity_nmi(labels: np.ndarray, classes: np.ndarray) -> tuple[float, float]:
-    """Purity and NMI (arithmetic normalization) of a clustering `labels` against `classes`."""
-    _, li = np.unique(labels, return_inverse=True)
-    _, ci = np.unique(classes, return_inverse=True)
-    table = np.zeros((li.max() + 1, ci.max() + 1))
-    np.add.at(table, (li, ci), 1.0)
-    n = table.sum()
-    purity = table.max(axis=1).sum() / n
-    p = table / n
-    pl, pc = p.sum(1), p.sum(0)
-    nz = p > 0
-    mi = float((p[nz] * np.log(p[nz] / (pl[:, None] * pc[None, :])[nz])).sum())
-    h = lambda q: float(-(q[q > 0] * np.log(q[q > 0])).sum())  # noqa: E731
-    hl, hc = h(pl), h(pc)
-    nmi = 1.0 if hl + hc == 0 else 2 * mi / (hl + hc)
-    return float(purity), float(nmi)
 
 
 def run_experiment(cfg: RoomsConfig) -> tuple[dict, list[dict]]:

@@ -12,7 +12,7 @@ finished run is reused, an interrupted one resumes. After every command the resu
 found are gathered into
 
 * `<out>/curves.csv`: one row per metric line and seed: label, method, rho, seed, step, phase, the
-  return, the intrinsic reward, FAR's events and every `probe_<set>_<field>` value;
+  return, the intrinsic reward, FAR's events and its test's gates, and every `probe_<set>_<field>` value;
 * `<out>/summary.csv`, `<out>/summary.md`: per configuration and seed, and as the IQM over seeds with
   a 95% bootstrap CI, the forgetting ratio (probe-A1 error at the end of B over at the end of A1,
   frozen statistics), the reward the policy would get on A1's probe on its return over when it
@@ -137,7 +137,8 @@ def run_config(args: ShiftArgs, method: str, rho: float | None) -> TrainConfig:
 # ----------------------------------------------------------------------------------------------
 
 BASE_FIELDS = ("label", "method", "rho", "seed", "step", "phase", "episodic_return", "intrinsic_reward",
-               "fragmentations", "recalls", "n_modules")
+               "fragmentations", "recalls", "n_modules", "joins", "frag_tested", "frag_fired", "frag_cos_blocked",
+               "frag_stat_max")
 
 
 def collect(out: Path) -> dict:
@@ -247,7 +248,42 @@ def seed_summary(rows: list[dict], phases: list[shift.Phase], method: str, windo
         late = [r for r in scored if back.start_step < r["step"] <= back.end_step]
         out["active_saved_end"] = late[-1][key + "active_saved"] if late else None
         out["modules_end"] = rows[-1].get("n_modules")
+        out.update(routing_summary(rows, phases, window))
     return out
+
+
+def routing_summary(rows: list[dict], phases: list[shift.Phase], window: int) -> dict:
+    """FAR's routing of the probe sets for one seed: the routing accuracy of A1's set (`route_saved`:
+    the share routed to the module active at its save), the purity and NMI of the routed modules
+    against the sets, and the drift of A1's keys, at the end of B1, at the last probe score of A2's
+    first window and at the end of A2; the confusion rows (`routes`) of every set there; the joins
+    in each switch's window and in all."""
+    back, first, between = return_phase(phases)
+    key = f"probe_{first.label}_"
+    scored = [r for r in rows if r.get(key + "route_saved") is not None]
+    early = [r for r in scored if back.start_step < r["step"] <= back.start_step + window]
+    late = [r for r in scored if back.start_step < r["step"] <= back.end_step]
+    at = {"end_between": next((r for r in scored if r["step"] == between.end_step), None),
+          "early": early[-1] if early else None, "end": late[-1] if late else None}
+    out: dict = {}
+    for when, r in at.items():
+        r = r or {}
+        out[f"route_acc_{when}"] = r.get(key + "route_saved")
+        out[f"route_key_{when}"] = r.get(key + "route_key")
+        out[f"purity_{when}"] = r.get("probe_route_purity")
+        out[f"nmi_{when}"] = r.get("probe_route_nmi")
+        out[f"key_drift_{when}"] = r.get(key + "key_drift")
+        for p in phases[:-1]:
+            out[f"routes_{p.label}_{when}"] = r.get(f"probe_{p.label}_routes")
+    for p in phases[1:]:
+        out[f"joins_after_{p.label}"] = sum(r.get("joins") or 0 for r in rows if p.start_step < r["step"] <= p.start_step + window)
+    out["joins"] = sum(r.get("joins") or 0 for r in rows)
+    return out
+
+
+ROUTING_FIELDS = tuple(f"{k}_{when}" for k in ("route_acc", "route_key", "purity", "nmi", "key_drift")
+                       for when in ("end_between", "early", "end")) + ("joins",)
+"""The per-seed routing numbers `summarize` carries for FAR rows (besides the confusion rows)."""
 
 
 SUMMARY_STATS = ("forgetting", "reward_on_return", "spike", "regain_steps")
@@ -268,7 +304,7 @@ def summarize(runs: dict, window: int, reps: int = 2000, seed: int = 0) -> tuple
                  **seed_summary(rs, phases, info["method"], window)}
             got.append(s)
             per_seed.append(s)
-        row = {"label": name, "method": info["method"], "rho": info["rho"], "seeds": len(seeds),
+        row = {"label": name, "method": info["method"], "rho": info["rho"], "seeds": len(seeds), "seed_ids": seeds,
                "phases": " ".join(f"{p.label}:{p.end_step - p.start_step}" for p in phases),
                "finished": info["finished"], "wall_s": None if info["wall_s"] is None else round(info["wall_s"])}
         for k in SUMMARY_STATS + tuple(f"return_{p.label}" for p in phases) + tuple(f"final_return_{p.label}" for p in phases):
@@ -279,8 +315,10 @@ def summarize(runs: dict, window: int, reps: int = 2000, seed: int = 0) -> tuple
             row[k + "_ci"] = (lo, hi)
             row[k + "_per_seed"] = vals
         for k in ("forgetting_saved", "recalls_early", "recalls_return", "active_saved_end_between",
-                  "active_saved_early", "active_saved_end", "modules_end") + tuple(
-                      f"{k}_after_{p.label}" for p in phases[1:] for k in ("frags", "tested", "fired", "cos_blocked", "stat_max")):
+                  "active_saved_early", "active_saved_end", "modules_end") + ROUTING_FIELDS + tuple(
+                      f"{k}_after_{p.label}" for p in phases[1:]
+                      for k in ("frags", "tested", "fired", "cos_blocked", "stat_max", "joins")) + tuple(
+                      f"routes_{p.label}_{when}" for p in phases[:-1] for when in ("end_between", "early", "end")):
             if info["method"] == "far":
                 row[k + "_per_seed"] = [g.get(k) for g in got]
         rows.append(row)
@@ -353,9 +391,43 @@ def write_summary(out: Path, rows: list[dict], per_seed: list[dict], title: str)
                 lines.append(f"| {r['label']} | {lb} | {_seeds(r[f'tested_after_{lb}_per_seed'], 0)} | "
                              f"{_seeds(r[f'fired_after_{lb}_per_seed'], 0)} | {_seeds(r[f'cos_blocked_after_{lb}_per_seed'], 0)} | "
                              f"{_seeds(r[f'stat_max_after_{lb}_per_seed'], 1)} | {_seeds(r[f'frags_after_{lb}_per_seed'], 0)} |")
+        lines += routing_lines(far_rows, labels)
     md = out / "summary.md"
     md.write_text("\n".join(lines) + "\n")
     return md
+
+
+def routing_lines(far_rows: list[dict], labels: list[str]) -> list[str]:
+    """summary.md's routing section: accuracy, purity/NMI, key drift and joins per seed, then the
+    phase-by-module confusion rows early in A2."""
+    if len(labels) < 3:
+        return []
+    first, between = labels[0], labels[-2]
+    when = (("end_between", f"end of {between}"), ("early", "early A2"), ("end", "end of A2"))
+    trio = lambda r, k, d=2: " / ".join(_seeds(r[f"{k}_{w}_per_seed"], d) for w, _ in when)  # noqa: E731
+    lines = ["", f"FAR's routing of the probe sets, per seed, at the end of {between} / the last probe score in A2's "
+             f"first window / the end of A2: routing accuracy (the share of {first}'s set routed to the module "
+             "active when it was saved), the share routed by a stored key (the rest falls back to the env's active "
+             f"module), purity and NMI of the routed modules against the sets, and the drift of {first}'s keys (the "
+             "mean cosine between an observation's key features when the set was saved and now; 1: keys stay "
+             "comparable). Joins: fired tests held by the cosine gate that moved the env (far.held_fire join), in "
+             "the first window after each switch and in all.", "",
+             f"| run | routing accuracy ({first}) | routed by key ({first}) | purity | NMI | key drift ({first}) | "
+             + " | ".join(f"joins, start of {lb}" for lb in labels[1:]) + " | joins |",
+             "|---|---|---|---|---|---|" + "---|" * len(labels[1:]) + "---|"]
+    for r in far_rows:
+        lines.append(f"| {r['label']} | {trio(r, 'route_acc')} | {trio(r, 'route_key')} | {trio(r, 'purity')} | "
+                     f"{trio(r, 'nmi')} | {trio(r, 'key_drift', 3)} | "
+                     + " | ".join(_seeds(r.get(f"joins_after_{lb}_per_seed", []), 0) for lb in labels[1:])
+                     + f" | {_seeds(r['joins_per_seed'], 0)} |")
+    lines += ["", "Phase-by-module confusion early in A2 (the last probe score in its first window), per seed: the "
+              "share of each probe set routed to each module (slot:share, largest first).", "",
+              "| run | seed | " + " | ".join(labels[:-1]) + " |", "|---|---|" + "---|" * len(labels[:-1])]
+    for r in far_rows:
+        for i, sd in enumerate(r["seed_ids"]):
+            cells = [r[f"routes_{lb}_early_per_seed"][i] or "–" for lb in labels[:-1]]
+            lines.append(f"| {r['label']} | {sd} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def curve_rows(runs: dict) -> tuple[list[dict], tuple[str, ...]]:
