@@ -10,7 +10,6 @@ import pytest
 
 from farc_jax import experiment
 from farc_jax.commands import minigrid, minigrid_far
-from farc_jax.report.stats import iqm
 from farc_jax.config import ConfigError
 
 pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
@@ -39,7 +38,7 @@ def test_summary_scores_the_last_tenth_and_the_late_first_observation_reward():
     rows = {r["label"]: r for r in minigrid_far.summarize(runs, reps=200)}
     assert rows["rnd"]["final_return_per_seed"] == "0.2000 0.4000 0.6000"
     assert rows["rnd"]["final_return_mean"] == pytest.approx(0.4)
-    assert rows["rnd"]["final_return_iqm"] == pytest.approx(iqm([0.2, 0.4, 0.6]))
+    assert rows["rnd"]["final_return_iqm"] == pytest.approx(0.4)  # three seeds: int(0.75) = 0 trimmed, the mean
     assert 0.2 <= rows["rnd"]["iqm_ci_low"] < rows["rnd"]["iqm_ci_high"] <= 0.6
     assert rows["rnd"]["first_obs_late_over_mean"] == pytest.approx(1.0)
     # Over training: the mean over a seed's 10 lines (9 at 0, the last at 0.2, 0.4, 0.6), then over seeds.

@@ -43,7 +43,7 @@ from ..config import ConfigError, TrainConfig, override, preset, replace
 from ..log import read_jsonl, save_config
 from .. import experiment
 from ..experiment import COMPARED, configurations, label, ordered
-from ..report.stats import iqm, relative_improvement, stratified_bootstrap_ci
+from ..report.stats import aggregates, relative_improvement
 
 CURVE_FIELDS = ("label", "method", "rho", "seed", "step", "episodic_return", "first_obs_intrinsic", "n_modules",
                 "fragmentations", "recalls", "frag_tested", "frag_fired", "frag_cos_blocked", "frag_stat_max")
@@ -161,7 +161,7 @@ def summarize(runs: dict, reps: int = 2000, seed: int = 0) -> list[dict]:
         whole = [float(np.mean([r["episodic_return"] for r in metrics if r["seed"] == sd and r["episodes"]] or [np.nan]))
                  for sd in sorted({r["seed"] for r in metrics})]
         finite = [v for v in finals if math.isfinite(v)]
-        point, lo, hi = stratified_bootstrap_ci({"env": finite}, iqm, reps=reps, seed=seed) if finite else (math.nan,) * 3
+        iqm = aggregates({"env": finite}, ("iqm",), reps=reps, seed=seed)["iqm"]
         late = []
         top = info["steps"]
         for sd in sorted({r["seed"] for r in metrics}):
@@ -180,7 +180,7 @@ def summarize(runs: dict, reps: int = 2000, seed: int = 0) -> list[dict]:
             "label": name, "method": info["method"], "rho": info["rho"], "seeds": len(finals), "steps_per_seed": top,
             "finished": info["finished"], "wall_s": None if info["wall_s"] is None else round(info["wall_s"]),
             "final_return_mean": float(np.mean(finite)) if finite else math.nan,
-            "final_return_iqm": point, "iqm_ci_low": lo, "iqm_ci_high": hi,
+            "final_return_iqm": iqm.point, "iqm_ci_low": iqm.low, "iqm_ci_high": iqm.high,
             "final_return_per_seed": " ".join(f"{v:.4f}" for v in finals),
             "return_over_training": float(np.nanmean(whole)),
             "return_over_training_per_seed": " ".join(f"{v:.4f}" for v in whole),

@@ -29,7 +29,8 @@ class ReportArgs:
     last_episodes: int = 100
     """Episodes averaged into each seed's final score."""
     bootstrap: int = 2000
-    """Stratified bootstrap replicates for the IQM confidence intervals."""
+    """Stratified bootstrap replicates (rliable) for the CIs of the aggregates, P(FAR > RND / PPO) and
+    the performance profiles; P(FAR > X) costs about 1-2 ms per game and replicate."""
     seed: int = 0
     """Seed of the bootstrap."""
     smooth: int = 10

@@ -44,7 +44,7 @@ from ..log import read_jsonl, save_config
 from .. import shift
 from .. import experiment
 from ..experiment import configurations, label, ordered  # the same runs as farc minigrid-far: ppo, rnd, far, far_rho<r>
-from ..report.stats import iqm, stratified_bootstrap_ci
+from ..report.stats import aggregates
 
 SUITE_DEFAULTS = {
     "minigrid": {"game": "MiniGrid-MultiRoom-N4-S5-v0", "phases": ("A:1M", "B:500k", "A:500k"), "b": ("floor_colour=blue",),
@@ -274,9 +274,9 @@ def summarize(runs: dict, window: int, reps: int = 2000, seed: int = 0) -> tuple
         for k in SUMMARY_STATS + tuple(f"return_{p.label}" for p in phases) + tuple(f"final_return_{p.label}" for p in phases):
             vals = [g.get(k) for g in got]
             finite = [float(v) for v in vals if v is not None and math.isfinite(float(v))]
-            point, lo, hi = stratified_bootstrap_ci({"env": finite}, iqm, reps=reps, seed=seed) if finite else (math.nan,) * 3
-            row[k] = point
-            row[k + "_ci"] = (lo, hi)
+            est = aggregates({"env": finite}, ("iqm",), reps=reps, seed=seed)["iqm"]
+            row[k] = est.point
+            row[k + "_ci"] = (est.low, est.high)
             row[k + "_per_seed"] = vals
         for k in ("forgetting_saved", "recalls_early", "recalls_return", "active_saved_end_between",
                   "active_saved_early", "active_saved_end", "modules_end") + tuple(

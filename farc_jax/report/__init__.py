@@ -3,8 +3,9 @@ made of.
 
 * `reference`: the methods' names and colours, the Atari human/random scores and the paper's
   numbers (`load_reference`);
-* `stats`: the evaluation statistics (human-normalized score, IQM, stratified bootstrap CI,
-  relative improvement, mean and standard error);
+* `stats`: the evaluation statistics (human-normalized score, relative improvement, mean and
+  standard error; from rliable: the median, IQM, mean and optimality gap with stratified bootstrap
+  CIs, the probability of improvement, performance profiles);
 * `runs`: run directories as a report reads them (`load_runs` -> `SeedRun`s, `final_score`) and the
   analysis files beside them (trajectory.npz, probe.json);
 * `tables`: `compute` -> `Report`, report.md (`write_markdown`) and scores.csv;
@@ -16,8 +17,13 @@ Definitions (ALGORITHM.md section 4):
   it finished, taken from the last metric lines that together hold at least that many episodes
   (each line's `episodic_return` weighted by its number of episodes);
 - human-normalized score: (score - random) / (human - random);
-- IQM: the 25% trimmed mean of all (seed, game) human-normalized scores pooled; 95% CIs by a
-  stratified bootstrap (seeds resampled with replacement within each game);
+- aggregates (rliable): IQM, the 25% trimmed mean of all (seed, game) human-normalized scores
+  pooled; median and mean of the games' mean scores; optimality gap, 1 - the mean of the scores
+  clipped at 1; 95% CIs by a stratified bootstrap (seeds resampled with replacement within each
+  game), not available where a game has one seed;
+- P(FAR > X): the probability that a FAR seed's final score beats a seed of X on the same game
+  (Mann-Whitney U / (n_FAR n_X)), averaged over the games both have, with a bootstrap CI;
+- performance profile: the fraction of a method's (seed, game) normalized scores above tau;
 - relative improvement: (R_FAR - R_RND) / R_RND, times -1 when both are negative;
 - heterogeneity: mean over pixels of the per-pixel std over the frames of a trajectory.
 """

@@ -1,6 +1,7 @@
 """The report's figures (and the other commands' plots that share them): matplotlib without a
-display (`plt`), smoothing and mean curves over seeds, the per-game curve grids, the probe panel
-and `make_figures`, which writes every PNG of a report."""
+display (`plt`), smoothing and mean curves over seeds, the per-game curve grids, the probe panel,
+the performance profiles (`plot_profiles`, drawn by rliable) and `make_figures`, which writes every
+PNG of a report."""
 
 from __future__ import annotations
 
@@ -127,6 +128,24 @@ def _save(fig, out: Path, name: str, rep: "Report") -> None:
     rep.figures.append(name)
 
 
+def plot_profiles(profiles: dict, taus: np.ndarray):
+    """The performance profiles of `stats.performance_profiles` (method -> (profile, CI band or
+    None)) drawn by `rliable.plot_utils.plot_performance_profiles`, in the report's colours and
+    method order; returns the figure."""
+    plt = pyplot()
+    from rliable import plot_utils
+
+    ms = [m for m in METHODS if m in profiles]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    plot_utils.plot_performance_profiles(
+        {METHOD_LABEL[m]: profiles[m][0] for m in ms}, taus,
+        performance_profile_cis={METHOD_LABEL[m]: profiles[m][1] for m in ms if profiles[m][1] is not None},
+        colors={METHOD_LABEL[m]: METHOD_COLOR[m] for m in ms}, ax=ax, xlabel=r"human-normalized score $\tau$",
+        ylabel=r"fraction of runs with score $> \tau$", labelsize="medium", ticklabelsize="medium")
+    ax.legend(fontsize=8)
+    return fig
+
+
 def make_figures(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef], out: Path, window: int) -> None:
     plt = pyplot()
     if _curve_grid(runs, refs, "episodic_return", METHODS, window, "episodic return", out / "learning_curves.png"):
@@ -156,17 +175,20 @@ def make_figures(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef],
         ax.set_xlabel(xlabel)
         ax.set_ylabel("relative improvement FAR vs RND")
         _save(fig, out, name, rep)
-    if rep.iqm:
+    if rep.aggregates:
         fig, ax = plt.subplots(figsize=(5, 3))
-        ms = [m for m in METHODS if m in rep.iqm]
+        ms = [m for m in METHODS if m in rep.aggregates]
         for i, m in enumerate(ms):
-            point, lo, hi, _ = rep.iqm[m]
-            ax.errorbar([point], [i], xerr=[[point - lo], [hi - point]], fmt="o", color=METHOD_COLOR[m], capsize=4, label="ours" if i == 0 else None)
+            e = rep.aggregates[m]["iqm"]
+            err = [[e.point - e.low], [e.high - e.point]] if e.has_ci else None
+            ax.errorbar([e.point], [i], xerr=err, fmt="o", color=METHOD_COLOR[m], capsize=4, label="ours" if i == 0 else None)
             ax.plot([PAPER_IQM[m]], [i], marker="x", color="k", linestyle="none", label="paper" if i == 0 else None)
         ax.set_yticks(range(len(ms)), [METHOD_LABEL[m] for m in ms])
         ax.set_xlabel("IQM human-normalized score (95% CI)")
         ax.legend(fontsize=8)
         _save(fig, out, "iqm.png", rep)
+    if rep.profiles:
+        _save(plot_profiles(rep.profiles, rep.profile_taus), out, "performance_profiles.png", rep)
     pts = []
     for g, (n_mean, n_se, _, _) in rep.fragments.items():
         if g in rep.heterogeneity:
@@ -194,4 +216,4 @@ def make_figures(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef],
         _save(fig, out, "checkpoint_probe.png", rep)
 
 
-__all__ = ['make_figures', 'mean_curve', 'normalized_by_mean', 'plot_probe', 'smooth']
+__all__ = ['make_figures', 'mean_curve', 'normalized_by_mean', 'plot_probe', 'plot_profiles', 'smooth']

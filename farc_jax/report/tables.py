@@ -1,7 +1,8 @@
 """The report's numbers and its markdown: `compute` turns loaded runs into a `Report` (final scores,
-human-normalized IQMs with CIs, relative improvements, heterogeneity, modules, the sensitivity
-grid, probes), `write_markdown` writes report.md beside the paper's numbers, `write_scores_csv`
-one row per run and seed."""
+rliable's aggregates of the human-normalized scores with CIs, performance profiles, P(FAR > RND)
+and P(FAR > PPO), relative improvements, heterogeneity, modules, the sensitivity grid, probes),
+`write_markdown` writes report.md beside the paper's numbers, `write_scores_csv` one row per run
+and seed."""
 
 from __future__ import annotations
 
@@ -26,7 +27,13 @@ from .runs import (
     PROBE_FILE, SeedRun, TRAJECTORY_FILE, episodes_per_line, final_score, last_value, main_runs,
     trajectory_heterogeneity,
 )
-from .stats import human_normalized, mean_se, relative_improvement, signs_differ, stratified_bootstrap_ci
+from .stats import (
+    AGGREGATES, AGGREGATE_LABEL, Estimate, aggregates, human_normalized, mean_se, performance_profiles,
+    probability_of_improvement, relative_improvement, signs_differ,
+)
+
+PROFILE_POINTS = 101
+"""Thresholds tau of the performance profiles, evenly spaced over the normalized scores' range."""
 
 
 def _f(x: float, digits: int = 1) -> str:
@@ -43,6 +50,13 @@ def _frames(x: float) -> str:
     if not math.isfinite(x):
         return "–"
     return f"{x / 1e6:.1f}M" if x >= 1e5 else f"{int(x)}"
+
+
+def _est(e: Estimate, digits: int = 3) -> str:
+    """`point [low, high]`, or `point [n/a]` without a CI."""
+    if not math.isfinite(e.point):
+        return "–"
+    return f"{e.point:.{digits}f} " + (f"[{e.low:.{digits}f}, {e.high:.{digits}f}]" if e.has_ci else "[n/a]")
 
 
 def _table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
@@ -64,8 +78,16 @@ class Report:
     """(game, method) -> list of per-seed final scores (main-table runs)."""
     normalized: dict = field(default_factory=dict)
     """(game, method) -> list of per-seed human-normalized final scores."""
-    iqm: dict = field(default_factory=dict)
-    """method -> (IQM, CI low, CI high, number of (seed, game) scores)."""
+    aggregates: dict = field(default_factory=dict)
+    """method -> {aggregate (`stats.AGGREGATES`): Estimate} of its human-normalized scores (rliable)."""
+    pooled: dict = field(default_factory=dict)
+    """method -> (number of (seed, game) scores, the games) behind its aggregates."""
+    profile_taus: Any = None
+    """The thresholds of the performance profiles (None without normalized scores)."""
+    profiles: dict = field(default_factory=dict)
+    """method -> (fraction of its runs above each tau, CI band [2, taus] or None)."""
+    improvement: dict = field(default_factory=dict)
+    """other method -> (Estimate of P(FAR > other), the games it averages) from the final scores."""
     relative: dict = field(default_factory=dict)
     """game -> relative improvement of FAR over RND (means over seeds)."""
     heterogeneity: dict = field(default_factory=dict)
@@ -127,12 +149,24 @@ def compute(runs: Sequence[SeedRun], refs: dict[str, GameRef], last_episodes: in
         if game in refs:
             ref = refs[game]
             rep.normalized[(game, method)] = [float(human_normalized(v, ref.random, ref.human)) for v in vals]
+    normalized = {}
     for method in METHODS:
         by_game = {g: [v for v in vals if math.isfinite(v)] for (g, m), vals in rep.normalized.items() if m == method}
         by_game = {g: v for g, v in by_game.items() if v}
         if by_game:
-            point, lo, hi = stratified_bootstrap_ci(by_game, reps=reps, seed=seed)
-            rep.iqm[method] = (point, lo, hi, sum(len(v) for v in by_game.values()))
+            normalized[method] = by_game
+            rep.aggregates[method] = aggregates(by_game, reps=reps, seed=seed)
+            rep.pooled[method] = (sum(len(v) for v in by_game.values()), sorted(by_game))
+    if normalized:
+        every = [v for by_game in normalized.values() for vals in by_game.values() for v in vals]
+        rep.profile_taus = np.linspace(min(0.0, min(every)), max(1.0, max(every)), PROFILE_POINTS)
+        rep.profiles = performance_profiles(normalized, rep.profile_taus, reps=reps, seed=seed)
+    order = _game_order([g for g, _ in rep.scores], refs)
+    finals = {m: {g: rep.scores[(g, m)] for g in order if (g, m) in rep.scores} for m in METHODS}
+    for other in ("rnd", "ppo"):
+        est, games = probability_of_improvement(finals["far"], finals[other], reps=reps, seed=seed)
+        if games:
+            rep.improvement[other] = (est, games)
     for game in {g for g, _ in rep.scores}:
         if (game, "far") in rep.scores and (game, "rnd") in rep.scores:
             f, _ = mean_se(rep.scores[(game, "far")])
@@ -192,19 +226,43 @@ def _paper_rel(ref: GameRef) -> float:
     return relative_improvement(ref.paper["far"], ref.paper["rnd"])
 
 
+def _improvement_lines(rep: Report) -> list[str]:
+    """The report's opening lines: P(FAR > RND) and P(FAR > PPO) with their CIs."""
+    if not rep.improvement:
+        return ["P(FAR > RND), P(FAR > PPO): no game has FAR and RND or PPO main-table runs."]
+    parts = []
+    for other in ("rnd", "ppo"):
+        if other in rep.improvement:
+            est, games = rep.improvement[other]
+            ci = f"95% CI [{est.low:.2f}, {est.high:.2f}]" if est.has_ci else "CI n/a: a game has a single seed"
+            parts.append(f"**P(FAR > {METHOD_LABEL[other]}) = {est.point:.2f}** ({ci}; {len(games)} game{'s' * (len(games) != 1)})")
+    return ["; ".join(parts) + ": the probability that a FARCuriosity seed's final score beats the other method's on the "
+            "same game, averaged over the games (rliable's probability of improvement; 0.5 is a tie)."]
+
+
 def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef], root: Path, last_episodes: int, reps: int) -> list[str]:
     L: list[str] = []
     n_dirs = len({r.path for r in runs})
     L += [f"# FARCuriosity report: {root}", ""]
     L += [f"Made by `farc report` on {_dt.datetime.now(_dt.timezone.utc):%Y-%m-%d %H:%M UTC} from {n_dirs} run directories ({len(runs)} seeds).", ""]
+    L += _improvement_lines(rep) + [""]
     L += ["## Definitions", ""]
     L += [
         f"- **Final score** of a seed: the mean unclipped game score of its last {last_episodes} finished episodes "
         f"(the last metric lines that together hold at least {last_episodes} episodes; each line's `episodic_return` "
         "weighted by its episode count; all episodes when a seed finished fewer). Tables give mean ± standard error over seeds.",
         "- **Human-normalized score**: (score − random) / (human − random), reference scores from `farc_jax/data/atari_scores.csv`.",
-        f"- **IQM**: the 25% trimmed mean of all (seed, game) human-normalized final scores pooled; 95% CI from a stratified "
-        f"bootstrap ({reps} replicates, seeds resampled with replacement within each game).",
+        "- **Aggregates** (rliable, Agarwal et al. 2021) of the human-normalized final scores: the **IQM** (25% trimmed mean of "
+        "all (seed, game) scores pooled), the **median** and the **mean** of the games' mean scores, and the **optimality gap** "
+        "(1 − the mean of all scores clipped at 1: how far below human level; lower is better). 95% CIs from rliable's stratified "
+        f"bootstrap ({reps} replicates, each game's seeds resampled with replacement, independently per game); n/a where a game "
+        "has only one seed, which the bootstrap cannot vary.",
+        "- **P(FAR > X)**: the probability that a random FAR seed's final score is above a random seed of X on the same game "
+        "(ties count one half), averaged over the games both have (rliable's probability of improvement, from the raw final "
+        "scores: it depends only on their order within a game, so games without reference scores count too); its CI resamples "
+        "each game's seeds of both methods independently.",
+        "- **Performance profile**: the fraction of a method's (seed, game) normalized scores above each threshold tau, "
+        "with 95% stratified bootstrap bands (rliable's run score distribution).",
         "- **Relative improvement** of FAR over RND: (R_FAR − R_RND) / R_RND from the mean final scores, times −1 when both are "
         "negative (the paper's rule). ⚠ marks games where the two scores have different signs, where that formula's sign is not meaningful.",
         f"- **Heterogeneity**: mean over pixels of the per-pixel standard deviation across the frames of a trajectory (`{TRAJECTORY_FILE}`), in 0–255 pixel units.",
@@ -254,21 +312,26 @@ def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef
     L += _table(header, rows) + [""]
     missing = [g for g in games if g not in refs]
     if missing:
-        L += [f"Games without reference scores (left out of normalization and IQM): {', '.join(missing)}.", ""]
-    # IQM.
-    L += ["## IQM of human-normalized scores", ""]
+        L += [f"Games without reference scores (left out of normalization, aggregates and profiles; P(FAR > X) counts them): {', '.join(missing)}.", ""]
+    # Aggregates (rliable).
+    L += ["## Aggregates of human-normalized scores", ""]
     rows = []
     for m in methods:
-        if m in rep.iqm:
-            point, lo, hi, n = rep.iqm[m]
-            rows.append([METHOD_LABEL[m], _f(point, 3), f"[{_f(lo, 3)}, {_f(hi, 3)}]", n, _f(PAPER_IQM[m], 2)])
-    L += _table(["method", "IQM", "95% CI", "scores pooled", "paper IQM"], rows) + [""]
-    game_sets = {m: sorted({g for (g, mm), v in rep.normalized.items() if mm == m and any(math.isfinite(x) for x in v)}) for m in rep.iqm}
+        if m in rep.aggregates:
+            rows.append([METHOD_LABEL[m]] + [_est(rep.aggregates[m][a]) for a in AGGREGATES]
+                        + [rep.pooled[m][0], _f(PAPER_IQM[m], 2)])
+    L += _table(["method"] + [f"{AGGREGATE_LABEL[a]} [95% CI]" for a in AGGREGATES] + ["scores pooled", "paper IQM"], rows) + [""]
+    if any(not e.has_ci for a in rep.aggregates.values() for e in a.values()):
+        L += ["[n/a]: no CI, because a game has a single seed.", ""]
+    game_sets = {m: games for m, (_, games) in rep.pooled.items()}
     if len({tuple(v) for v in game_sets.values()}) > 1:
-        L += ["The methods' IQMs pool different games, so they are not comparable: "
+        L += ["The methods' aggregates and profiles pool different games, so they are not comparable: "
               + "; ".join(f"{METHOD_LABEL[m]}: {', '.join(v)}" for m, v in game_sets.items()) + ".", ""]
-    if rep.iqm:
+    if "iqm.png" in rep.figures:
         L += ["![IQM](iqm.png)", ""]
+    if "performance_profiles.png" in rep.figures:
+        L += ["Performance profiles: the fraction of runs (seed, game) whose human-normalized score is above tau, with 95% "
+              "stratified bootstrap bands.", "", "![performance profiles](performance_profiles.png)", ""]
     # Relative improvement.
     L += ["## Relative improvement of FARCuriosity over RND", ""]
     rows = []
