@@ -52,6 +52,12 @@ def test_summary_scores_the_last_tenth_and_the_late_first_observation_reward():
     assert rows["far"]["fired_per_seed"] == "30 40" and rows["far"]["cos_blocked_per_seed"] == "0 10"
     assert rows["rnd"]["fired_per_seed"] == ""  # no gates logged
     assert np.isnan(rows["rnd"]["relative_improvement_over_rnd"])
+    # P(FAR > RND) over seeds: each FAR seed's 0.5 is above RND's 0.2 and 0.4, below its 0.6 -> 2/3.
+    far = rows["far"]
+    assert far["p_above_rnd"] == pytest.approx(2 / 3) and 0.0 <= far["p_above_rnd_low"] < 2 / 3 < far["p_above_rnd_high"] <= 1.0
+    assert np.isnan(far["p_above_ppo"]) and np.isnan(rows["rnd"]["p_above_rnd"])  # no PPO run; RND is not FAR
+    lines = minigrid_far.improvement_lines(list(rows.values()))
+    assert lines[2] == (f"- P(far > rnd) = **0.67** (95% CI [{far['p_above_rnd_low']:.2f}, {far['p_above_rnd_high']:.2f}])")
     assert [r["label"] for r in minigrid_far.summarize(runs, reps=10)] == ["rnd", "far"]
 
 

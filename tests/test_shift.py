@@ -159,6 +159,27 @@ def test_command_writes_every_output_and_switches_on_the_step_count(shift_out):
         assert (b1.obs[..., 0] == 3).any() and not (probe.obs[..., 0] == 3).any()  # B's painted floor, A's none
     md = (shift_out / "summary.md").read_text()
     assert "| rnd | 1 |" in md and "| far | 1 |" in md and "recalls, start of A2" in md
+    assert "P(FAR's forgetting < RND's) over seeds" in md and "far: **" in md and "(CI n/a: a run has one seed)" in md
+
+
+def test_probability_that_far_forgets_less_than_rnd_by_hand():
+    rows = [{"label": "ppo", "method": "ppo", "forgetting_per_seed": [1.0, 1.0]},
+            {"label": "rnd", "method": "rnd", "forgetting_per_seed": [2.0, 4.0, None]},
+            # Below both RND seeds, below one and above one, equal to one: (1 + 1 + 1 + 0 + 0.5 + 0) / 6.
+            {"label": "far", "method": "far", "forgetting_per_seed": [1.0, 3.0, 4.0]},
+            {"label": "far_rho5", "method": "far", "forgetting_per_seed": [0.5, 1.5]}]
+    shift_cmd.forgetting_below_rnd(rows, reps=300)
+    assert rows[2]["p_forgetting_below_rnd"] == pytest.approx(3.5 / 6)
+    lo, hi = rows[2]["p_forgetting_below_rnd_ci"]
+    assert 0.0 <= lo < 3.5 / 6 < hi <= 1.0
+    assert rows[3]["p_forgetting_below_rnd"] == 1.0 and rows[3]["p_forgetting_below_rnd_ci"] == (1.0, 1.0)
+    assert "p_forgetting_below_rnd" not in rows[0] and "p_forgetting_below_rnd" not in rows[1]
+    line = shift_cmd.forgetting_line(rows)
+    assert f"far: **0.58** (95% CI [{lo:.2f}, {hi:.2f}]); far_rho5: **1.00** (95% CI [1.00, 1.00])." in line
+    alone = [dict(r) for r in rows if r["label"] != "rnd"]
+    shift_cmd.forgetting_below_rnd(alone)
+    assert np.isnan(alone[1]["p_forgetting_below_rnd"])
+    assert shift_cmd.forgetting_line(alone) == "P(FAR's forgetting < RND's): needs an rnd and a far run with forgetting ratios."
 
 
 def test_rnd_probe_error_equals_numpy_under_the_frozen_statistics(shift_out):

@@ -19,8 +19,9 @@ into
 * `<out>/summary.csv` and `<out>/summary.md`: per configuration the final return (the mean over the
   last 10% of the steps, per seed), its IQM over seeds with a 95% bootstrap CI, the return
   averaged over the run's steps (the area under the curve: how soon it learned), the first
-  observation's normalized reward over the last quarter, FAR's fragmentations and recalls, and
-  FAR's relative improvement over RND;
+  observation's normalized reward over the last quarter, FAR's fragmentations and recalls, FAR's
+  relative improvement over RND, and P(FAR > RND), P(FAR > PPO) over seeds of the final return with
+  95% CIs (rliable's probability of improvement; summary.md's opening lines);
 * `<out>/gates.csv` (FAR runs that log them): FAR's fragmentation test per window of training
   (`--gate-edges`), summed over seeds: samples tested, fired, held by the cosine gate, events;
 * `<out>/config.json`: the experiment's settings, every run's trainer config and wall time.
@@ -43,7 +44,7 @@ from ..config import ConfigError, TrainConfig, override, preset, replace
 from ..log import read_jsonl, save_config
 from .. import experiment
 from ..experiment import COMPARED, configurations, label, ordered
-from ..report.stats import aggregates, relative_improvement
+from ..report.stats import aggregates, probability_of_improvement, relative_improvement
 
 CURVE_FIELDS = ("label", "method", "rho", "seed", "step", "episodic_return", "first_obs_intrinsic", "n_modules",
                 "fragmentations", "recalls", "frag_tested", "frag_fired", "frag_cos_blocked", "frag_stat_max")
@@ -150,8 +151,11 @@ def collect(out: Path) -> tuple[list[dict], dict]:
 def summarize(runs: dict, reps: int = 2000, seed: int = 0) -> list[dict]:
     """One row per configuration: final returns per seed, their mean and IQM with a 95% bootstrap
     CI (seeds resampled), the first observation's reward over the last quarter divided by its mean
-    over training (mean over seeds), FAR's events, and FAR's relative improvement over RND."""
-    rows = []
+    over training (mean over seeds), FAR's events, FAR's relative improvement over RND, and for FAR
+    rows P(FAR > RND) and P(FAR > PPO): the probability that a random seed's final return is above a
+    random seed's of the other (ties count one half) with its 95% CI (NaN for the other rows, or
+    without that run; NaN bounds with one seed)."""
+    rows, finals_of = [], {}
     for name in ordered(runs):
         info = runs[name]
         metrics = info["metrics"]
@@ -161,6 +165,7 @@ def summarize(runs: dict, reps: int = 2000, seed: int = 0) -> list[dict]:
         whole = [float(np.mean([r["episodic_return"] for r in metrics if r["seed"] == sd and r["episodes"]] or [np.nan]))
                  for sd in sorted({r["seed"] for r in metrics})]
         finite = [v for v in finals if math.isfinite(v)]
+        finals_of[name] = finite
         iqm = aggregates({"env": finite}, ("iqm",), reps=reps, seed=seed)["iqm"]
         late = []
         top = info["steps"]
@@ -196,7 +201,31 @@ def summarize(runs: dict, reps: int = 2000, seed: int = 0) -> list[dict]:
     for r in rows:
         r["relative_improvement_over_rnd"] = (relative_improvement(r["final_return_mean"], rnd["final_return_mean"])
                                               if r["method"] == "far" and rnd else math.nan)
+        for other in ("rnd", "ppo"):
+            est = math.nan, math.nan, math.nan
+            if r["method"] == "far" and finals_of.get(other):
+                p, _ = probability_of_improvement({"env": finals_of[r["label"]]}, {"env": finals_of[other]}, reps=reps, seed=seed)
+                est = p.point, p.low, p.high
+            r[f"p_above_{other}"], r[f"p_above_{other}_low"], r[f"p_above_{other}_high"] = est
     return rows
+
+
+def improvement_lines(rows: list[dict]) -> list[str]:
+    """summary.md's opening lines: P(FAR > RND) and P(FAR > PPO) of every FAR configuration."""
+    out = []
+    for r in rows:
+        parts = []
+        for other in ("rnd", "ppo"):
+            p, lo, hi = r.get(f"p_above_{other}", math.nan), r.get(f"p_above_{other}_low"), r.get(f"p_above_{other}_high")
+            if math.isfinite(p):
+                ci = f"95% CI [{lo:.2f}, {hi:.2f}]" if math.isfinite(lo) else "CI n/a: a run has one seed"
+                parts.append(f"P({r['label']} > {other}) = **{p:.2f}** ({ci})")
+        if parts:
+            out.append("- " + "; ".join(parts))
+    if not out:
+        return []
+    return ["The probability that a FAR seed's final return is above a seed's of RND or PPO (rliable's probability of "
+            "improvement over seeds; ties count one half, 0.5: no difference):", ""] + out + [""]
 
 
 GATE_FIELDS = ("label", "rho", "window", "steps_from", "steps_to", "seeds", "tested", "fired", "cos_blocked",
@@ -238,7 +267,7 @@ def write_summary(out: Path, rows: list[dict], env_id: str, gates: list[dict] = 
     def num(v, d=4):
         return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{d}f}"
 
-    lines = [f"# PPO vs RND vs FARCuriosity on {env_id}", "",
+    lines = [f"# PPO vs RND vs FARCuriosity on {env_id}", "", *improvement_lines(rows),
              f"Final return: mean episodic return over the last {TAIL:.0%} of the steps, per seed. IQM over seeds with a 95% "
              "percentile bootstrap CI (seeds resampled). First obs.: the first observation's intrinsic reward over the last "
              f"{LATE:.0%} of training divided by its mean over training (mean over seeds; above 1: it rose, the curiosity "
@@ -366,5 +395,5 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["MinigridFarArgs", "collect", "env_name", "gate_windows", "gather", "main", "run_config",
+__all__ = ["MinigridFarArgs", "collect", "env_name", "gate_windows", "gather", "improvement_lines", "main", "run_config",
            "summarize"]

@@ -13,8 +13,9 @@ found are gathered into
 
 * `<out>/curves.csv`: one row per metric line and seed: label, method, rho, seed, step, phase, the
   return, the intrinsic reward, FAR's events and every `probe_<set>_<field>` value;
-* `<out>/summary.csv`, `<out>/summary.md`: per configuration and seed, and as the IQM over seeds with
-  a 95% bootstrap CI, the forgetting ratio (probe-A1 error at the end of B over at the end of A1,
+* `<out>/summary.csv`, `<out>/summary.md`: P(FAR's forgetting < RND's) over seeds with a 95% CI
+  (rliable's probability of improvement), then per configuration and seed, and as the IQM over seeds
+  with a 95% bootstrap CI (rliable), the forgetting ratio (probe-A1 error at the end of B over at the end of A1,
   frozen statistics), the reward the policy would get on A1's probe on its return over when it
   left, the rollouts' intrinsic reward at the start of A2 over the end of A1, the steps A2 takes to
   regain A1's final return, the return per phase, and for FAR the fragmentations within `--window`
@@ -44,7 +45,7 @@ from ..log import read_jsonl, save_config
 from .. import shift
 from .. import experiment
 from ..experiment import configurations, label, ordered  # the same runs as farc minigrid-far: ppo, rnd, far, far_rho<r>
-from ..report.stats import aggregates
+from ..report.stats import aggregates, probability_of_improvement
 
 SUITE_DEFAULTS = {
     "minigrid": {"game": "MiniGrid-MultiRoom-N4-S5-v0", "phases": ("A:1M", "B:500k", "A:500k"), "b": ("floor_colour=blue",),
@@ -284,7 +285,37 @@ def summarize(runs: dict, window: int, reps: int = 2000, seed: int = 0) -> tuple
             if info["method"] == "far":
                 row[k + "_per_seed"] = [g.get(k) for g in got]
         rows.append(row)
+    forgetting_below_rnd(rows, reps, seed)
     return rows, per_seed
+
+
+def forgetting_below_rnd(rows: list[dict], reps: int = 2000, seed: int = 0) -> None:
+    """Set `p_forgetting_below_rnd` (and its `_ci`) of every FAR row: the probability that a random
+    seed of it forgets less than a random seed of the `rnd` row (its forgetting ratio below RND's;
+    ties count one half), i.e. rliable's probability of improvement P(RND's > FAR's), with a
+    bootstrap CI over both runs' seeds (NaN without an RND row, NaN bounds with one seed)."""
+    rnd = next((r for r in rows if r["label"] == "rnd"), None)
+    for r in rows:
+        if r["method"] != "far":
+            continue
+        est, _ = (probability_of_improvement({"env": rnd["forgetting_per_seed"]}, {"env": r["forgetting_per_seed"]},
+                                             reps=reps, seed=seed) if rnd else (None, []))
+        r["p_forgetting_below_rnd"] = est.point if est else math.nan
+        r["p_forgetting_below_rnd_ci"] = (est.low, est.high) if est else (math.nan, math.nan)
+
+
+def forgetting_line(rows: list[dict]) -> str:
+    """summary.md's opening line: P(FAR's forgetting < RND's) of every FAR configuration."""
+    parts = []
+    for r in rows:
+        p, (lo, hi) = r.get("p_forgetting_below_rnd", math.nan), r.get("p_forgetting_below_rnd_ci", (math.nan, math.nan))
+        if r["method"] == "far" and math.isfinite(p):
+            ci = f"95% CI [{lo:.2f}, {hi:.2f}]" if math.isfinite(lo) else "CI n/a: a run has one seed"
+            parts.append(f"{r['label']}: **{p:.2f}** ({ci})")
+    if not parts:
+        return "P(FAR's forgetting < RND's): needs an rnd and a far run with forgetting ratios."
+    return ("P(FAR's forgetting < RND's) over seeds, the probability that a FAR seed's forgetting ratio is below an RND "
+            "seed's (rliable's probability of improvement; 0.5: no difference): " + "; ".join(parts) + ".")
 
 
 def _num(v, d: int = 3) -> str:
@@ -297,6 +328,16 @@ def _seeds(vals, d: int = 3) -> str:
     return " ".join(_num(None if v is None else float(v), d) for v in vals)
 
 
+def _with_ci(value, ci, d: int = 3) -> str:
+    """`value [low, high]`, `value [n/a]` without a CI (one seed), – without a value."""
+    if value is None or not math.isfinite(value):
+        return "–"
+    lo, hi = ci
+    if lo is None or not math.isfinite(lo):
+        return f"{_num(value, d)} [n/a]"
+    return f"{_num(value, d)} [{_num(lo, d)}, {_num(hi, d)}]"
+
+
 def write_summary(out: Path, rows: list[dict], per_seed: list[dict], title: str) -> Path:
     fields = sorted({k for r in per_seed for k in r}, key=lambda k: (k not in ("label", "method", "rho", "seed"), k))
     with open(out / "summary.csv", "w", newline="") as f:
@@ -305,20 +346,20 @@ def write_summary(out: Path, rows: list[dict], per_seed: list[dict], title: str)
         w.writerows(per_seed)
     phases = rows[0]["phases"].split() if rows else []
     labels = [p.split(":")[0] for p in phases]
-    lines = [f"# Phase shift: {title}", "",
+    lines = [f"# Phase shift: {title}", "", forgetting_line(rows), "",
              "Forgetting: the probe-A1 error at the end of the phase before the return (B1) over its value at the end of "
              "A1, under the observation statistics frozen when the set was saved (RND: its predictor; FAR: the module the "
              "rule routes to). Reward on return: the normalized intrinsic reward the policy would get on A1's probe at the "
              "end of B1 over at the end of A1. Spike: the rollouts' mean intrinsic reward in the first window of A2 over "
              "the last window of A1. Regain: steps of A2 until the return (3-line mean) reaches A1's final return (0: A1's "
-             "final return was 0; – : never). Each: IQM over seeds [95% bootstrap CI], then per seed.", "",
+             "final return was 0; – : never). Each: IQM over seeds [95% bootstrap CI; n/a with one seed], then per seed.", "",
              "Returns: the mean episodic return over the phase, IQM over seeds (per seed); A1's final return is the mean "
              f"over its last {TAIL:.0%} of lines, the level A2 must regain.", "",
              "| run | seeds | forgetting | per seed | reward on return | per seed | spike | regain steps | per seed | "
              + " | ".join(f"return {lb}" for lb in labels) + f" | final return {labels[0] if labels else ''} | wall s |",
              "|---|---|---|---|---|---|---|---|---|" + "---|" * len(labels) + "---|---|"]
     for r in rows:
-        ci = lambda k, d=3: f"{_num(r[k], d)} [{_num(r[k + '_ci'][0], d)}, {_num(r[k + '_ci'][1], d)}]"  # noqa: E731
+        ci = lambda k, d=3: _with_ci(r[k], r[k + "_ci"], d)  # noqa: E731
         lines.append(f"| {r['label']} | {r['seeds']} | {ci('forgetting')} | {_seeds(r['forgetting_per_seed'], 2)} | "
                      f"{ci('reward_on_return')} | {_seeds(r['reward_on_return_per_seed'], 2)} | {ci('spike', 2)} | "
                      f"{ci('regain_steps', 0)} | {_seeds(r['regain_steps_per_seed'], 0)} | "
@@ -488,4 +529,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 __all__ = ["ShiftArgs", "collect", "gather", "main", "regain_steps", "resolved", "return_phase",
-           "run_config", "seed_summary", "summarize"]
+           "run_config", "seed_summary", "summarize", "forgetting_below_rnd", "forgetting_line"]
