@@ -1,5 +1,6 @@
 """The paper's analyses: heterogeneity of random-policy frames and its command, kept checkpoints and
-their resume round trip, and the checkpoint probe end to end on a tiny run."""
+their resume round trip, the checkpoint probe end to end on a tiny run, and an older checkpoint's
+probe scores against NumPy under its own observation statistics."""
 
 import csv
 import json
@@ -115,6 +116,59 @@ def test_kept_checkpoints_survive_a_resume_and_feed_the_probe(tmp_path):
     np.testing.assert_allclose(m["scores"][row, np.arange(12)], got, rtol=1e-6)
 
 
+def _np_rnd_scores(tr, agent, obs_rms, obs):
+    """RND's probe scores of obs [T, ...] recomputed by hand: the last frame normalized by `obs_rms`
+    and clipped in NumPy (float64), the target and predictor nets, then half the squared error over
+    sqrt(rew_rms.var + 1e-8) in NumPy; `agent` is one seed's."""
+    import jax.numpy as jnp
+
+    from farc_jax import nets
+
+    x = np.asarray(nets.rnd_input(jnp.asarray(obs)), np.float64)  # [T, 84, 84, 1], the last frame
+    x = np.clip((x - np.asarray(obs_rms.mean, np.float64)) / np.sqrt(np.asarray(obs_rms.var, np.float64) + 1e-8),
+                -tr.cfg.rnd.obs_clip, tr.cfg.rnd.obs_clip)
+    x = jnp.asarray(x, jnp.float32)
+    phi = np.asarray(tr.curiosity.target.apply(agent.target, x), np.float64)
+    pred = np.asarray(tr.curiosity.spec.apply(agent.curiosity.params, x), np.float64)
+    return 0.5 * np.sum((pred - phi) ** 2, axis=-1) / np.sqrt(float(agent.curiosity.rew_rms.var) + 1e-8)
+
+
+def test_an_older_kept_checkpoint_is_probed_under_its_own_observation_statistics(tmp_path, monkeypatch):
+    """probe.json's scores of the older of two kept checkpoints (128 and 256 frames of an RND run)
+    equal a NumPy recomputation under that checkpoint's own obs_rms, and not the one under the newest
+    checkpoint's obs_rms (the statistics keep moving, so the two tell apart). The probe's trajectory
+    and restored states are recorded as `probe_run` gets them."""
+    import jax
+
+    cfg = replace(preset("test"), method="rnd", checkpoint_every=100, total_frames=2 * 128, run_dir=str(tmp_path),
+                  name="k", checkpoint_keep_at=(128, 256))
+    d = run.train(cfg, "test", progress=False)
+    seen = {}
+    state, trajectory = analysis.RunCheckpoints.state, analysis.RunCheckpoints.trajectory
+
+    def record_state(self, checkpoint=None):
+        seen["trainer"] = self.trainer
+        seen[checkpoint] = state(self, checkpoint)
+        return seen[checkpoint]
+
+    def record_trajectory(self, *args, **kw):
+        seen["obs"] = trajectory(self, *args, **kw)
+        return seen["obs"]
+
+    monkeypatch.setattr(analysis.RunCheckpoints, "state", record_state)
+    monkeypatch.setattr(analysis.RunCheckpoints, "trajectory", record_trajectory)
+    data = analysis.probe_run(d, 12, log=lambda *_: None)
+    assert [c["frames"] for c in data["checkpoints"]] == [128, 256]
+    older, newest = (np.asarray(c["intrinsic_reward"], np.float64) for c in data["checkpoints"])
+    tr, obs = seen["trainer"], seen["obs"]
+    a_old, a_new = (jax.tree.map(lambda x: x[0], seen[f].agent) for f in (128, 256))
+    own = _np_rnd_scores(tr, a_old, a_old.obs_rms, obs)
+    np.testing.assert_allclose(older, own, rtol=1e-4)
+    np.testing.assert_allclose(newest, _np_rnd_scores(tr, a_new, a_new.obs_rms, obs), rtol=1e-4)
+    under_newest = _np_rnd_scores(tr, a_old, a_new.obs_rms, obs)
+    assert np.max(np.abs(under_newest / own - 1)) > 1e-2  # the newest statistics would give other scores
+
+
 def test_probe_needs_kept_checkpoints(tmp_path, capsys):
     from farc_jax.cli import main
 
@@ -128,9 +182,8 @@ def test_rnd_probe_score_is_the_predictor_error_over_the_reward_std():
     """RND's probe score of an observation, recomputed from the predictor, the target and the
     statistics by hand (NumPy after the nets)."""
     import jax
-    import jax.numpy as jnp
 
-    from farc_jax import nets, trainer
+    from farc_jax import trainer
 
     tr = trainer.make_train(replace(preset("test"), method="rnd"))
     try:
@@ -139,14 +192,7 @@ def test_rnd_probe_score_is_the_predictor_error_over_the_reward_std():
         obs = rng.integers(0, 255, size=(5, 4, 84, 84)).astype(np.uint8)
         got = analysis.score_observations(tr, state, obs)
         a = jax.tree.map(lambda x: x[0], state.agent)
-        rms = a.obs_rms
-        x = np.asarray(nets.rnd_input(jnp.asarray(obs)), np.float64)  # [T, 84, 84, 1], the last frame
-        x = np.clip((x - np.asarray(rms.mean)) / np.sqrt(np.asarray(rms.var) + 1e-8), -tr.cfg.rnd.obs_clip, tr.cfg.rnd.obs_clip)
-        x = jnp.asarray(x, jnp.float32)
-        phi = np.asarray(tr.curiosity.target.apply(a.target, x), np.float64)
-        pred = np.asarray(tr.curiosity.spec.apply(a.curiosity.params, x), np.float64)
-        err = 0.5 * np.sum((pred - phi) ** 2, axis=-1)
-        np.testing.assert_allclose(got, err / np.sqrt(float(a.curiosity.rew_rms.var) + 1e-8), rtol=1e-4)
+        np.testing.assert_allclose(got, _np_rnd_scores(tr, a, a.obs_rms, obs), rtol=1e-4)
         with pytest.raises(Exception, match="no curiosity to probe"):
             ppo = trainer.make_train(replace(preset("test"), method="ppo"))
             try:

@@ -34,10 +34,17 @@ def _cfg(method, **kw):
     return replace(cfg, method=method, **kw)
 
 
+def _host_copy(tree):
+    return jax.tree.map(lambda x: np.array(x, copy=True), tree)
+
+
 def _trained(cfg, calls):
-    """A trainer of `cfg` after `calls` jitted calls: yields (trainer, state, per-call metrics)."""
-    tr, state, out = run_calls(cfg, calls)
-    yield tr, state, out
+    """A trainer of `cfg` after `calls` jitted calls: yields (trainer, state, per-call metrics, host
+    copies of the initial agent's target and policy params)."""
+    initial = {}
+    tr, state, out = run_calls(cfg, calls, on_init=lambda s: initial.update(
+        target=_host_copy(s.agent.target), policy=_host_copy(s.agent.policy)))
+    yield tr, state, out, initial
     tr.close()
 
 
@@ -69,7 +76,7 @@ def far_run():
 
 
 def test_ppo_metrics_finite(ppo_run):
-    tr, state, out = ppo_run
+    tr, state, out, _ = ppo_run
     for m in out:
         _finite_losses(m, "ppo")
     assert int(state.iteration) == 2
@@ -77,7 +84,7 @@ def test_ppo_metrics_finite(ppo_run):
 
 
 def test_rnd_metrics_finite_and_predictor_learns(rnd_run):
-    tr, state, out = rnd_run
+    tr, state, out, _ = rnd_run
     for m in out:
         _finite_losses(m, "rnd")
         assert m["n_modules"][0] == 1
@@ -89,7 +96,7 @@ def test_rnd_metrics_finite_and_predictor_learns(rnd_run):
 
 
 def test_far_metrics_finite_with_fragmentations_and_recalls(far_run):
-    tr, state, out = far_run
+    tr, state, out, _ = far_run
     for m in out:
         _finite_losses(m, "far")
     frags = sum(float(m["fragmentations"][0]) for m in out)
@@ -109,7 +116,7 @@ def test_lstm_state_resets_at_episode_starts(far_run):
     """Replaying a rollout from another start state changes nothing after each env's first episode
     start, and replaying it with the episode starts ignored does; the update's replay from the
     stored start state reproduces the rollout's log-probabilities."""
-    tr, state, _ = far_run
+    tr, state, _, _ = far_run
     ones = jax.tree.map(jnp.ones_like, state.agent.carry)
     state = state.replace(agent=state.agent.replace(carry=ones))
     agent, env, handle, traj, start_carry = jax.jit(tr._rollout)(state)
@@ -147,7 +154,7 @@ def test_lstm_state_resets_at_episode_starts(far_run):
 def test_target_features_are_computed_once_per_iteration(run, request, monkeypatch):
     """The fixed target runs once per iteration, on the whole rollout (Trainer._learn); scoring, FAR's
     decisions and every epoch and minibatch of the predictor update reuse those features."""
-    tr, state, _ = request.getfixturevalue(run)
+    tr, state, _, _ = request.getfixturevalue(run)
     real, calls = tr.curiosity.target, []
 
     class Counting:
@@ -159,6 +166,21 @@ def test_target_features_are_computed_once_per_iteration(run, request, monkeypat
     # A fresh function, so the trace is not taken from the cache of the fixture's jitted call.
     jax.make_jaxpr(lambda s: tr._train_call(s))(state)  # compiles nothing
     assert calls == [(tr.T * tr.N, 84, 84, 1)]
+
+
+@pytest.mark.parametrize("run", ["rnd_run", "far_run"])
+def test_the_target_params_are_bit_identical_after_training(run, request):
+    """RND's target is a fixed random net (FAR's modules share it): after the fixture's training calls,
+    in which the policy's params moved, every target param holds the bits it was initialized with."""
+    tr, state, _, initial = request.getfixturevalue(run)
+    assert int(state.iteration) > 0
+    before, tree = jax.tree.flatten(initial["target"])
+    after, tree_after = jax.tree.flatten(jax.device_get(state.agent.target))
+    assert tree_after == tree and len(before) >= 2
+    for b, a in zip(before, after):
+        assert a.dtype == b.dtype and a.shape == b.shape and np.asarray(a).tobytes() == b.tobytes()
+    policy = zip(jax.tree.leaves(initial["policy"]), jax.tree.leaves(jax.device_get(state.agent.policy)))
+    assert any(not np.array_equal(b, a) for b, a in policy)  # the same calls trained the policy
 
 
 def test_far_storage_dtype_selects_the_ltm_storage():
@@ -179,7 +201,7 @@ def test_far_storage_dtype_selects_the_ltm_storage():
 def test_checkpoint_round_trip_restores_the_train_state(ppo_run, tmp_path):
     from farc_jax.checkpoint import Checkpointer
 
-    tr, state, _ = ppo_run
+    tr, state, _, _ = ppo_run
     ck = Checkpointer(tmp_path / "ck")
     ck.save(7, trainer.checkpoint_tree(state), {"iteration": int(state.iteration)})
     ck.wait()
@@ -206,7 +228,7 @@ def test_a_checkpoint_of_the_old_layout_restores(rnd_run, tmp_path):
     (agent, env, iteration as a dataclass) restores into `checkpoint_tree`."""
     from farc_jax.checkpoint import Checkpointer
 
-    tr, state, _ = rnd_run
+    tr, state, _, _ = rnd_run
     ck = Checkpointer(tmp_path / "ck")
     ck.save(3, _OldTrainState(agent=state.agent, env=state.env, iteration=state.iteration), {"iteration": 3})
     ck.wait()
