@@ -73,7 +73,8 @@ def _strata(scores_by_game: Mapping[str, Sequence[float]], games: Sequence[str] 
 
 def _interval(strata: list[np.ndarray], func, reps: int, confidence: float, seed: int) -> tuple[np.ndarray, np.ndarray | None]:
     """(point [K], CI [2, K] or None): `func(*strata)` and its percentile stratified bootstrap
-    CI from `rliable.library.get_interval_estimates`; None where some stratum has one seed."""
+    CI from `rliable.library.get_interval_estimates`; None where some stratum has one seed, or
+    with `reps` 0 (the point alone)."""
     from rliable import library
 
     point = np.atleast_1d(np.asarray(func(*strata), np.float64))
@@ -104,7 +105,7 @@ def _aggregate_values(metrics: Sequence[str]):
 def aggregates(scores_by_game: Mapping[str, Sequence[float]], metrics: Sequence[str] = AGGREGATES, reps: int = 2000,
                confidence: float = 0.95, seed: int = 0) -> dict[str, Estimate]:
     """metric -> Estimate of rliable's aggregates (`AGGREGATES`) of {game: per-seed scores}, with
-    stratified bootstrap CIs (`reps` replicates; NaN bounds where a game has one seed)."""
+    stratified bootstrap CIs (`reps` replicates; NaN bounds where a game has one seed or `reps` is 0)."""
     unknown = [m for m in metrics if m not in AGGREGATES]
     if unknown:
         raise ValueError(f"unknown aggregate {unknown[0]!r}; the aggregates are {', '.join(AGGREGATES)}.")
