@@ -12,9 +12,8 @@ import json
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
-
-class ConfigError(ValueError):
-    """A configuration value that cannot work; the message is one sentence for the user."""
+from .fields import ConfigError, override
+from .schedule import check_schedule
 
 
 def _check(cond: bool, message: str) -> None:
@@ -351,8 +350,6 @@ class TrainConfig:
                    f"count.probe must be in [1, table_size], got {self.count.probe}.")
         _check(self.total_frames > 0, f"total_frames must be positive, got {self.total_frames}.")
         if self.shift.phases:
-            from .shift import check_schedule
-
             check_schedule(self)
         for name, value, lo, hi, lo_open, hi_open in self._ranges():
             check_range(name, value, lo, hi, lo_open, hi_open)
@@ -533,35 +530,6 @@ def preset(name: str) -> TrainConfig:
     if name not in PRESETS:
         raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(sorted(PRESETS))}.")
     return PRESETS[name]()
-
-
-def override(cfg: Any, key: str, value: Any) -> Any:
-    """`cfg` with the dotted field `key` set to `value` (`far.rho`, `env.num-envs`: dashes or
-    underscores, as the command line spells them). An unknown field or a value of the wrong type
-    stops with one sentence naming the field (and the nearest known name)."""
-    import difflib
-
-    head, _, rest = key.replace("-", "_").partition(".")
-    fields = {f.name: f for f in dataclasses.fields(cfg)}
-    if head not in fields:
-        close = difflib.get_close_matches(head, fields, n=1)
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
-        raise ConfigError(f"{type(cfg).__name__} has no field {head!r}{hint}.")
-    old = getattr(cfg, head)
-    if rest:
-        if not dataclasses.is_dataclass(old):
-            raise ConfigError(f"{head} is a value, not a group of fields, so {key!r} names nothing.")
-        return dataclasses.replace(cfg, **{head: override(old, rest, value)})
-    if dataclasses.is_dataclass(old):
-        raise ConfigError(f"{head} is a group of fields; set one of them, e.g. {head}.{dataclasses.fields(old)[0].name}.")
-    if isinstance(value, list):
-        value = tuple(value)
-    if isinstance(old, float) and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
-    if type(value) is not type(old):
-        kind = type(old).__name__
-        raise ConfigError(f"{head} must be {'an' if kind[0] in 'aeiou' else 'a'} {kind}, got {value!r}.")
-    return dataclasses.replace(cfg, **{head: value})
 
 
 def to_dict(cfg: Any) -> dict:

@@ -1,4 +1,5 @@
-"""Result files: a JSONL metrics writer and the `config.json` saved beside every result."""
+"""Result files: a JSONL metrics writer, the `config.json` saved beside every result, and a run
+directory's config read back from it (`saved_config`, for `run`, `wandb_sink` and the commands)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from .config import to_dict
+from .config import ConfigError, TrainConfig, from_dict, to_dict
 
 
 def _clean(value: Any) -> Any:
@@ -70,3 +71,25 @@ def read_jsonl(path: str | os.PathLike) -> list[dict]:
             except json.JSONDecodeError:
                 continue
     return rows
+
+
+ABSENT_MEANS = {"ppo.bootstrap_truncation": False, "far.rescore_after_event": False}
+"""Fields added after run directories were written: the value a config.json without the field
+trained with (a run resumes with the behaviour it started with)."""
+
+
+def saved_config(path: Path) -> tuple[TrainConfig, str]:
+    """The config a run directory was started with (its config.json, with `ABSENT_MEANS` filled
+    in), and its preset's name."""
+    cfg_path = Path(path) / "config.json"
+    if not cfg_path.exists():
+        raise ConfigError(f"cannot resume {path}: it has no config.json.")
+    saved = json.loads(cfg_path.read_text())
+    name = saved.pop("preset", "custom")
+    for key, value in ABSENT_MEANS.items():
+        *parents, leaf = key.split(".")
+        node = saved
+        for part in parents:
+            node = node.setdefault(part, {})
+        node.setdefault(leaf, value)
+    return from_dict(TrainConfig, saved), name

@@ -31,6 +31,7 @@ import numpy as np
 from . import envs
 from .faults import LibraryNoise, event, is_write_error, warn_low_space, write_failure
 from .config import ConfigError, TrainConfig, to_dict
+from .log import ABSENT_MEANS, saved_config
 from .shift import Phases
 from .trainer import Metrics, Trainer, checkpoint_tree
 
@@ -161,29 +162,6 @@ def config_change(saved: TrainConfig, new: TrainConfig) -> str | None:
         return None
     k = changed[0]
     return f"{k} was {a[k]!r} and is now {b[k]!r} (only {', '.join(RESUMABLE_CHANGES)} may change)"
-
-
-ABSENT_MEANS = {"ppo.bootstrap_truncation": False, "far.rescore_after_event": False}
-"""Fields added after run directories were written: the value a config.json without the field
-trained with (a run resumes with the behaviour it started with)."""
-
-
-def saved_config(path: Path) -> tuple[TrainConfig, str]:
-    """The config a run directory was started with, and its preset's name."""
-    from .config import from_dict
-
-    cfg_path = Path(path) / "config.json"
-    if not cfg_path.exists():
-        raise ConfigError(f"cannot resume {path}: it has no config.json.")
-    saved = json.loads(cfg_path.read_text())
-    name = saved.pop("preset", "custom")
-    for key, value in ABSENT_MEANS.items():
-        *parents, leaf = key.split(".")
-        node = saved
-        for part in parents:
-            node = node.setdefault(part, {})
-        node.setdefault(leaf, value)
-    return from_dict(TrainConfig, saved), name
 
 
 def check_resumable(path: Path, cfg: TrainConfig) -> None:

@@ -16,6 +16,7 @@ import math
 from pathlib import Path
 
 from .config import ConfigError, TrainConfig, to_dict
+from .log import saved_config
 
 
 def check_available() -> None:
@@ -77,8 +78,6 @@ def log_files(run_dir: Path, paths: list[Path], run=None) -> None:
     run_dir = Path(run_dir)
     finish = False
     if run is None:
-        from .run import saved_config
-
         cfg, _ = saved_config(run_dir)
         if not cfg.wandb:
             return

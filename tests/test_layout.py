@@ -1,6 +1,6 @@
 """The package's layout rules: commands are thin mains that import only the library (never another
-command), no module-level import circle, no file over 700 lines, and every module opens with a
-docstring that says what it owns."""
+command), no import circle (neither at module level nor through an import inside a function), no
+file over 700 lines, and every module opens with a docstring that says what it owns."""
 
 import ast
 from pathlib import Path
@@ -11,21 +11,23 @@ ROOT = Path(farc_jax.__file__).parent
 MAX_LINES = 700
 
 
-def modules() -> dict[str, Path]:
+def modules(root: Path = ROOT) -> dict[str, Path]:
+    """Every module of the package at `root`, by dotted name."""
     out = {}
-    for p in sorted(ROOT.rglob("*.py")):
-        parts = p.relative_to(ROOT.parent).with_suffix("").parts
+    for p in sorted(root.rglob("*.py")):
+        parts = p.relative_to(root.parent).with_suffix("").parts
         name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
         out[name] = p
     return out
 
 
-def top_level_imports(name: str, path: Path, known: set[str]) -> set[str]:
-    """The farc_jax modules `name` imports when it is loaded (its top-level statements only)."""
+def imported_modules(name: str, path: Path, known: set[str], top_level_only: bool = True) -> set[str]:
+    """The package modules `name` imports: when it is loaded (its top-level statements), or with
+    `top_level_only=False` anywhere in it, imports inside functions and methods included."""
     tree = ast.parse(path.read_text())
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     found = set()
-    for node in tree.body:
+    for node in (tree.body if top_level_only else ast.walk(tree)):
         if isinstance(node, ast.Import):
             found |= {a.name for a in node.names if a.name in known}
         elif isinstance(node, ast.ImportFrom):
@@ -44,6 +46,40 @@ def top_level_imports(name: str, path: Path, known: set[str]) -> set[str]:
     return found
 
 
+def top_level_imports(name: str, path: Path, known: set[str]) -> set[str]:
+    """The package modules `name` imports when it is loaded (its top-level statements only)."""
+    return imported_modules(name, path, known, top_level_only=True)
+
+
+def import_circle(root: Path = ROOT, top_level_only: bool = False) -> list[str] | None:
+    """The first import circle among the package's modules (`a -> b -> a`), or None. By default
+    every import counts, those inside functions too: a function that imports a module above its
+    own is a circle the moment it runs."""
+    mods = modules(root)
+    known = set(mods)
+    graph = {n: imported_modules(n, p, known, top_level_only) for n, p in mods.items()}
+    state: dict[str, int] = {}
+
+    def visit(n, stack):
+        state[n] = 1
+        for m in sorted(graph[n]):
+            if state.get(m) == 1:
+                return stack[stack.index(m):] + [m]
+            if m not in state:
+                found = visit(m, stack + [m])
+                if found:
+                    return found
+        state[n] = 2
+        return None
+
+    for n in sorted(graph):
+        if n not in state:
+            found = visit(n, [n])
+            if found:
+                return found
+    return None
+
+
 def test_no_command_imports_another_command():
     mods = modules()
     known = set(mods)
@@ -60,24 +96,13 @@ def test_no_command_imports_another_command():
 
 
 def test_no_import_circle():
-    mods = modules()
-    known = set(mods)
-    graph = {n: top_level_imports(n, p, known) for n, p in mods.items()}
-    state: dict[str, int] = {}
+    circle = import_circle(top_level_only=True)
+    assert circle is None, "module-level import circle: " + " -> ".join(circle or [])
 
-    def visit(n, stack):
-        state[n] = 1
-        for m in sorted(graph[n]):
-            if state.get(m) == 1:
-                cycle = stack[stack.index(m):] + [m]
-                raise AssertionError("import circle: " + " -> ".join(cycle))
-            if m not in state:
-                visit(m, stack + [m])
-        state[n] = 2
 
-    for n in sorted(graph):
-        if n not in state:
-            visit(n, [n])
+def test_no_import_circle_even_inside_functions():
+    circle = import_circle()
+    assert circle is None, "import circle (imports inside functions included): " + " -> ".join(circle or [])
 
 
 def test_files_are_short_and_say_what_they_own():
@@ -94,3 +119,22 @@ def test_the_circle_check_sees_a_circle(tmp_path):
     known = {"farc_jax.a", "farc_jax.b"}
     assert top_level_imports("farc_jax.a", tmp_path / "a.py", known) == {"farc_jax.b"}
     assert top_level_imports("farc_jax.b", tmp_path / "b.py", known) == {"farc_jax.a"}
+
+
+def test_the_circle_check_sees_an_import_inside_a_function(tmp_path):
+    """A planted circle that only a function's import closes is found in a package tree (relative
+    and absolute spellings, a method's import too); the module-level check alone misses it, and the
+    same tree without the function's import has no circle."""
+    pkg = tmp_path / "farc_jax"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text('"""Package."""\n')
+    (pkg / "sub" / "__init__.py").write_text('"""Subpackage."""\n')
+    (pkg / "low.py").write_text('"""Low."""\nimport json\n')
+    (pkg / "high.py").write_text('"""High."""\nfrom . import low\nfrom .sub import mid\n')
+    (pkg / "sub" / "mid.py").write_text('"""Mid."""\nfrom .. import low\n')
+    assert import_circle(pkg) is None
+    (pkg / "low.py").write_text('"""Low."""\nimport json\n\n\ndef config():\n    from .high import thing\n')
+    assert import_circle(pkg) == ["farc_jax.high", "farc_jax.low", "farc_jax.high"]
+    assert import_circle(pkg, top_level_only=True) is None
+    (pkg / "low.py").write_text('"""Low."""\n\n\nclass C:\n    def m(self):\n        import farc_jax.sub.mid\n')
+    assert import_circle(pkg) == ["farc_jax.low", "farc_jax.sub.mid", "farc_jax.low"]
