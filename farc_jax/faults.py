@@ -7,12 +7,15 @@
   kept), after the failed save's folder is removed and the traceback written to events.log;
 * `LibraryNoise`: while a run trains, orbax's logged errors and its threads' closed-loop
   tracebacks go to events.log instead of the terminal (`StderrFilter`);
+* `check_writable`: before a run directory is written, one sentence when it cannot be (a file
+  in the way, a read-only place, a full disk);
 * `warn_low_space`: a warning at the start when the disk has less room than the run may need.
 """
 
 from __future__ import annotations
 
 import errno
+import os
 import shutil
 import sys
 import threading
@@ -22,6 +25,8 @@ from pathlib import Path
 
 import jax
 import numpy as np
+
+from .fields import ConfigError
 
 WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO, errno.EFBIG}
 """OS errors that mean a write failed, wherever they are raised."""
@@ -200,8 +205,33 @@ def write_failure(run_dir: Path, e: BaseException) -> str:
         f"checkpoint{'s' if len(ckpts) > 1 else ''} {', '.join(map(str, ckpts))}" if ckpts else "no checkpoint")
     what = str(e).rstrip(".") if type(e).__name__ == "CheckpointWriteError" else (
         f"{getattr(e, 'filename', None) or run_dir} could not be written: {os_reason(e)}")
-    return (f"{what} ({free}). What was written before is kept ({kept}); {where}. "
-            f"Free space and continue with --resume {run_dir}.")
+    then = (f"continue with --resume {run_dir}" if ckpts else
+            f"remove {run_dir} (it has no checkpoint to resume) and start it again" if rows else "start it again")
+    return f"{what} ({free}). What was written before is kept ({kept}); {where}. Free space and {then}."
+
+
+START_FREE_BYTES = 2**20
+"""Room a run needs before its first call: config.json, the first metrics lines, TensorBoard's file."""
+
+
+def check_writable(run_dir: Path) -> None:
+    """A `ConfigError` (one sentence) unless `run_dir` can be written: nothing but directories on
+    its path, the nearest existing one writable, `run_dir/tb` (TensorBoard's folder) not a file,
+    and at least `START_FREE_BYTES` free on its disk. Reads only: nothing is created."""
+    run_dir = Path(run_dir)
+    if (run_dir / "tb").exists() and not (run_dir / "tb").is_dir():
+        raise ConfigError(f"{run_dir / 'tb'} is a file, but TensorBoard writes a folder there; move it aside.")
+    place = run_dir
+    while not place.exists() and place != place.parent:
+        place = place.parent
+    if not place.is_dir():
+        raise ConfigError(f"cannot write the run directory {run_dir}: {place} is a file, not a directory.")
+    if not os.access(place, os.W_OK | os.X_OK):
+        raise ConfigError(f"cannot write the run directory {run_dir}: {place} is not writable.")
+    free = shutil.disk_usage(place).free
+    if free < START_FREE_BYTES:
+        raise ConfigError(f"cannot start a run in {run_dir}: its disk has {free / 2**20:.2f} MiB free, less than the "
+                          f"{START_FREE_BYTES / 2**20:.0f} MiB a start needs; free space first.")
 
 
 METRIC_LINE_BYTES = 4096
@@ -225,5 +255,5 @@ def warn_low_space(run_dir: Path, tree, copies: int, lines: int, log) -> None:
             pass
 
 
-__all__ = ["BENIGN_TRACEBACKS", "BENIGN_WARNINGS", "METRIC_LINE_BYTES", "WRITE_ERRNOS", "LibraryNoise", "StderrFilter", "event", "is_write_error",
-           "warn_low_space", "write_failure"]
+__all__ = ["BENIGN_TRACEBACKS", "BENIGN_WARNINGS", "METRIC_LINE_BYTES", "START_FREE_BYTES", "WRITE_ERRNOS", "LibraryNoise",
+           "StderrFilter", "check_writable", "event", "is_write_error", "warn_low_space", "write_failure"]

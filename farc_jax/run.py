@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
 import sys
 import threading
@@ -29,7 +30,7 @@ import jax
 import numpy as np
 
 from . import envs
-from .faults import LibraryNoise, event, is_write_error, warn_low_space, write_failure
+from .faults import LibraryNoise, check_writable, event, is_write_error, warn_low_space, write_failure
 from .config import ConfigError, TrainConfig, to_dict
 from .log import ABSENT_MEANS, saved_config
 from .shift import Phases
@@ -133,6 +134,58 @@ def status(path: Path) -> str:
     if (path / "metrics.jsonl").exists() or ckpt.exists():
         return "restart"
     return "new"
+
+
+def _has_lines(path: Path) -> bool:
+    m = Path(path) / "metrics.jsonl"
+    return m.is_file() and m.stat().st_size > 0
+
+
+def next_step(path: Path) -> str:
+    """The last words of a stopped run's sentence: how to go on from what its directory holds."""
+    if status(path) == "resume":
+        return f"Continue with --resume {path}."
+    if _has_lines(path):
+        return f"It has no checkpoint to resume: remove {path} (or move it aside) to start it again."
+    return "Nothing of it was kept: start it again with the same command."
+
+
+class FreshStart:
+    """What a new start adds to its run directory, so that a run which stops with nothing to
+    continue from (no checkpoint, no metrics line) takes it back and leaves the directory
+    startable again: `undo` removes what the start created (config.json, metrics.jsonl, tb/,
+    checkpoints/, kept/, wandb/), keeping events.log, which says what happened, and what was there
+    before. A resumed start (`resume=True`) is never undone."""
+
+    def __init__(self, run_dir: Path, resume: bool):
+        self.run_dir, self.resume = Path(run_dir), resume
+        self.before = set(os.listdir(self.run_dir)) if self.run_dir.is_dir() else None
+        self.undone = False
+
+    def undo(self) -> bool:
+        """Take the start back (the caller still holds the run's lock); True when it did."""
+        if self.resume or self.undone or not self.run_dir.is_dir():
+            return False
+        if status(self.run_dir) in ("resume", "done") or _has_lines(self.run_dir):
+            return False
+        for name in sorted(set(os.listdir(self.run_dir)) - (self.before or set()) - {"events.log", "lock"}):
+            p = self.run_dir / name
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink(missing_ok=True)
+        if self.before is None and set(os.listdir(self.run_dir)) == {"lock"}:
+            (self.run_dir / "lock").unlink()  # held until released: a start beside it makes its own
+        self.undone = True
+        return True
+
+    def tidy(self) -> None:
+        """After the lock is released: remove the run directory if this start made it and it is empty."""
+        if self.undone and self.before is None:
+            try:
+                self.run_dir.rmdir()
+            except OSError:
+                pass
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:
@@ -418,32 +471,43 @@ def train(cfg: TrainConfig, preset_name: str = "custom", resume: bool = False, s
 
     cfg.validate()
     envs.check(cfg.env)
-    if cfg.wandb:
-        from .wandb_sink import check_available
-
-        check_available()
     run_dir = run_path(cfg)
+    check_writable(run_dir)  # what the sinks need, before the run directory is written
+    if cfg.wandb:
+        from .wandb_sink import check_ready
+
+        check_ready(cfg)
+    start = FreshStart(run_dir, resume)
     lock = RunLock(run_dir)
     took_over = lock.acquire()  # one writer per run directory, before anything reads or compiles (lock.py)
     try:
-        with LibraryNoise(run_dir):
-            return _train(cfg, run_dir, took_over, preset_name, resume, stop_after_calls, progress, log, heartbeat_s,
-                          stop if stop is not None else StopRequest())
-    except OSError as e:  # checkpoint.CheckpointWriteError is one
-        if not is_write_error(e, run_dir):
-            raise
-        raise RunWriteError(write_failure(run_dir, e)) from e
+        try:
+            with LibraryNoise(run_dir):
+                return _train(cfg, run_dir, took_over, preset_name, resume, stop_after_calls, progress, log, heartbeat_s,
+                              stop if stop is not None else StopRequest(), start)
+        except OSError as e:  # checkpoint.CheckpointWriteError is one
+            if not is_write_error(e, run_dir):
+                raise
+            raise RunWriteError(write_failure(run_dir, e)) from e
+    except BaseException:
+        start.undo()  # stopped with nothing to continue from: the directory is startable again
+        raise
     finally:
         lock.release()
+        start.tidy()
 
 
 def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: str, resume: bool,
-           stop_after_calls: int | None, progress: bool, log, heartbeat_s: float | None, stop: StopRequest) -> Path:
+           stop_after_calls: int | None, progress: bool, log, heartbeat_s: float | None, stop: StopRequest,
+           start: FreshStart) -> Path:
     """`train` once its run directory is locked."""
     from . import checkpoint
     from .log import read_jsonl, save_config
 
     metrics_path = run_dir / "metrics.jsonl"
+    if not resume and status(run_dir) == "restart":
+        raise ConfigError(f"run directory {run_dir} holds a run that stopped before its first checkpoint, so it cannot be "
+                          f"resumed: remove {run_dir} (or move it aside) to start it again, or pick another --name.")
     if not resume and status(run_dir) != "new":
         raise ConfigError(f"run directory {run_dir} already holds a run; pass --resume {run_dir} or pick --name.")
     if resume:
@@ -509,7 +573,12 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
         except Exception:  # noqa: BLE001 - the message and the exit matter more
             last = None
         note = f"the last checkpoint (call {last}) is kept" if last is not None else "no checkpoint was written yet"
-        text = f"{message}; {note}. Continue with --resume {run_dir}."
+        try:
+            start.undo()  # the process ends here: nothing else takes a start back
+            how = next_step(run_dir)
+        except OSError:
+            how = f"Continue with --resume {run_dir}." if last is not None else f"Remove {run_dir} to start it again."
+        text = f"{message}; {note}. {how}"
         try:
             event(run_dir, text)
         except OSError:
@@ -536,7 +605,7 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
             if bad:
                 last = ckpt.latest()
                 where = f"the last good checkpoint (call {last}) is kept" if last is not None else "no checkpoint was written yet"
-                message = f"stopped: non-finite {', '.join(bad)} at iteration {int(state.iteration)}; {where}."
+                message = f"stopped: non-finite {', '.join(bad)} at iteration {int(state.iteration)}; {where}. {next_step(run_dir)}"
                 log(message)
                 raise RunStopped(message)
             acc.add(metrics)
@@ -597,12 +666,12 @@ def _interrupted(stop: StopRequest, run_dir: Path, ckpt, calls: int, log) -> Non
     last = ckpt.latest()
     name = signal.Signals(stop.signum).name
     where = f"the newest checkpoint is {last}" if last is not None else "no checkpoint was written yet"
-    text = f"stopped by {name} after call {calls}; {where}. Continue with --resume {run_dir}."
+    text = f"stopped by {name} after call {calls}; {where}. {next_step(run_dir)}"
     event(run_dir, text)
     log(text)
     raise RunInterrupted(text, stop.signum)
 
 
 __all__ = ["ABSENT_MEANS", "HANG_EXIT", "RESUMABLE_CHANGES", "STOP_SIGNALS", "Watchdog", "MetricAccumulator", "RunInterrupted", "RunStopped", "StopRequest",
-           "RunWriteError", "check_resumable", "config_change", "run_name",
+           "FreshStart", "RunWriteError", "check_resumable", "config_change", "next_step", "run_name",
            "run_path", "saved_config", "status", "train"]

@@ -27,6 +27,38 @@ def check_available() -> None:
         raise ConfigError("--wandb needs the wandb package: pip install -e '.[wandb]' (or pip install wandb).") from None
 
 
+def has_login() -> bool:
+    """Whether W&B finds credentials for its server (WANDB_API_KEY, an identity token file, the
+    .netrc entry `wandb login` writes, or its settings file), without prompting, changing the
+    session or going on the network."""
+    try:
+        from wandb.sdk import wandb_setup
+        from wandb.sdk.lib import wbauth
+    except ImportError:  # a wandb without the module: its public login, which with prompt=False only looks
+        import wandb
+
+        return bool(wandb.login(prompt=False, verify=False))
+    settings = wandb_setup.singleton().settings
+    host = wbauth.HostUrl(settings.base_url, app_url=settings.app_url)
+    return wbauth.authenticate_session(host=host, source="farc", prompt=False, update_session=False) is not None
+
+
+def check_ready(cfg: TrainConfig) -> None:
+    """A `ConfigError` (one sentence, before the run directory is written) when a `--wandb` run
+    could not start its W&B run: the package missing, or no login where `wandb_mode` is online
+    (wandb.init would stop with a traceback, or wait at a prompt)."""
+    check_available()
+    if cfg.wandb_mode == "offline":
+        return
+    try:
+        ok = has_login()
+    except Exception as e:  # noqa: BLE001 - credentials found but unusable (a malformed key)
+        raise ConfigError(f"--wandb cannot use the W&B credentials it found: {str(e).rstrip('.')}.") from None
+    if not ok:
+        raise ConfigError("--wandb needs a W&B login: run `wandb login` or set WANDB_API_KEY, or pass --wandb-mode "
+                          "offline to keep the W&B run under the run directory for `wandb sync` later.")
+
+
 def run_id(run_dir: Path) -> str:
     """The W&B run id of a run directory: the same across resumes of it."""
     return "farc-" + hashlib.sha1(str(Path(run_dir).resolve()).encode()).hexdigest()[:12]
@@ -109,4 +141,4 @@ def log_report(out: Path, files: list[Path], project: str, entity: str = "", mod
     return out / "wandb"
 
 
-__all__ = ["WandbSink", "check_available", "log_files", "log_report", "run_id"]
+__all__ = ["WandbSink", "check_available", "check_ready", "has_login", "log_files", "log_report", "run_id"]

@@ -231,3 +231,29 @@ def test_orbax_errors_go_to_events_log_and_its_warnings_to_the_terminal(tmp_path
     assert buf.getvalue() == "a warning\nafter the run\n"
     assert "absl ERROR: a failed save" in (tmp_path / "events.log").read_text()
     assert "warning" not in (tmp_path / "events.log").read_text()
+
+
+def test_a_run_directory_that_cannot_be_written_stops_before_anything_is(tmp_path, monkeypatch, capsys):
+    """Before the run directory is written: a file in its path, a file where TensorBoard's folder
+    goes and a full disk each end `farc train` with one sentence and exit 2, creating nothing."""
+    from farc_jax.commands import train as train_cmd
+
+    (tmp_path / "afile").write_text("")
+    cases = [(tmp_path / "afile" / "runs", "afile is a file, not a directory")]
+    (tmp_path / "t" / "r" / "tb").parent.mkdir(parents=True)
+    (tmp_path / "t" / "r" / "tb").write_text("")
+    cases.append((tmp_path / "t", "tb is a file, but TensorBoard writes a folder there"))
+    for runs, said in cases:
+        assert train_cmd.main(["--preset", "test", "--run-dir", str(runs), "--name", "r"]) == 2
+        err = capsys.readouterr().err
+        assert said in err and err.count("\n") == 1
+    assert sorted(p.name for p in (tmp_path / "t" / "r").iterdir()) == ["tb"]
+
+    real = shutil.disk_usage
+    monkeypatch.setattr(faults.shutil, "disk_usage", lambda p: real(p)._replace(free=4096))
+    assert train_cmd.main(["--preset", "test", "--run-dir", str(tmp_path / "full"), "--name", "r"]) == 2
+    err = capsys.readouterr().err
+    assert "its disk has 0.00 MiB free, less than the 1 MiB a start needs" in err and err.count("\n") == 1
+    assert not (tmp_path / "full").exists()
+    monkeypatch.setattr(faults.shutil, "disk_usage", real)
+    faults.check_writable(tmp_path / "full" / "r")  # the same place with room: no objection

@@ -260,3 +260,55 @@ def test_a_second_ctrl_c_stops_at_once():
     finally:
         stop.restore()
     assert signal.getsignal(signal.SIGINT) is before
+
+
+class _NoTrainer:
+    """A trainer that cannot be built (a missing device, a bad env): the start fails before its
+    first call, after the run directory was written. It notes what the directory held then."""
+
+    seen: list[list[str]] = []
+
+    def __init__(self, cfg):
+        self.seen.append(sorted(p.name for p in run.run_path(cfg).iterdir()))
+        raise RuntimeError("no trainer")
+
+
+def test_a_start_that_fails_before_its_first_call_leaves_the_directory_startable(tmp_path, monkeypatch):
+    """The failed start had written config.json and checkpoints/; it takes them back:
+    a directory it made is gone, one that was there keeps what it held (and events.log), and the
+    next plain start is not refused (it fails again on the trainer, not on the directory)."""
+    monkeypatch.setattr(run, "Trainer", _NoTrainer)
+    _NoTrainer.seen.clear()
+    cfg = replace(preset("test"), run_dir=str(tmp_path), name="f", hang_factor=0.0)
+    with pytest.raises(RuntimeError, match="no trainer"):
+        run.train(cfg, progress=False)
+    assert {"config.json", "checkpoints", "lock"} <= set(_NoTrainer.seen[0])
+    assert not (tmp_path / "f").exists()
+
+    old = tmp_path / "g"
+    old.mkdir()
+    (old / "notes.txt").write_text("mine\n")
+    (old / "events.log").write_text("earlier\n")
+    for _ in range(2):
+        with pytest.raises(RuntimeError, match="no trainer"):
+            run.train(replace(cfg, name="g"), progress=False)
+        assert sorted(p.name for p in old.iterdir()) == ["events.log", "lock", "notes.txt"]
+        assert run.status(old) == "new"
+
+
+def test_a_run_with_lines_and_no_checkpoint_is_refused_with_how_to_start_it(tmp_path, monkeypatch, capsys):
+    """A run that wrote metrics lines but stopped before its first checkpoint keeps them; a plain
+    start then says in one sentence that it cannot be resumed and how to start it again."""
+    monkeypatch.setattr(run, "Trainer", _NoTrainer)
+    d = tmp_path / "r"
+    (d / "checkpoints").mkdir(parents=True)
+    (d / "metrics.jsonl").write_text('{"iteration": 1}\n')
+    args = ["--preset", "test", "--run-dir", str(tmp_path), "--name", "r"]
+    assert train_cmd.main(args) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "stopped before its first checkpoint, so it cannot be resumed" in err
+    assert f"remove {d} (or move it aside) to start it again" in err
+    assert (d / "metrics.jsonl").read_text() == '{"iteration": 1}\n'
+    assert run.next_step(d).startswith("It has no checkpoint to resume")
+    (d / "checkpoints" / "3").mkdir()
+    assert run.next_step(d) == f"Continue with --resume {d}."

@@ -88,3 +88,51 @@ def test_without_the_package_wandb_stops_with_one_sentence(monkeypatch, capsys, 
     err = capsys.readouterr().err
     assert "--wandb needs the wandb package" in err and err.count("\n") == 1
     assert not any(tmp_path.iterdir())
+
+
+def _no_wandb_login_env(home: Path) -> dict:
+    """The environment of a new user: no W&B variable (WANDB_API_KEY and WANDB_MODE unset), an empty
+    home (no .netrc, no W&B settings), this checkout's farc_jax."""
+    import os
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("WANDB_") and k != "NETRC"}
+    env.update(HOME=str(home), PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    return env
+
+
+def test_a_wandb_start_without_a_login_stops_with_one_sentence_and_writes_nothing(tmp_path):
+    """`farc train --preset test --wandb` as a new user runs it: exit 2, one sentence saying what is
+    missing and how to go on, no run directory (so a plain start is not refused), nothing in home."""
+    import subprocess
+
+    pytest.importorskip("wandb")
+    home, runs = tmp_path / "home", tmp_path / "runs"
+    home.mkdir()
+    proc = subprocess.run([sys.executable, "-m", "farc_jax.cli", "train", "--preset", "test", "--wandb", "--run-dir",
+                           str(runs)], env=_no_wandb_login_env(home), capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert proc.stderr.count("\n") == 1 and "--wandb needs a W&B login" in proc.stderr
+    assert "wandb login" in proc.stderr and "--wandb-mode offline" in proc.stderr
+    assert not runs.exists() and not any(home.iterdir())
+    assert run.status(runs / "Riverraid_far_s0") == "new"
+
+
+def test_the_login_check_passes_with_a_key_or_offline(tmp_path, monkeypatch):
+    """The check's other side: a key in WANDB_API_KEY, or --wandb-mode offline, starts; a malformed
+    key is one sentence too."""
+    from farc_jax.wandb_sink import check_ready
+
+    pytest.importorskip("wandb")
+    for k, v in _no_wandb_login_env(tmp_path).items():
+        monkeypatch.setenv(k, v)
+    monkeypatch.delenv("WANDB_API_KEY", raising=False)
+    monkeypatch.delenv("WANDB_MODE", raising=False)
+    cfg = replace(preset("test"), wandb=True)
+    with pytest.raises(ConfigError, match="needs a W&B login"):
+        check_ready(cfg)
+    check_ready(replace(cfg, wandb_mode="offline"))
+    monkeypatch.setenv("WANDB_API_KEY", "0" * 40)
+    check_ready(cfg)
+    monkeypatch.setenv("WANDB_API_KEY", "short")
+    with pytest.raises(ConfigError, match="cannot use the W&B credentials it found: WANDB_API_KEY invalid"):
+        check_ready(cfg)

@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"farc train: {e}", file=sys.stderr)
         return 2
     except run.RunStopped as e:
-        print(f"farc train: {e} Continue with --resume.", file=sys.stderr)
+        print(f"farc train: {e}", file=sys.stderr)
         return 1
     except run.RunWriteError as e:
         print(f"farc train: {e}", file=sys.stderr)
