@@ -262,6 +262,21 @@ def test_a_second_ctrl_c_stops_at_once():
     assert signal.getsignal(signal.SIGINT) is before
 
 
+@pytest.fixture
+def library_hooks_restored(monkeypatch):
+    """A run that fails leaves `faults.LibraryNoise`'s log filters and stderr filter in place for
+    the rest of the process (orbax's threads may still print); tests that fail runs on purpose put
+    them back after, so that later tests see the loggers as they were."""
+    import logging
+    import sys
+
+    monkeypatch.setattr(sys, "stderr", sys.stderr)
+    monkeypatch.setattr(sys, "unraisablehook", sys.unraisablehook)
+    for name in ("absl", "asyncio"):
+        logger = logging.getLogger(name)
+        monkeypatch.setattr(logger, "filters", list(logger.filters))
+
+
 class _NoTrainer:
     """A trainer that cannot be built (a missing device, a bad env): the start fails before its
     first call, after the run directory was written. It notes what the directory held then."""
@@ -273,7 +288,8 @@ class _NoTrainer:
         raise RuntimeError("no trainer")
 
 
-def test_a_start_that_fails_before_its_first_call_leaves_the_directory_startable(tmp_path, monkeypatch):
+def test_a_start_that_fails_before_its_first_call_leaves_the_directory_startable(tmp_path, monkeypatch,
+                                                                                library_hooks_restored):
     """The failed start had written config.json and checkpoints/; it takes them back:
     a directory it made is gone, one that was there keeps what it held (and events.log), and the
     next plain start is not refused (it fails again on the trainer, not on the directory)."""
@@ -296,7 +312,8 @@ def test_a_start_that_fails_before_its_first_call_leaves_the_directory_startable
         assert run.status(old) == "new"
 
 
-def test_a_run_with_lines_and_no_checkpoint_is_refused_with_how_to_start_it(tmp_path, monkeypatch, capsys):
+def test_a_run_with_lines_and_no_checkpoint_is_refused_with_how_to_start_it(tmp_path, monkeypatch, capsys,
+                                                                            library_hooks_restored):
     """A run that wrote metrics lines but stopped before its first checkpoint keeps them; a plain
     start then says in one sentence that it cannot be resumed and how to start it again."""
     monkeypatch.setattr(run, "Trainer", _NoTrainer)
