@@ -10,7 +10,6 @@ import pytest
 
 from farc_jax import experiment
 from farc_jax.commands import minigrid, minigrid_far
-from farc_jax.report.stats import iqm
 from farc_jax.config import ConfigError
 
 pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
@@ -39,7 +38,7 @@ def test_summary_scores_the_last_tenth_and_the_late_first_observation_reward():
     rows = {r["label"]: r for r in minigrid_far.summarize(runs, reps=200)}
     assert rows["rnd"]["final_return_per_seed"] == "0.2000 0.4000 0.6000"
     assert rows["rnd"]["final_return_mean"] == pytest.approx(0.4)
-    assert rows["rnd"]["final_return_iqm"] == pytest.approx(iqm([0.2, 0.4, 0.6]))
+    assert rows["rnd"]["final_return_iqm"] == pytest.approx(0.4)  # three seeds: int(0.75) = 0 trimmed, the mean
     assert 0.2 <= rows["rnd"]["iqm_ci_low"] < rows["rnd"]["iqm_ci_high"] <= 0.6
     assert rows["rnd"]["first_obs_late_over_mean"] == pytest.approx(1.0)
     # Over training: the mean over a seed's 10 lines (9 at 0, the last at 0.2, 0.4, 0.6), then over seeds.
@@ -53,6 +52,12 @@ def test_summary_scores_the_last_tenth_and_the_late_first_observation_reward():
     assert rows["far"]["fired_per_seed"] == "30 40" and rows["far"]["cos_blocked_per_seed"] == "0 10"
     assert rows["rnd"]["fired_per_seed"] == ""  # no gates logged
     assert np.isnan(rows["rnd"]["relative_improvement_over_rnd"])
+    # P(FAR > RND) over seeds: each FAR seed's 0.5 is above RND's 0.2 and 0.4, below its 0.6 -> 2/3.
+    far = rows["far"]
+    assert far["p_above_rnd"] == pytest.approx(2 / 3) and 0.0 <= far["p_above_rnd_low"] < 2 / 3 < far["p_above_rnd_high"] <= 1.0
+    assert np.isnan(far["p_above_ppo"]) and np.isnan(rows["rnd"]["p_above_rnd"])  # no PPO run; RND is not FAR
+    lines = minigrid_far.improvement_lines(list(rows.values()))
+    assert lines[2] == (f"- P(far > rnd) = **0.67** (95% CI [{far['p_above_rnd_low']:.2f}, {far['p_above_rnd_high']:.2f}])")
     assert [r["label"] for r in minigrid_far.summarize(runs, reps=10)] == ["rnd", "far"]
 
 
