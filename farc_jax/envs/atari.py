@@ -12,6 +12,8 @@ envpool facts this module relies on (checked against envpool 1.2.5):
 * `info["elapsed_step"]` counts agent steps of the whole game (life losses do not reset it).
 
 envpool's XLA step cannot be vmapped, so S seeds share ONE pool of S x N envs; the agent reshapes.
+The step is envpool's, through targets whose compiled program does not name the pool (`envpool_xla`):
+pools of one shape share their programs in the compilation cache, in one process and across processes.
 The pool's internal state cannot be saved: a resumed run starts from freshly reset envs.
 """
 
@@ -24,6 +26,7 @@ import jax
 import jax.numpy as jnp
 from ..config import ConfigError, EnvConfig
 from .common import EnvCarry, StepOut
+from .envpool_xla import native_step
 
 
 def atari_games() -> list[str]:
@@ -111,7 +114,7 @@ def make_pool(cfg: EnvConfig, num_envs: int, seed: int) -> AtariPool:
 
     check_game(cfg.game)
     env = envpool.make(f"{cfg.game}-v5", **envpool_settings(cfg, num_envs, seed))
-    handle, _recv, _send, step = env.xla()
+    handle, step = native_step(env)
     return AtariPool(env=env, num_envs=num_envs, num_actions=int(env.action_space.n), xla_step=step, handle=handle,
                      obs_shape=(cfg.stack, 84, 84))
 
