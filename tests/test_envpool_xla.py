@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from farc_jax.config import EnvConfig
-from farc_jax.envs import atari
+from farc_jax.envs import atari, envpool_xla
 
 pytestmark = pytest.mark.slow  # builds pools and compiles: not in `make test-fast`
 
@@ -90,7 +90,7 @@ CHILD = """
 import json, sys
 sys.path.insert(0, "tests")
 import test_envpool_xla as t
-from farc_jax.envs import atari
+from farc_jax.envs import atari, envpool_xla
 pool = atari.make_pool(t.CFG, 2, seed=5)
 pool.reset()
 _, hits, misses = t.compiled(pool)
@@ -139,4 +139,21 @@ def test_a_handle_of_no_open_pool_is_refused():
     obs = jax.block_until_ready(fn(pool.handle, jax.random.PRNGKey(0))[1][0])  # the pool steps on
     assert obs.shape == (STEPS, 2, 4, 84, 84)
     jax.effects_barrier()  # nothing of the refused call is left in JAX's runtime tokens
+    pool.close()
+
+
+def test_without_the_library_the_pool_steps_through_envpools_own_targets(monkeypatch):
+    """No C++ compiler (or another backend): one warning, and envpool's own per-pool step."""
+
+    def no_compiler():
+        raise OSError("no C++ compiler (g++, c++ or $CXX)")
+
+    monkeypatch.setattr(envpool_xla, "library", no_compiler)
+    envpool_xla._warn_once.cache_clear()
+    with pytest.warns(RuntimeWarning, match="no C.. compiler.*does not reuse them"):
+        pool = atari.make_pool(CFG, 2, seed=0)
+    pool.reset()
+    fn = rollout(pool.xla_step, pool.num_actions)
+    assert "AtariGymnasiumEnvPool_" in fn.lower(pool.handle, jax.random.PRNGKey(0)).as_text()
+    assert np.asarray(fn(pool.handle, jax.random.PRNGKey(0))[1][0]).shape == (STEPS, 2, 4, 84, 84)
     pool.close()

@@ -105,6 +105,20 @@ def _warn_once(reason: str) -> None:
                   "compilation cache does not reuse them for another pool.", RuntimeWarning, stacklevel=3)
 
 
+def _native(env: Any) -> tuple[bytes, Any, Any, Any, Any]:
+    """The handle, the output specs of send and recv and their CPU capsules, from envpool's `_xla()`
+    (envpool 1.2.5: `[(name, (handle bytes, (in specs, out specs), (cpu capsule, gpu capsule)))]`)."""
+    try:
+        native = dict(env._xla())
+        handle, (_, send_out), (send_cpu, _) = native["send"]
+        handle_recv, (_, recv_out), (recv_cpu, _) = native["recv"]
+    except (AttributeError, KeyError, TypeError, ValueError) as e:
+        raise OSError(f"envpool's _xla() is not 1.2.5's ({type(e).__name__}: {e})") from e
+    if handle != handle_recv or len(handle) != 8:
+        raise OSError("envpool's _xla() is not 1.2.5's (send's and recv's handles differ or are not 8 bytes)")
+    return handle, send_out, recv_out, send_cpu, recv_cpu
+
+
 def native_step(env: Any) -> tuple[np.ndarray, Callable]:
     """`(handle, step)` of an envpool pool, as `env.xla()`'s handle and step: `step(handle, action)`
     returns `(handle, (obs, reward, terminated, truncated, info))`, a native custom call pair whose
@@ -112,16 +126,12 @@ def native_step(env: Any) -> tuple[np.ndarray, Callable]:
     try:
         if jax.default_backend() != "cpu":
             raise OSError(f"the {jax.default_backend()} backend: the stable targets are CPU-only")
-        native = dict(env._xla())
-        if sorted(native) != ["recv", "send"]:
-            raise OSError(f"envpool's _xla() has {sorted(native)}, not recv and send")
+        handle_bytes, send_out, recv_out, send_cpu, recv_cpu = _native(env)
         lib = library()
     except OSError as e:
         _warn_once(str(e))
         handle, _recv, _send, step = env.xla()
         return handle, step
-    handle_bytes, (_, send_out), (send_cpu, _) = native["send"]
-    _, (_, recv_out), (recv_cpu, _) = native["recv"]
     pool = int.from_bytes(handle_bytes, sys.byteorder)
     lib.farc_envpool_add(pool, _pointer(send_cpu), _pointer(recv_cpu))
     weakref.finalize(env, lib.farc_envpool_remove, pool)  # a freed pool's pointer must not step
