@@ -157,3 +157,13 @@ def test_without_the_library_the_pool_steps_through_envpools_own_targets(monkeyp
     assert "AtariGymnasiumEnvPool_" in fn.lower(pool.handle, jax.random.PRNGKey(0)).as_text()
     assert np.asarray(fn(pool.handle, jax.random.PRNGKey(0))[1][0]).shape == (STEPS, 2, 4, 84, 84)
     pool.close()
+
+
+def test_envpool_minigrid_pools_lower_to_one_program():
+    from farc_jax.envs import envpool_minigrid
+
+    pools = [envpool_minigrid.make_pool("MiniGrid-MultiRoom-N2-S4-v0", 2, seed) for seed in (0, 1)]
+    texts = [rollout(p.xla_step, p.num_actions).lower(p.handle, jax.random.PRNGKey(0)).as_text() for p in pools]
+    assert texts[0] == texts[1] and envpool_xla.RECV in texts[0]
+    for p in pools:
+        p.close()

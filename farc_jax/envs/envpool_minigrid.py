@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 from ..config import ConfigError
 from .common import EnvCarry, StepOut, step_out
+from .envpool_xla import native_step
 
 MULTIROOM = ("MiniGrid-MultiRoom-N2-S4-v0", "MiniGrid-MultiRoom-N4-S5-v0", "MiniGrid-MultiRoom-N6-v0")
 """MultiRoom ids envpool 1.2.5 registers."""
@@ -93,7 +94,7 @@ def make_pool(env_id: str, num_envs: int, seed: int) -> MiniGridPool:
 
     check_env(env_id)
     env = envpool.make(env_id, env_type="gymnasium", num_envs=num_envs, batch_size=num_envs, seed=int(seed))
-    handle, _recv, _send, step = env.xla()
+    handle, step = native_step(env)  # one compiled program for every pool of one shape (envpool_xla)
     return MiniGridPool(
         env=env,
         env_id=env_id,
