@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import json
 import math
 from pathlib import Path
 
@@ -30,6 +31,7 @@ import numpy as np
 
 from farc_jax import shift
 from farc_jax.commands import shift as shift_cmd
+from farc_jax.config import TrainConfig, from_dict
 from farc_jax.report.stats import aggregates, probability_of_improvement
 
 TARGETS = ("A's module forgetting <= 1.10", "routed forgetting < RND's", "routing accuracy >= 0.9 early in A2",
@@ -139,8 +141,15 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--window", type=int, default=100_000, help="steps after a switch that count as its start")
     ap.add_argument("--reps", type=int, default=2000, help="bootstrap replicates")
     ap.add_argument("--out", default="", help="write OUT.md and OUT.csv")
+    ap.add_argument("--config", default="", help="a run's config.json whose schedule the curves follow (default: "
+                    "`farc shift`'s MiniGrid schedule)")
     args = ap.parse_args(argv)
-    cfg = shift_cmd.run_config(shift_cmd.resolved(shift_cmd.ShiftArgs(methods=("far",))), "far", None)
+    if args.config:
+        raw = json.loads(Path(args.config).read_text())
+        raw.pop("preset", None)
+        cfg = from_dict(TrainConfig, raw)
+    else:
+        cfg = shift_cmd.run_config(shift_cmd.resolved(shift_cmd.ShiftArgs(methods=("far",))), "far", None)
     phases = shift.schedule(cfg)
     configs = []
     for item in args.configs:

@@ -234,6 +234,10 @@ class FARConfig:
     1 (the paper) the unit phi of the current observation alone; k > 1 the unit running mean of the
     env's recent unit features at rate 1/k, carried across rollouts (`far.window_queries`): one
     frame is a noisy address of a regime, k frames of it much less (docs/shift.md, "Keys")."""
+    gate_features: Literal["query", "observation"] = "query"
+    """What the cosine gate (cos_skip) compares with the keys when `query_window` > 1: the env's
+    query, as recall does, or the current observation's unit phi alone (a window query lags a
+    switch by about `query_window` steps, and meanwhile still matches the old module's key)."""
     storage_dtype: Literal["float32", "bfloat16"] = "float32"
     """LTM storage of the modules' params and Adam moments. bfloat16 halves the LTM (800 full-size
     modules: 10.6 GB instead of 21.2 GB); modules are trained in float32 and written back with
@@ -346,6 +350,8 @@ class TrainConfig:
                f"far.key_mode must be 'entry' or 'centroid', got {self.far.key_mode!r}.")
         _check(self.far.key_stats in ("running", "frozen"),
                f"far.key_stats must be 'running' or 'frozen', got {self.far.key_stats!r}.")
+        _check(self.far.gate_features in ("query", "observation"),
+               f"far.gate_features must be 'query' or 'observation', got {self.far.gate_features!r}.")
         _check(self.method in METHODS, f"method must be one of {', '.join(METHODS)}, got {self.method!r}.")
         _check(self.env.suite in ("atari", "minigrid"), f"env.suite must be atari or minigrid, got {self.env.suite!r}.")
         if self.env.suite == "minigrid":

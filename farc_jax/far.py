@@ -120,8 +120,10 @@ def decide(
     4. otherwise fragment if the env's surprisals are still fresh (no event earlier in this call),
        its module has >= warmup samples and std >= min_std, best < cos_skip, and the test fires
        against the module's statistics as they stood before step t;
+       The cosine gate compares the query, or with `gate_features` observation (and a window) the
+       unit phi of the current observation alone;
     4b. `held_fire` join: a tested env whose test fired but was held by the cosine gate (best >=
-       cos_skip) joins the best key's slot if it is not the env's own (a JOIN event);
+       cos_skip) joins the slot of the key that held it if it is not the env's own (a JOIN event);
     5. fragmenting envs get `ltm.allocate_lru` slots in env order; protected are the envs' slots
        before the step, the call's start slots, this step's recall and join targets and every slot
        allocated earlier in this call; an env left without a slot does not fragment;
@@ -148,7 +150,7 @@ def decide(
         join=jnp.asarray(cfg.held_fire == "join"),
         centroid=jnp.asarray(cfg.key_mode == "centroid"),
     )
-    return _decide(spec, limits, ltm, state, surprisal, phi, rng, cfg.query_window)
+    return _decide(spec, limits, ltm, state, surprisal, phi, rng, cfg.query_window, cfg.gate_features == "observation")
 
 
 @struct.dataclass
@@ -167,8 +169,9 @@ class _Limits:
     centroid: jax.Array
 
 
-@functools.partial(jax.jit, static_argnums=(0, 7))
-def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal, phi, rng, window: int = 1):
+@functools.partial(jax.jit, static_argnums=(0, 7, 8))
+def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal, phi, rng, window: int = 1,
+            gate_obs: bool = False):
     T, N = surprisal.shape
     C = ltm.capacity
     start = state.slot.astype(jnp.int32)
@@ -185,19 +188,30 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
         q_all, query = window_queries(u_all, q0, window)
     else:
         q_all = u_all
-    sim0 = jnp.einsum("tnf,cf->tnc", q_all, ltm.key, precision=_HIGHEST)
-    sim0 = jnp.where(ltm.key_valid[None, None, :], sim0, -jnp.inf)
+    def similarities(x):
+        sim = jnp.einsum("tnf,cf->tnc", x, ltm.key, precision=_HIGHEST)
+        return jnp.where(ltm.key_valid[None, None, :], sim, -jnp.inf)
+
+    gate_apart = gate_obs and window > 1  # the gate compares the observation, recall the query
+    sim0 = similarities(q_all)
+    xs = (surprisal, q_all, sim0) + ((u_all, similarities(u_all)) if gate_apart else ())
     view = ltm.replace(params=None, opt_state=None)
 
     def step(carry, xs):
         meta, slot, events, fresh, alloc_prot, frag_slot, new_key, new_parent, new_created = carry
-        s, u, sim_t = xs
+        s, u, sim_t = xs[:3]
         s = s.astype(jnp.float32)
-        sim = jnp.where(alloc_prot[None, :], -jnp.inf, sim_t)
-        sim_new = jnp.dot(u, new_key.T, precision=_HIGHEST)  # [N envs, N buffer rows]
-        sim = sim.at[:, frag_slot].set(sim_new, mode="drop")
-        best = jnp.max(sim, axis=-1)
-        best_slot = jnp.where(jnp.isfinite(best), jnp.argmax(sim, axis=-1), C).astype(jnp.int32)
+
+        def best_of(x, sim_x):
+            """Best similarity of x [N, F] to the keys as they stand at this step, and its slot."""
+            sim = jnp.where(alloc_prot[None, :], -jnp.inf, sim_x)
+            sim_new = jnp.dot(x, new_key.T, precision=_HIGHEST)  # [N envs, N buffer rows]
+            sim = sim.at[:, frag_slot].set(sim_new, mode="drop")
+            b = jnp.max(sim, axis=-1)
+            return b, jnp.where(jnp.isfinite(b), jnp.argmax(sim, axis=-1), C).astype(jnp.int32)
+
+        best, best_slot = best_of(u, sim_t)
+        gate_best, gate_slot = best_of(*xs[3:]) if gate_apart else (best, best_slot)
         can = (cfg.cap == 0) | (events < cfg.cap)
         recall = can & (best >= cfg.psi) & (best_slot != slot)
 
@@ -207,15 +221,16 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
         z = (s - mu_k) / jnp.maximum(std_k, 1e-30)
         fires = jnp.where(cfg.zscore, z >= cfg.rho, s >= cfg.rho * mu_k)
         tested = can & ~recall & fresh & (n_k >= cfg.warmup) & (std_k >= cfg.min_std)
-        cos_blocked = best >= cfg.cos_skip
+        cos_blocked = gate_best >= cfg.cos_skip
         want = tested & ~cos_blocked & fires
-        join = cfg.join & tested & cos_blocked & fires & (best_slot != slot) & (best_slot < C)
-        moves = recall | join  # to the best key's slot
+        join = cfg.join & tested & cos_blocked & fires & (gate_slot != slot) & (gate_slot < C)
+        moves = recall | join
+        target = jnp.where(recall, best_slot, gate_slot)  # the slot a recall or a join moves to
         gate = jnp.where(tested, TESTED + COS_BLOCKED * cos_blocked + FIRES * fires, 0).astype(jnp.int8)
         stat = jnp.where(tested, jnp.where(cfg.zscore, z, s / jnp.maximum(mu_k, 1e-30)), -jnp.inf)
 
         def allocate(_):
-            protected = start_prot | alloc_prot | _onehot_mask(C, slot) | _onehot_mask(C, jnp.where(moves, best_slot, C))
+            protected = start_prot | alloc_prot | _onehot_mask(C, slot) | _onehot_mask(C, jnp.where(moves, target, C))
             return ltm_lib.allocate_lru(view.replace(last_used=meta["last_used"]), want, protected)
 
         none = (jnp.full((N,), C, jnp.int32), jnp.zeros((N,), bool))
@@ -252,7 +267,7 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
         new_parent = jnp.where(frag, slot, new_parent)
         new_created = jnp.where(frag, clock, new_created)
 
-        after = jnp.where(moves, best_slot, jnp.where(frag, new_slot, slot)).astype(jnp.int32)
+        after = jnp.where(moves, target, jnp.where(frag, new_slot, slot)).astype(jnp.int32)
         stamp = jnp.full((N,), clock, jnp.int32)
         meta["last_used"] = meta["last_used"].at[slot].set(stamp).at[after].set(stamp)
         meta["clock"] = clock + 1
@@ -270,7 +285,7 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
     carry0 = (meta0, start, events0, jnp.ones((N,), bool), jnp.zeros((C,), bool), jnp.full((N,), C, jnp.int32),
               jnp.zeros((N, F), jnp.float32), minus1, minus1)
     (meta, slot, events, _, _, frag_slot, new_key, new_parent, new_created), (event, src, dst, scored, gate, stat) = jax.lax.scan(
-        step, carry0, (surprisal, q_all, sim0)
+        step, carry0, xs
     )
     put = lambda x, v: x.at[frag_slot].set(v, mode="drop")  # noqa: E731
     ltm = ltm.replace(

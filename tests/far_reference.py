@@ -114,9 +114,12 @@ def decide(cfg, ltm: RefLTM, slots: list[int], events: list[int], surprisal, phi
     in the unit phi of the samples it owns (the env's slot after each step) and, with `cfg.key_mode`
     centroid, its unit vector becomes the key. `cfg.query_window` k > 1: what is compared with the
     keys, and a new module's key, is the unit of the env's running query q <- (1 - 1/k) q + unit
-    phi / k; `queries` [N] holds each env's q (zeros if None) and is updated in place.
+    phi / k; `queries` [N] holds each env's q (zeros if None) and is updated in place; with
+    `cfg.gate_features` observation the cosine gate (and a join's target) uses the observation's
+    own features instead.
     """
     window = getattr(cfg, "query_window", 1)
+    gate_obs = window > 1 and getattr(cfg, "gate_features", "query") == "observation"
     if queries is None:
         queries = [np.zeros(len(phi[0][0])) for _ in slots]
     join_mode = getattr(cfg, "held_fire", "skip") == "join"
@@ -144,14 +147,19 @@ def decide(cfg, ltm: RefLTM, slots: list[int], events: list[int], surprisal, phi
                 query.append(_unit(queries[n]))
             else:
                 query.append(_unit(phi[t][n]))
+        gate_slot = [-1] * N
         for n in range(N):
             best, bslot, gap = best_key(ltm, query[n])
+            gbest, gslot, ggap = best_key(ltm, phi[t][n]) if gate_obs else (best, bslot, gap)
+            gate_slot[n] = gslot
             best_slot[n] = bslot
             can = cap == 0 or events[n] < cap
             if not can:
                 continue
             if bslot >= 0:
                 margin = min(margin, abs(best - cfg.psi), abs(best - cfg.cos_skip), gap)
+            if gslot >= 0:
+                margin = min(margin, abs(gbest - cfg.cos_skip), ggap)
             if best >= cfg.psi and bslot != slots[n]:
                 recall[n] = True
                 continue
@@ -167,7 +175,7 @@ def decide(cfg, ltm: RefLTM, slots: list[int], events: list[int], surprisal, phi
                 continue
             # Tested: the cosine gate and the test, each recorded (gate bits 1 tested, 2 cosine
             # gate blocks, 4 fires); a fragmentation wants the test to fire and the gate to pass.
-            blocked = best >= cfg.cos_skip
+            blocked = gbest >= cfg.cos_skip
             if cfg.test == "ratio":
                 lhs, rhs = s[n], cfg.rho * mod.mean
                 stat[n] = s[n] / max(mod.mean, 1e-30)
@@ -178,9 +186,10 @@ def decide(cfg, ltm: RefLTM, slots: list[int], events: list[int], surprisal, phi
             fires = lhs >= rhs
             gate[n] = 1 + 2 * blocked + 4 * fires
             want[n] = fires and not blocked
-            join[n] = join_mode and fires and blocked and bslot != slots[n]
+            join[n] = join_mode and fires and blocked and gslot != slots[n]
 
-        protected = set(start) | allocated | set(slots) | {best_slot[n] for n in range(N) if recall[n] or join[n]}
+        protected = (set(start) | allocated | set(slots) | {best_slot[n] for n in range(N) if recall[n]}
+                     | {gate_slot[n] for n in range(N) if join[n]})
         new, frag = allocate_lru([ltm.slots[c].last_used for c in range(ltm.capacity)], want, protected)
         has_event = [recall[n] or join[n] or frag[n] for n in range(N)]
         contributes = [fresh[n] and not has_event[n] for n in range(N)]
@@ -202,8 +211,10 @@ def decide(cfg, ltm: RefLTM, slots: list[int], events: list[int], surprisal, phi
 
         after = list(slots)
         for n in range(N):
-            if recall[n] or join[n]:
+            if recall[n]:
                 after[n] = best_slot[n]
+            elif join[n]:
+                after[n] = gate_slot[n]
             elif frag[n]:
                 d = new[n]
                 ltm.slots[d] = Slot(

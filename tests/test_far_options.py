@@ -23,6 +23,7 @@ OPTIONS = [
     dict(key_mode="centroid"),
     dict(query_window=4),
     dict(held_fire="join", key_mode="centroid", query_window=8),
+    dict(held_fire="join", key_mode="centroid", query_window=8, gate_features="observation"),
 ]
 """Each option alone and all three (frozen key statistics change only the features decide is
 given: `test_frozen_keys_do_not_move_with_the_running_statistics`)."""
@@ -183,6 +184,7 @@ def test_window_queries_are_the_running_mean_of_unit_features():
     ("key_mode", "median", "far.key_mode must be 'entry' or 'centroid', got 'median'"),
     ("key_stats", "moving", "far.key_stats must be 'running' or 'frozen', got 'moving'"),
     ("query_window", 0, "far.query_window must be at least 1, got 0"),
+    ("gate_features", "both", "far.gate_features must be 'query' or 'observation', got 'both'"),
 ])
 def test_bad_option_values_are_refused_in_one_sentence(field, value, message):
     from farc_jax.config import ConfigError

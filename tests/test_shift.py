@@ -288,3 +288,29 @@ def test_floor_colour_paints_every_room_floor_one_colour():
     np.testing.assert_array_equal(blue.pos, plain.pos)
     with pytest.raises(ConfigError, match="floor_colour must be one of"):
         replace(preset("minigrid-test"), env=replace(preset("minigrid-test").env, floor_colour="pink")).validate()
+
+
+def test_the_options_table_recomputes_each_configurations_summary_from_its_curves(shift_out, tmp_path):
+    """experiments/shift_options.py on the command's own curves: the same per-seed numbers as
+    summary.csv, P(forgetting < RND's) from them, and the targets column."""
+    import csv
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "experiments" / "shift_options.py"
+    spec = importlib.util.spec_from_file_location("shift_options", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    curves = shift_out / "curves.csv"
+    rows = mod.main([f"rnd={curves}:rnd", f"far={curves}:far", "--window", "64", "--reps", "50",
+                     "--config", str(shift_out / "runs" / "far" / "config.json"), "--out", str(tmp_path / "options")])
+    with open(shift_out / "summary.csv") as f:
+        want = {r["label"]: r for r in csv.DictReader(f)}
+    got = {r["config"]: r for r in rows}
+    for label in ("rnd", "far"):
+        assert got[label]["forgetting"] == pytest.approx(float(want[label]["forgetting"]))  # one seed: the IQM is it
+    assert got["far"]["forgetting_saved"] == pytest.approx(float(want["far"]["forgetting_saved"]))
+    assert got["far"]["route_acc_early"] == pytest.approx(float(want["far"]["route_acc_early"]))
+    assert got["far"]["p_below_rnd"] == (float(want["far"]["forgetting"]) < float(want["rnd"]["forgetting"]))
+    assert got["far"]["targets"] and got["rnd"]["targets"] == ""
+    assert (tmp_path / "options.md").read_text().count("| far |") == 1
