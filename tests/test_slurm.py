@@ -91,7 +91,8 @@ name = "c"
 games = ["Pong", "Breakout"]
 methods = ["ppo"]
 [overrides]
-total_frames = 19200         # 150 calls
+total_frames = 61440         # 480 calls: with a warm compile cache a resumed run makes about 4
+                             # calls a second, and the cut at call 16 must land before it ends
 log_every = 1
 checkpoint_every = 16
 [slurm]
