@@ -64,6 +64,9 @@ class MetricAccumulator:
                 "episodic_return": _finite(m["score_sum"][s] / eps) if eps > 0 else None,
                 "episode_length": _finite(m["length"][s] / eps) if eps > 0 else None,
                 "episodes": int(eps),
+                **({"rooms_reached": _finite(m["rooms_sum"][s] / eps) if eps > 0 else None,
+                    "cells_visited": _finite(m["cells_sum"][s] / eps) if eps > 0 else None}
+                   if np.isfinite(m["rooms_sum"][s]) else {}),
                 "intrinsic_reward": _finite(m["intrinsic_reward"][s]),
                 "intrinsic_error": _finite(m["intrinsic_error"][s]),
                 "first_obs_intrinsic": _finite(m["first_int"][s] / firsts) if firsts > 0 else None,

@@ -99,6 +99,8 @@ class Transition(NamedTuple):
     game_score: jax.Array
     game_length: jax.Array
     next_game_start: jax.Array
+    game_rooms: jax.Array | None = None
+    game_cells: jax.Array | None = None
 
 
 # --------------------------------------------------------------------------------------------
@@ -118,6 +120,8 @@ class Metrics:
     episodes: jax.Array = _metric("sum", "games finished")
     score_sum: jax.Array = _metric("sum", "their unclipped scores, summed")
     length: jax.Array = _metric("sum", "their agent steps, summed")
+    rooms_sum: jax.Array = _metric("sum", "rooms their episodes reached, summed (JAX MultiRoom only)")
+    cells_sum: jax.Array = _metric("sum", "distinct cells their episodes visited, summed (JAX MultiRoom only)")
     first_int: jax.Array = _metric("sum", "intrinsic reward of the first observations of new games, summed")
     first_count: jax.Array = _metric("sum", "how many such first observations")
     intrinsic_reward: jax.Array = _metric("mean", "normalized intrinsic reward")
@@ -206,6 +210,8 @@ def episode_metrics(traj: Transition, scored: curiosity.Scored, intrinsic: bool)
         "first_count": jnp.sum(first_mask),
         "extrinsic_reward": jnp.mean(traj.reward),
     }
+    if traj.game_rooms is not None:  # the exploration frontier of suites with rooms
+        out |= {"rooms_sum": jnp.sum(traj.game_rooms), "cells_sum": jnp.sum(traj.game_cells)}
     if intrinsic:
         out |= {"first_int": jnp.sum(scored.reward * first_mask), "intrinsic_reward": jnp.mean(scored.reward),
                 "intrinsic_error": jnp.mean(scored.error)}
@@ -350,6 +356,8 @@ class Trainer:
                 game_score=ps(out.game_score),
                 game_length=ps(out.game_length),
                 next_game_start=ps(out.next_game_start),
+                game_rooms=None if out.game_rooms is None else ps(out.game_rooms),
+                game_cells=None if out.game_cells is None else ps(out.game_cells),
             )
             agent = agent.replace(carry=carry, rng=rngs[:, 0])
             return (agent, env, handle), tr

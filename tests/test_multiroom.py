@@ -137,3 +137,37 @@ def test_unknown_id_and_bad_bank():
         mr.check_env("MiniGrid-Empty-5x5-v0")
     with pytest.raises(ConfigError, match="at least one level"):
         mr.make_bank("MiniGrid-MultiRoom-N2-S4-v0", 0, 0)
+
+
+def test_frontier_counts_rooms_and_cells_as_minigrids_rooms_give_them():
+    """Each finished episode's rooms reached and distinct cells visited, from the pool's jitted step,
+    against a hand count over the agent's positions, with the rooms read from the `minigrid` package's
+    own level (its `rooms` rectangles), not from the bank's room map."""
+    env_id = "MiniGrid-MultiRoom-N4-S5-v0"
+    pool = mr.make_pool(env_id, 4, seed=3, num_levels=6)
+    ref = mr.minigrid_env(env_id)
+    handle, carry = pool.reset()
+    step = jax.jit(pool.step)
+    rng = np.random.default_rng(0)
+    seen = [[tuple(np.asarray(handle.pos[e]))] for e in range(4)]
+    level = [int(np.flatnonzero((pool.bank.cells == np.asarray(handle.cells[e])).all((1, 2, 3)))[0]) for e in range(4)]
+    ended, most_rooms = 0, 0
+    for _ in range(600):
+        handle, carry, out = step(handle, carry, jnp.asarray(rng.choice(7, size=4, p=ACTION_P)))
+        pos, valid = np.asarray(handle.pos), np.asarray(out.valid)
+        for e in range(4):
+            if not valid[e]:  # envpool's reset step: a new level
+                assert float(out.game_rooms[e]) == 0 and float(out.game_cells[e]) == 0
+                seen[e] = [tuple(pos[e])]
+                level[e] = int(np.flatnonzero((pool.bank.cells == np.asarray(handle.cells[e])).all((1, 2, 3)))[0])
+                continue
+            seen[e].append(tuple(pos[e]))
+            if bool(out.game_over[e]):
+                ref.reset(seed=int(pool.bank.seeds[level[e]]))
+                inside = lambda p, r: r.top[0] < p[0] < r.top[0] + r.size[0] - 1 and r.top[1] < p[1] < r.top[1] + r.size[1] - 1  # noqa: E731
+                rooms = {k for p in seen[e] for k, r in enumerate(ref.rooms) if inside(p, r)}
+                assert float(out.game_rooms[e]) == len(rooms) and float(out.game_cells[e]) == len(set(seen[e]))
+                ended, most_rooms = ended + 1, max(most_rooms, len(rooms))
+            else:
+                assert float(out.game_rooms[e]) == 0 and float(out.game_cells[e]) == 0
+    assert ended >= 8 and most_rooms >= 2  # episodes ended, and some crossed a door

@@ -66,6 +66,7 @@ def test_resume_after_a_crash_continues_the_run(tmp_path, monkeypatch, capsys):
     assert (a / "done.json").exists()
     rows_a = _rows(a / "metrics.jsonl")
     assert [r["iteration"] for r in rows_a] == [1, 2, 3, 4]
+    assert not any("rooms_reached" in r or "cells_visited" in r for r in rows_a)  # Atari has no rooms
     assert json.loads((a / "config.json").read_text())["preset"] == "test"
     assert any((a / "tb").iterdir())  # TensorBoard event file
 

@@ -3,6 +3,7 @@ resume across a switch, the probe's raw error against a NumPy recomputation unde
 statistics, FAR's routing on a probe set against tests/far_reference.py, the command end to end at
 tiny scale, and bad phase specs."""
 
+import csv
 import json
 
 import jax
@@ -150,6 +151,8 @@ def test_command_writes_every_output_and_switches_on_the_step_count(shift_out):
         assert all("probe_A1_error" in r for r in rows if r["step"] >= 64)
         assert all("probe_B1_error" in r for r in rows if r["step"] >= 128)
         assert not any("probe_A1_error" in r for r in rows if r["step"] < 64)
+        # The frontier fields of the JAX MultiRoom (null: no episode ends in a phase's 16 steps per env).
+        assert all("rooms_reached" in r and "cells_visited" in r for r in rows)
         events = (run_dir / "events.log").read_text()
         assert "A1 -> B1" in events and "B1 -> A2" in events
         assert sorted(p.name for p in (run_dir / "probes").iterdir()) == ["A1.npz", "B1.npz"]
@@ -160,6 +163,34 @@ def test_command_writes_every_output_and_switches_on_the_step_count(shift_out):
     md = (shift_out / "summary.md").read_text()
     assert "| rnd | 1 |" in md and "| far | 1 |" in md and "recalls, start of A2" in md
     assert "P(FAR's forgetting < RND's) over seeds" in md and "far: **" in md and "(CI n/a: a run has one seed)" in md
+
+
+def test_the_summary_carries_the_frontier_and_its_regain(shift_out, tmp_path):
+    """The command's runs with a frontier written into their lines by hand (A1 climbs to 3 rooms,
+    B1 and A2 start low): per-phase means, A1's final level and A2's regain steps, in summary.csv
+    and summary.md."""
+    runs = shift_cmd.collect(shift_out)
+    for info in runs.values():
+        for r in info["metrics"]:
+            r["rooms_reached"] = {32: 1.0, 64: 3.0, 96: 1.0, 128: 2.0, 160: 2.0, 192: 5.0}[r["step"]]
+            r["cells_visited"] = 4.0 * r["rooms_reached"]
+    rows, per_seed = shift_cmd.summarize(runs, window=64, reps=200)
+    for s in per_seed:
+        assert s["rooms_reached_A1"] == 2.0 and s["rooms_reached_B1"] == 1.5 and s["final_rooms_reached_A1"] == 3.0
+        # A2's lines: 2 (3-line mean 2), then 5 (mean 3.5 >= 3) at step 192, 64 steps into A2.
+        assert s["rooms_reached_regain_steps"] == 64.0 and s["cells_visited_regain_steps"] == 64.0
+    assert rows[0]["rooms_reached_regain_steps"] == 64.0
+    md = shift_cmd.write_summary(tmp_path, rows, per_seed, "t").read_text()
+    assert "Exploration frontier, per episode" in md and "| rooms regain steps |" in md and "| 64 [n/a] | 64 |" in md
+
+
+def test_frontier_regain_by_hand():
+    phase = shift.Phase("A", "A2", start_call=10, end_call=20, steps_per_call=10, frames_per_step=1)  # steps 100-200
+    rows = [{"step": 100, "rooms_reached": 9.0}] + [{"step": 100 + 10 * i, "rooms_reached": v}
+                                                    for i, v in enumerate([1.0, None, 2.0, 4.0, 3.0], start=1)]
+    # 3-line means over the lines with episodes: 1, 1.5, 2.33, 3 (at step 150).
+    assert shift_cmd.regain_steps(rows, phase, 3.0, field="rooms_reached") == 50.0
+    assert np.isnan(shift_cmd.regain_steps(rows, phase, 3.5, field="rooms_reached"))
 
 
 def test_probability_that_far_forgets_less_than_rnd_by_hand():

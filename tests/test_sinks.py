@@ -91,3 +91,35 @@ def test_a_sink_that_fails_to_open_closes_the_ones_that_did(tmp_path, monkeypatc
     with pytest.raises(RuntimeError, match="W&B is down"):
         sinks.MetricLines(preset("test"), tmp_path, 5, 0, 32, 0.0, False, None, print)
     assert closed == ["jsonl"]
+
+
+def test_a_line_carries_the_frontier_of_the_episodes_that_ended_where_the_suite_measures_it():
+    """The frontier path: `StepOut.game_rooms/game_cells` in a rollout -> `episode_metrics` ->
+    `Metrics` summed over calls -> the line's per-episode means (Atari: no frontier fields)."""
+    import jax.numpy as jnp
+    import numpy as np
+
+    from farc_jax import trainer
+
+    cfg = replace(preset("test"), num_seeds=2)
+    z = np.zeros((3, 2), np.float32)
+    over = np.array([[1, 0], [0, 0], [1, 1]], bool)  # [T, N] of one seed: three episodes end
+    rooms, cells = np.where(over, [[2.0, 0], [0, 0], [1.0, 3.0]], 0.0), np.where(over, [[9.0, 0], [0, 0], [4.0, 11.0]], 0.0)
+    f = lambda a: jnp.asarray(a)  # noqa: E731
+    base = dict(obs=f(z), first=f(z.astype(bool)), action=f(z.astype(np.int32)), logp=f(z), v_ext=f(z), v_int=f(z),
+                reward=f(z), done=f(over), terminated=f(over), valid=f(~z.astype(bool)), game_over=f(over),
+                game_score=f(z), game_length=f(z.astype(np.int32)), next_game_start=f(z.astype(bool)))
+    with_rooms = trainer.episode_metrics(trainer.Transition(**base, game_rooms=f(rooms), game_cells=f(cells)), None, False)
+    without = trainer.episode_metrics(trainer.Transition(**base), None, False)
+    assert "rooms_sum" not in without and float(with_rooms["rooms_sum"]) == 6.0 and float(with_rooms["cells_sum"]) == 24.0
+    for got, want in ((with_rooms, (6.0 / 3, 24.0 / 3)), (without, None)):
+        acc = sinks.MetricAccumulator()
+        for _ in range(2):  # two calls, seed 1 with no episode
+            per_seed = {k: jnp.stack([v, 0.0 * v]) for k, v in got.items()}
+            acc.add(trainer.Metrics.make(**{k: per_seed.get(k, jnp.full(2, jnp.nan)) for k in trainer.Metrics.names()}))
+        r0, r1 = acc.rows(cfg, iteration=2, steps_per_iter=6, sps=1.0, elapsed=1.0)
+        if want is None:
+            assert "rooms_reached" not in r0 and "cells_visited" not in r0
+        else:
+            assert (r0["rooms_reached"], r0["cells_visited"]) == pytest.approx(want)
+            assert r1["rooms_reached"] is None and r1["cells_visited"] is None  # no episode ended

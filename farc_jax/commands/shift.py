@@ -189,18 +189,20 @@ def return_phase(phases: list[shift.Phase]) -> tuple[shift.Phase, shift.Phase, s
     return None
 
 
-def regain_steps(rows: list[dict], phase: shift.Phase, target: float, smooth: int = 3) -> float:
-    """Steps into `phase` until the mean return of the last `smooth` lines with episodes reaches
-    `target` (NaN if it never does; 0 when `target` is not positive: nothing to regain)."""
+def regain_steps(rows: list[dict], phase: shift.Phase, target: float, smooth: int = 3,
+                 field: str = "episodic_return") -> float:
+    """Steps into `phase` until the mean `field` (the return, or a frontier measure) of the last
+    `smooth` lines with episodes reaches `target` (NaN if it never does; 0 when `target` is not
+    positive: nothing to regain)."""
     if not math.isfinite(target):
         return math.nan
     if target <= 0:
         return 0.0
     seen = []
     for r in sorted((r for r in rows if phase.start_step < r["step"] <= phase.end_step), key=lambda r: r["step"]):
-        if r.get("episodic_return") is None:
+        if r.get(field) is None:
             continue
-        seen.append(r["episodic_return"])
+        seen.append(r[field])
         if np.mean(seen[-smooth:]) >= target:
             return float(r["step"] - phase.start_step)
     return math.nan
@@ -214,11 +216,18 @@ def seed_summary(rows: list[dict], phases: list[shift.Phase], method: str, windo
         out[f"return_{p.label}"] = _mean(r["episodic_return"] for r in rs)
         tail = rs[-max(1, math.ceil(TAIL * len(rs))):] if rs else []
         out[f"final_return_{p.label}"] = _mean(r["episodic_return"] for r in tail)
+        for k in FRONTIER:  # the same over the lines with a frontier (episodes ended)
+            fs = [r[k] for r in rows if p.start_step < r["step"] <= p.end_step and r.get(k) is not None]
+            if fs:
+                out[f"{k}_{p.label}"] = _mean(fs)
+                out[f"final_{k}_{p.label}"] = _mean(fs[-max(1, math.ceil(TAIL * len(fs))):])
     ret = return_phase(phases)
     if ret is None:
         return out
     back, first, between = ret
     out["regain_steps"] = regain_steps(rows, back, out[f"final_return_{first.label}"])
+    for k in (k for k in FRONTIER if f"final_{k}_{first.label}" in out):
+        out[f"{k}_regain_steps"] = regain_steps(rows, back, out[f"final_{k}_{first.label}"], field=k)
     before = [r for r in rows if first.end_step - window < r["step"] <= first.end_step]
     after = [r for r in rows if back.start_step < r["step"] <= back.start_step + window]
     out["spike"] = _ratio(_mean(r.get("intrinsic_reward") for r in after) or None,
@@ -290,6 +299,17 @@ ROUTING_FIELDS = tuple(f"{k}_{when}" for k in ("route_acc", "route_key", "purity
 SUMMARY_STATS = ("forgetting", "reward_on_return", "spike", "regain_steps")
 """The per-seed numbers summarized as IQM with a bootstrap CI."""
 
+FRONTIER = ("rooms_reached", "cells_visited")
+"""The exploration frontier of a metrics line (the JAX MultiRoom's episodes: rooms reached,
+distinct cells visited), summarized like the return when the runs have it."""
+
+
+def frontier_stats(phases: list[shift.Phase]) -> tuple[str, ...]:
+    """The per-seed frontier numbers `summarize` gives an IQM and CI: per phase, the mean and the
+    final level (last 10% of lines), and the steps A2 needs to regain A1's final level."""
+    return tuple(f"{pre}{k}_{p.label}" for k in FRONTIER for pre in ("", "final_") for p in phases) + tuple(
+        f"{k}_regain_steps" for k in FRONTIER)
+
 
 def summarize(runs: dict, window: int, reps: int = 2000, seed: int = 0) -> tuple[list[dict], list[dict]]:
     """(one row per configuration, one row per configuration and seed)."""
@@ -308,7 +328,9 @@ def summarize(runs: dict, window: int, reps: int = 2000, seed: int = 0) -> tuple
         row = {"label": name, "method": info["method"], "rho": info["rho"], "seeds": len(seeds), "seed_ids": seeds,
                "phases": " ".join(f"{p.label}:{p.end_step - p.start_step}" for p in phases),
                "finished": info["finished"], "wall_s": None if info["wall_s"] is None else round(info["wall_s"])}
-        for k in SUMMARY_STATS + tuple(f"return_{p.label}" for p in phases) + tuple(f"final_return_{p.label}" for p in phases):
+        frontier = frontier_stats(phases) if any(k in g for g in got for k in frontier_stats(phases)) else ()
+        for k in (SUMMARY_STATS + tuple(f"return_{p.label}" for p in phases) + tuple(f"final_return_{p.label}" for p in phases)
+                  + frontier):
             vals = [g.get(k) for g in got]
             finite = [float(v) for v in vals if v is not None and math.isfinite(float(v))]
             est = aggregates({"env": finite}, ("iqm",), reps=reps, seed=seed)["iqm"]
@@ -433,9 +455,34 @@ def write_summary(out: Path, rows: list[dict], per_seed: list[dict], title: str)
                              f"{_seeds(r[f'fired_after_{lb}_per_seed'], 0)} | {_seeds(r[f'cos_blocked_after_{lb}_per_seed'], 0)} | "
                              f"{_seeds(r[f'stat_max_after_{lb}_per_seed'], 1)} | {_seeds(r[f'frags_after_{lb}_per_seed'], 0)} |")
         lines += routing_lines(far_rows, labels)
+    lines += frontier_lines(rows, labels)
     md = out / "summary.md"
     md.write_text("\n".join(lines) + "\n")
     return md
+
+
+def frontier_lines(rows: list[dict], labels: list[str]) -> list[str]:
+    """summary.md's frontier section (runs on the JAX MultiRoom): rooms reached and cells visited per
+    episode in each phase, A1's final level, and the steps A2 needs to regain it."""
+    rows = [r for r in rows if r.get("rooms_reached_regain_steps_per_seed") is not None]
+    if not rows or len(labels) < 3:
+        return []
+    first = labels[0]
+    lines = ["", "Exploration frontier, per episode: rooms reached (rooms whose inside the agent stood in, the start "
+             "room included) and distinct cells visited, the mean over each phase, and A1's final level (its last "
+             f"{TAIL:.0%} of lines); regain: steps of A2 until the 3-line mean reaches {first}'s final level (– : "
+             "never). IQM over seeds [95% bootstrap CI], then per seed.", "",
+             "| run | " + " | ".join(f"rooms {lb}" for lb in labels) + f" | final rooms {first} | rooms regain steps | "
+             "per seed | " + " | ".join(f"cells {lb}" for lb in labels) + f" | final cells {first} | cells regain steps | "
+             "per seed |", "|---|" + "---|" * (2 * len(labels) + 6)]
+    for r in rows:
+        ci = lambda k, d=2: _with_ci(r[k], r[k + "_ci"], d)  # noqa: E731
+        parts = [r["label"]]
+        for k in FRONTIER:
+            parts += [ci(f"{k}_{lb}") for lb in labels] + [ci(f"final_{k}_{first}"), ci(f"{k}_regain_steps", 0),
+                                                           _seeds(r[f"{k}_regain_steps_per_seed"], 0)]
+        lines.append("| " + " | ".join(parts) + " |")
+    return lines
 
 
 def routing_lines(far_rows: list[dict], labels: list[str]) -> list[str]:

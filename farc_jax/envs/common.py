@@ -68,13 +68,23 @@ class StepOut:
     """[E] int32: agent steps of the game that ended (0 where `game_over` is False)."""
     next_game_start: jax.Array
     """[E] bool: the next observation is the first one of a new game."""
+    game_rooms: jax.Array | None = None
+    """[E] float32: rooms the game that ended reached (0 where `game_over` is False); None in suites
+    without rooms (only the JAX MultiRoom measures this exploration frontier)."""
+    game_cells: jax.Array | None = None
+    """[E] float32: distinct cells the agent stood on in the game that ended (0 where `game_over` is
+    False); None in suites without a grid."""
 
 
-def step_out(carry: EnvCarry, obs, reward, terminated, truncated, elapsed) -> tuple[EnvCarry, StepOut]:
+def step_out(carry: EnvCarry, obs, reward, terminated, truncated, elapsed, frontier=None) -> tuple[EnvCarry, StepOut]:
     """Carry and step output of a suite without lives (a MiniGrid episode is a game), given the env's
     (obs, reward, terminated, truncated, elapsed steps) of a step that followed envpool's convention:
-    after a step that ends an episode, the next call is a reset step (`carry.reset_step`)."""
+    after a step that ends an episode, the next call is a reset step (`carry.reset_step`).
+    `frontier`: the running (rooms reached, distinct cells visited) [E] of each env's episode,
+    reported when it ends (`StepOut.game_rooms`, `game_cells`)."""
     done = jnp.logical_or(terminated, truncated)
+    ended = (lambda v: jnp.where(done, v.astype(jnp.float32), 0.0))
+    rooms, cells = (None, None) if frontier is None else (ended(frontier[0]), ended(frontier[1]))
     score = carry.score + reward
     out = StepOut(
         obs=obs,
@@ -86,6 +96,8 @@ def step_out(carry: EnvCarry, obs, reward, terminated, truncated, elapsed) -> tu
         game_score=jnp.where(done, score, 0.0),
         game_length=jnp.where(done, elapsed.astype(jnp.int32), 0),
         next_game_start=carry.reset_step,
+        game_rooms=rooms,
+        game_cells=cells,
     )
     new = EnvCarry(
         obs=obs,

@@ -18,6 +18,10 @@ tests/test_multiroom.py):
   with `floor_colour`, every room's floor in that one colour (the appearance shift of `farc shift`);
 * reward 1 - 0.9 t / max_steps on entering the goal at step t (t = 1 on the first step), which ends
   the episode; truncation at t = max_steps (20 x rooms: 40 for N2-S4, 120 for N4-S5 and N6);
+* exploration frontier (not MiniGrid's; `farc shift` reports it): each episode's rooms reached
+  (rooms whose inside the agent stood in, the start room included; MultiRoom's rooms form a chain, so
+  this is how far along it got) and distinct cells the agent stood on, reported when it ends
+  (`StepOut.game_rooms`, `game_cells`);
 * observation: the 7 x 7 x 3 egocentric view (agent at column 3 of the last row, looking up the
   view), cells behind walls and closed doors hidden by MiniGrid's `process_vis` (encoded 0), the
   agent's own cell shown empty, cells outside the grid shown as walls.
@@ -70,7 +74,9 @@ def check_env(env_id: str) -> None:
 class LevelBank:
     """Levels of MiniGrid's MultiRoom generator: `cells` [L, 25, 25, 3] uint8 (object, colour, state
     as MiniGrid encodes the full grid, empty cells (1, 0, 0)), `pos` [L, 2] int32 (x, y) and `dir`
-    [L] int32 of the agent; level k is `gym.make(env_id).reset(seed=seeds[k])`."""
+    [L] int32 of the agent, `rooms` [L, 25, 25] int8 (the index of the room whose inside a cell is,
+    in MiniGrid's order from the start room to the goal's; -1 on walls, doors and outside); level k
+    is `gym.make(env_id).reset(seed=seeds[k])`."""
 
     env_id: str
     cells: np.ndarray
@@ -78,6 +84,7 @@ class LevelBank:
     dir: np.ndarray
     max_steps: int
     seeds: np.ndarray
+    rooms: np.ndarray
     room_colours: bool = False
     floor_colour: str = ""
 
@@ -112,6 +119,16 @@ def paint_rooms(env, colour: str | None = None) -> None:
                     env.grid.set(x, y, Floor(colour_k))
 
 
+def room_map(env) -> np.ndarray:
+    """[W, H] int8: the index of the room of a freshly generated MultiRoom `env` whose inside each
+    cell is (-1 on walls, doors and outside any room)."""
+    out = np.full((env.width, env.height), -1, np.int8)
+    for k, room in enumerate(env.rooms):
+        (x0, y0), (w, h) = room.top, room.size
+        out[x0 + 1 : x0 + w - 1, y0 + 1 : y0 + h - 1] = k
+    return out
+
+
 def make_bank(env_id: str, num_levels: int, seed: int, room_colours: bool = False, floor_colour: str = "") -> LevelBank:
     """Run MiniGrid's generator `num_levels` times (host; about 1 ms per N6 level), with each room's
     floor painted in its own colour if `room_colours`, or every floor in `floor_colour` (`paint_rooms`).
@@ -125,6 +142,7 @@ def make_bank(env_id: str, num_levels: int, seed: int, room_colours: bool = Fals
     cells = np.empty((num_levels, env.width, env.height, 3), np.uint8)
     pos = np.empty((num_levels, 2), np.int32)
     dirs = np.empty(num_levels, np.int32)
+    rooms = np.empty((num_levels, env.width, env.height), np.int8)
     for k, s in enumerate(seeds):
         env.reset(seed=int(s))
         if room_colours or floor_colour:
@@ -132,7 +150,8 @@ def make_bank(env_id: str, num_levels: int, seed: int, room_colours: bool = Fals
         cells[k] = env.grid.encode()
         pos[k] = env.agent_pos
         dirs[k] = env.agent_dir
-    return LevelBank(env_id, cells, pos, dirs, int(env.max_steps), seeds, bool(room_colours), floor_colour)
+        rooms[k] = room_map(env)
+    return LevelBank(env_id, cells, pos, dirs, int(env.max_steps), seeds, rooms, bool(room_colours), floor_colour)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -152,11 +171,20 @@ class GridState:
     """[E] int32: agent direction (0 right, 1 down, 2 left, 3 up)."""
     t: jax.Array
     """[E] int32: agent steps in the current episode."""
+    rooms: jax.Array
+    """[E, W, H] int8: the current levels' room maps (`LevelBank.rooms`)."""
+    visited: jax.Array
+    """[E, W, H] bool: the cells the agent stood on in this episode."""
+    n_cells: jax.Array
+    """[E] int32: how many (the episode's distinct cells visited)."""
+    room_bits: jax.Array
+    """[E] int32: bit k set once the agent stood inside room k in this episode."""
     key: jax.Array
     """PRNG key of the level draws."""
     bank_cells: jax.Array
     bank_pos: jax.Array
     bank_dir: jax.Array
+    bank_rooms: jax.Array
 
 
 def view_coords(pos, d):
@@ -250,7 +278,8 @@ class MultiRoomPool:
 
     def __post_init__(self):
         self._reset = jax.jit(partial(_reset_all, num_envs=self.num_envs))
-        self._bank = (jnp.asarray(self.bank.cells), jnp.asarray(self.bank.pos), jnp.asarray(self.bank.dir))
+        self._bank = (jnp.asarray(self.bank.cells), jnp.asarray(self.bank.pos), jnp.asarray(self.bank.dir),
+                      jnp.asarray(self.bank.rooms))
         self._resets = 0
 
     def reset(self) -> tuple[GridState, EnvCarry]:
@@ -265,37 +294,56 @@ class MultiRoomPool:
     def step(self, handle: GridState, carry: EnvCarry, actions: jax.Array):
         """One env step inside jit, with envpool's reset step after an episode ends."""
         s = handle
-        key, new_cells, new_pos, new_dir = _draw(s.key, s.bank_cells, s.bank_pos, s.bank_dir, self.num_envs)
+        key, new = _draw(s.key, s.bank_cells, s.bank_pos, s.bank_dir, s.bank_rooms, self.num_envs)
         cells, pos, d, t, reward, terminated, truncated = move(
             s.cells, s.pos, s.dir, s.t, actions.astype(jnp.int32), self.max_steps
         )
         r = carry.reset_step
-        cells = jnp.where(r[:, None, None, None], new_cells, cells)
-        pos = jnp.where(r[:, None], new_pos, pos)
-        d = jnp.where(r, new_dir, d)
+        cells = jnp.where(r[:, None, None, None], new["cells"], cells)
+        pos = jnp.where(r[:, None], new["pos"], pos)
+        d = jnp.where(r, new["dir"], d)
         t = jnp.where(r, 0, t)
         reward = jnp.where(r, 0.0, reward)
         terminated, truncated = terminated & ~r, truncated & ~r
+        rooms = jnp.where(r[:, None, None], new["rooms"], s.rooms)
+        visited, n_cells, room_bits = _visit(jnp.where(r[:, None, None], False, s.visited), jnp.where(r, 0, s.n_cells),
+                                             jnp.where(r, 0, s.room_bits), rooms, pos)
         obs = observe(cells, pos, d)
-        handle = s.replace(cells=cells, pos=pos, dir=d, t=t, key=key)
-        new, out = step_out(carry, obs, reward, terminated, truncated, t)
+        handle = s.replace(cells=cells, pos=pos, dir=d, t=t, rooms=rooms, visited=visited, n_cells=n_cells,
+                           room_bits=room_bits, key=key)
+        frontier = (jax.lax.population_count(room_bits), n_cells)
+        new, out = step_out(carry, obs, reward, terminated, truncated, t, frontier)
         return handle, new, out
 
     def close(self) -> None:
         """Nothing to release (the envs are arrays)."""
 
 
-def _draw(key, bank_cells, bank_pos, bank_dir, num_envs):
-    """A uniformly drawn bank level per env: (next key, cells, pos, dir)."""
+def _draw(key, bank_cells, bank_pos, bank_dir, bank_rooms, num_envs):
+    """A uniformly drawn bank level per env: (next key, its cells, pos, dir and room map)."""
     key, k = jax.random.split(key)
     idx = jax.random.randint(k, (num_envs,), 0, bank_dir.shape[0])
-    return key, bank_cells[idx], bank_pos[idx], bank_dir[idx]
+    return key, {"cells": bank_cells[idx], "pos": bank_pos[idx], "dir": bank_dir[idx], "rooms": bank_rooms[idx]}
 
 
-def _reset_all(key, bank_cells, bank_pos, bank_dir, num_envs):
-    key, cells, pos, d = _draw(key, bank_cells, bank_pos, bank_dir, num_envs)
-    state = GridState(cells=cells, pos=pos, dir=d, t=jnp.zeros(num_envs, jnp.int32), key=key,
-                      bank_cells=bank_cells, bank_pos=bank_pos, bank_dir=bank_dir)
+def _visit(visited, n_cells, room_bits, rooms, pos):
+    """The frontier after each env's agent stands on `pos`: (visited, distinct cells, room bits)."""
+    e = jnp.arange(pos.shape[0])
+    x, y = pos[:, 0], pos[:, 1]
+    n_cells = n_cells + (~visited[e, x, y]).astype(jnp.int32)
+    room = rooms[e, x, y].astype(jnp.int32)
+    room_bits = room_bits | jnp.where(room >= 0, jnp.left_shift(1, jnp.maximum(room, 0)), 0)
+    return visited.at[e, x, y].set(True), n_cells, room_bits
+
+
+def _reset_all(key, bank_cells, bank_pos, bank_dir, bank_rooms, num_envs):
+    key, new = _draw(key, bank_cells, bank_pos, bank_dir, bank_rooms, num_envs)
+    cells, pos, d, rooms = new["cells"], new["pos"], new["dir"], new["rooms"]
+    zero = jnp.zeros(num_envs, jnp.int32)
+    visited, n_cells, room_bits = _visit(jnp.zeros(rooms.shape, bool), zero, zero, rooms, pos)
+    state = GridState(cells=cells, pos=pos, dir=d, t=zero, rooms=rooms, visited=visited, n_cells=n_cells,
+                      room_bits=room_bits, key=key, bank_cells=bank_cells, bank_pos=bank_pos, bank_dir=bank_dir,
+                      bank_rooms=bank_rooms)
     return state, observe(cells, pos, d)
 
 
@@ -331,5 +379,6 @@ def oracle_return(bank: LevelBank, num_levels: int = 500) -> float:
 
 
 __all__ = ["GridState", "LevelBank", "MULTIROOM", "MultiRoomPool", "check_env", "level_state", "make_bank",
-           "make_pool", "minigrid_env", "move", "observe", "oracle_return", "paint_rooms", "view_coords",
+           "make_pool", "minigrid_env", "move", "observe", "oracle_return", "paint_rooms", "room_map",
+           "view_coords",
            "visibility"]
