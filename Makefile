@@ -25,8 +25,15 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
 	touch $(STAMP)
 
+# Test processes: each test runs single-threaded XLA (farc_jax/__init__.py), so two workers use both
+# cores of a 2-core box. Whole files go to one worker (--dist loadfile): a module's fixtures are built
+# once; the workers share one compilation cache (tests/conftest.py). JOBS=0 runs in this process.
+JOBS   ?= 2
+XDIST  := $(if $(filter 0,$(JOBS)),,-n $(JOBS) --dist loadfile)
+
 test: $(STAMP)
-	$(PY) -m pytest tests -m "not slurm" $(ARGS)
+	@start=$$(date +%s); $(PY) -m pytest tests -m "not slurm" $(XDIST) $(ARGS); rc=$$?; \
+	echo "test: $$(( $$(date +%s) - start )) s"; exit $$rc
 
 # The sweep launcher against a live one-node SLURM cluster (experiments/slurm/cluster.sh: needs
 # root; installs slurm-wlm, munge and mariadb when missing), brought up here and stopped after.
@@ -40,7 +47,7 @@ slurm-test: $(STAMP)
 # The core unit tests (ppo, rnd, stats, ltm, far and its reference, counts, config, nets, report
 # statistics, layout): every test not marked `slow`.
 test-fast: $(STAMP)
-	@start=$$(date +%s); $(PY) -m pytest tests -m "not slow" $(ARGS); rc=$$?; \
+	@start=$$(date +%s); $(PY) -m pytest tests -m "not slow" $(XDIST) $(ARGS); rc=$$?; \
 	echo "test-fast: $$(( $$(date +%s) - start )) s"; exit $$rc
 
 video: $(STAMP)

@@ -121,8 +121,9 @@ def table(configs: list[dict], reps: int) -> tuple[list[str], list[dict]]:
              "return A2 | regain steps | fragmentations, start of B1 | recalls, start of A2 | joins | targets met |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        p = (f"{r['p_below_rnd']:.2f} [{r['p_below_rnd_low']:.2f}, {r['p_below_rnd_high']:.2f}]"
-             if math.isfinite(r.get("p_below_rnd", math.nan)) else "–")
+        p = "–" if not math.isfinite(r.get("p_below_rnd", math.nan)) else (
+            f"{r['p_below_rnd']:.2f} [{r['p_below_rnd_low']:.2f}, {r['p_below_rnd_high']:.2f}]"
+            if math.isfinite(r["p_below_rnd_low"]) else f"{r['p_below_rnd']:.2f} [n/a: one seed]")
         lines.append(f"| {r['config']} | {r['seeds']} | {fmt(r, 'forgetting')} | {r['forgetting_per_seed']} | "
                      f"{fmt(r, 'forgetting_saved')} | {r['forgetting_saved_per_seed']} | {fmt(r, 'reward_on_return')} | "
                      f"{p} | {fmt(r, 'route_acc_end_between')} | {fmt(r, 'route_acc_early')} | "

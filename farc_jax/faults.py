@@ -146,7 +146,14 @@ class LibraryNoise:
         text = "".join(traceback.format_exception(u.exc_type, u.exc_value, u.exc_traceback)) if u.exc_type else ""
         self._to_events(f"{u.err_msg or 'Exception ignored in'}: {u.object!r}\n{text}")
 
+    lingering: list["LibraryNoise"] = []
+    """The filters of failed runs, left in place for their library threads; the next run's entry
+    removes their logger filters, so that its own records and later ones go where they belong."""
+
     def __enter__(self):
+        while LibraryNoise.lingering:
+            for logger in (old := LibraryNoise.lingering.pop()).loggers:
+                logger.removeFilter(old)
         self.unraisable = sys.unraisablehook
         sys.unraisablehook = self._unraisable
         for logger in self.loggers:
@@ -159,7 +166,8 @@ class LibraryNoise:
         if exc[0] is not None and isinstance(sys.stderr, StderrFilter):
             # A run that failed: orbax's threads and coroutines of the failed save or restore may
             # still print or log; the filters and the hook stay for the rest of the process (they
-            # pass everything else through).
+            # pass everything else through), until the next run enters.
+            LibraryNoise.lingering.append(self)
             return
         for logger in self.loggers:
             logger.removeFilter(self)

@@ -13,9 +13,10 @@ from farc_jax import curiosity, trainer
 from farc_jax.commands import minigrid
 from farc_jax.config import ConfigError, preset, replace
 
-# Trainers, commands or subprocesses: not in `make test-fast`. Several train to a learning threshold,
-# long enough that the program's speed matters: optimized (tests/conftest.py).
-pytestmark = [pytest.mark.slow, pytest.mark.optimized]
+# Trainers, commands or subprocesses: not in `make test-fast`. The one that trains to a learning
+# threshold, long enough that the program's speed matters, compiles optimized (tests/conftest.py);
+# the others run a few calls, where the quick compile wins.
+pytestmark = pytest.mark.slow
 
 
 def _cfg(**kw):
@@ -181,6 +182,7 @@ def _goal_return(method, steps=450_000):
     return total
 
 
+@pytest.mark.optimized
 def test_counts_beat_ppo_on_a_small_multiroom():
     """gamma = 1 against plain PPO, same preset, 450k steps per seed on N4-S5: the goal is three rooms
     away and 120 steps allow little detour. PPO never reaches it; the count agent does, on every
