@@ -114,7 +114,7 @@ def series(rows: list[dict], value: str, key: str, smooth: int, by: str = "gamma
     by_seed: dict[int, list[tuple[int, float]]] = {}
     for r in rows:
         if r[by] == value:
-            by_seed.setdefault(r["seed"], []).append((r["step"], np.nan if r[key] in (None, "") else float(r[key])))
+            by_seed.setdefault(r["seed"], []).append((r["step"], np.nan if r.get(key) in (None, "") else float(r[key])))
     curves, steps = [], None
     for pts in by_seed.values():
         pts.sort()

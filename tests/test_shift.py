@@ -182,6 +182,8 @@ def test_the_summary_carries_the_frontier_and_its_regain(shift_out, tmp_path):
     assert rows[0]["rooms_reached_regain_steps"] == 64.0
     md = shift_cmd.write_summary(tmp_path, rows, per_seed, "t").read_text()
     assert "Exploration frontier, per episode" in md and "| rooms regain steps |" in md and "| 64 [n/a] | 64 |" in md
+    shift_cmd.plot(tmp_path / "shift.png", runs, "t")  # with the frontier's row of panels
+    assert (tmp_path / "shift.png").stat().st_size > 10_000
 
 
 def test_frontier_regain_by_hand():

@@ -139,7 +139,7 @@ def run_config(args: ShiftArgs, method: str, rho: float | None) -> TrainConfig:
 
 BASE_FIELDS = ("label", "method", "rho", "seed", "step", "phase", "episodic_return", "intrinsic_reward",
                "fragmentations", "recalls", "n_modules", "joins", "frag_tested", "frag_fired", "frag_cos_blocked",
-               "frag_stat_max")
+               "frag_stat_max", "rooms_reached", "cells_visited")
 
 
 def collect(out: Path) -> dict:
@@ -535,7 +535,9 @@ def plot(path: Path, runs: dict, title: str) -> None:
     import matplotlib.pyplot as plt
 
     labels = ordered(runs)
-    fig, axes = plt.subplots(2, len(labels), figsize=(4.2 * len(labels), 7), squeeze=False, sharex="col")
+    frontier = any(r.get("rooms_reached") is not None for info in runs.values() for r in info["metrics"])
+    nrows = 3 if frontier else 2
+    fig, axes = plt.subplots(nrows, len(labels), figsize=(4.2 * len(labels), 3.5 * nrows), squeeze=False, sharex="col")
     shade = {"A": "tab:blue", "B": "tab:orange"}
     colours = iter(["tab:red", "tab:green", "tab:purple", "tab:brown", "tab:cyan"])
     probe_colour: dict[str, str] = {}
@@ -577,7 +579,12 @@ def plot(path: Path, runs: dict, title: str) -> None:
         axes[1, j].fill_between(x, lo, hi, color="k", alpha=0.15, linewidth=0)
         axes[0, j].set_title(f"{name}: probe error / its value when saved")
         axes[1, j].set_title(f"{name}: episodic return")
-        axes[1, j].set_xlabel("steps per seed (A blue, B orange)")
+        if frontier:
+            x, m, lo, hi = experiment.series([{**r, "label": name} for r in rows], name, "rooms_reached", 5, by="label")
+            axes[2, j].plot(x, m, color="tab:olive")
+            axes[2, j].fill_between(x, lo, hi, color="tab:olive", alpha=0.15, linewidth=0)
+            axes[2, j].set_title(f"{name}: rooms reached per episode")
+        axes[-1, j].set_xlabel("steps per seed (A blue, B orange)")
         if axes[0, j].lines:
             axes[0, j].set_yscale("log")
             axes[0, j].axhline(1.0, color="k", linewidth=0.5)
