@@ -184,13 +184,13 @@ def _goal_return(method, steps=400_000):
 
 @pytest.mark.optimized
 def test_counts_beat_ppo_on_a_small_multiroom():
-    """gamma = 1 against plain PPO, same preset, 400k steps per seed (24 calls: 393,216) on N4-S5:
+    """gamma = 1 against plain PPO, same preset, 400k steps per seed (25 calls: 409,600) on N4-S5:
     the goal is three rooms away and 120 steps allow little detour. PPO never reaches it; the count
     agent does, on every seed. The size, measured on 5 fresh seeds (base seed 100, packed in one
     pool; `experiments/test_margins.py counts` at 450k steps): PPO collected 0 on every seed at
-    every call; the count agent's first goals came at 180-300k steps, and by 393k steps it had
-    collected 20.6 23.0 5.7 34.9 27.1, so the assertion (more than 1 and 3x PPO's best) held on all
-    five from 311k steps on, and at this size with its weakest seed 5.7x over the bar."""
+    every call; the count agent's first goals came at 164-295k steps, and by 410k steps it had
+    collected 20.6 23.9 7.4 38.5 32.6, so the assertion (more than 1 and 3x PPO's best) held on all
+    five from 311k steps on, and at this size with its weakest seed 7.4x over the bar."""
     curious = _goal_return("count")
     plain = _goal_return("ppo")
     print(f"return collected over training, count gamma=1: {curious}, PPO: {plain}")
