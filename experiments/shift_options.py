@@ -83,11 +83,16 @@ def iqm_ci(values, reps: int) -> tuple[float, float, float]:
     return est.point, est.low, est.high
 
 
-def table(configs: list[dict], reps: int) -> tuple[list[str], list[dict]]:
+FRONTIER = ("final_rooms_reached_A1", "rooms_reached_A2", "rooms_reached_regain_steps", "cells_visited_regain_steps")
+"""The frontier columns of `--frontier` (runs on the JAX MultiRoom): A1's final rooms reached, A2's
+mean, and the steps A2 needs to regain A1's final rooms reached and cells visited."""
+
+
+def table(configs: list[dict], reps: int, frontier: bool = False) -> tuple[list[str], list[dict]]:
     """summary lines and one CSV row per configuration."""
     rnd = next((c for c in configs if c["method"] == "rnd"), None)
     stats = ("forgetting", "forgetting_saved", "reward_on_return", "route_acc_end_between", "route_acc_early",
-             "regain_steps", "return_A2")
+             "regain_steps", "return_A2") + (FRONTIER if frontier else ())
     rows = []
     for c in configs:
         row = {"config": c["name"], "source": c["source"], "seeds": len(c["per_seed"])}
@@ -118,8 +123,9 @@ def table(configs: list[dict], reps: int) -> tuple[list[str], list[dict]]:
         f"{r[k]:.{d}f} [{r[k + '_low']:.{d}f}, {r[k + '_high']:.{d}f}]" if math.isfinite(r[k + "_low"]) else f"{r[k]:.{d}f}")
     lines = ["| config | seeds | routed forgetting | per seed | A's module forgetting | per seed | reward on return | "
              "P(forgetting < RND's) | routing accuracy, end of B1 | routing accuracy, early A2 | per seed | "
-             "return A2 | regain steps | fragmentations, start of B1 | recalls, start of A2 | joins | targets met |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "return A2 | regain steps | fragmentations, start of B1 | recalls, start of A2 | joins | targets met |"
+             + (" final rooms A1 | rooms A2 | rooms regain steps | per seed | cells regain steps | per seed |" if frontier else ""),
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|" + ("---|" * 6 if frontier else "")]
     for r in rows:
         p = "–" if not math.isfinite(r.get("p_below_rnd", math.nan)) else (
             f"{r['p_below_rnd']:.2f} [{r['p_below_rnd_low']:.2f}, {r['p_below_rnd_high']:.2f}]"
@@ -128,8 +134,16 @@ def table(configs: list[dict], reps: int) -> tuple[list[str], list[dict]]:
                      f"{fmt(r, 'forgetting_saved')} | {r['forgetting_saved_per_seed']} | {fmt(r, 'reward_on_return')} | "
                      f"{p} | {fmt(r, 'route_acc_end_between')} | {fmt(r, 'route_acc_early')} | "
                      f"{r['route_acc_early_per_seed']} | {fmt(r, 'return_A2', 3)} | {fmt(r, 'regain_steps', 0)} | "
-                     f"{r['frags_after_B1']} | {r['recalls_early']} | {r['joins']} | {r['targets']} |")
+                     f"{r['frags_after_B1']} | {r['recalls_early']} | {r['joins']} | {r['targets']} |"
+                     + (f" {fmt(r, 'final_rooms_reached_A1')} | {fmt(r, 'rooms_reached_A2')} | "
+                        f"{fmt(r, 'rooms_reached_regain_steps', 0)} | {per_seed_steps(r, 'rooms_reached_regain_steps')} | "
+                        f"{fmt(r, 'cells_visited_regain_steps', 0)} | {per_seed_steps(r, 'cells_visited_regain_steps')} |"
+                        if frontier else ""))
     return lines, rows
+
+
+def per_seed_steps(r: dict, k: str) -> str:
+    return " ".join(v if v == "–" else f"{float(v):,.0f}" for v in r[k + "_per_seed"].split())
 
 
 def c_method(configs: list[dict], name: str) -> str:
@@ -142,6 +156,8 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--window", type=int, default=100_000, help="steps after a switch that count as its start")
     ap.add_argument("--reps", type=int, default=2000, help="bootstrap replicates")
     ap.add_argument("--out", default="", help="write OUT.md and OUT.csv")
+    ap.add_argument("--frontier", action="store_true", help="add the exploration frontier's columns (rooms reached, "
+                    "cells visited: the JAX MultiRoom's runs)")
     ap.add_argument("--config", default="", help="a run's config.json whose schedule the curves follow (default: "
                     "`farc shift`'s MiniGrid schedule)")
     args = ap.parse_args(argv)
@@ -157,7 +173,7 @@ def main(argv=None) -> list[dict]:
         name, _, rest = item.partition("=")
         path, _, label = rest.rpartition(":")
         configs.append(summarize(name, Path(path), label, phases, args.window))
-    lines, rows = table(configs, args.reps)
+    lines, rows = table(configs, args.reps, args.frontier)
     legend = ["Targets: " + "; ".join(f"{i + 1}. {t}" for i, t in enumerate(TARGETS)) + ". Each number: IQM over seeds "
               "[95% stratified bootstrap CI], recomputed from each run's curves by `farc shift`'s own summary; "
               "P(forgetting < RND's): rliable's probability of improvement over seeds.", ""]
