@@ -328,7 +328,8 @@ def summarize(runs: dict, window: int, reps: int = 2000, seed: int = 0) -> tuple
         row = {"label": name, "method": info["method"], "rho": info["rho"], "seeds": len(seeds), "seed_ids": seeds,
                "phases": " ".join(f"{p.label}:{p.end_step - p.start_step}" for p in phases),
                "finished": info["finished"], "wall_s": None if info["wall_s"] is None else round(info["wall_s"])}
-        frontier = frontier_stats(phases) if any(k in g for g in got for k in frontier_stats(phases)) else ()
+        frontier = frontier_stats(phases)
+        frontier = frontier if any(k in g for g in got for k in frontier) else ()
         for k in (SUMMARY_STATS + tuple(f"return_{p.label}" for p in phases) + tuple(f"final_return_{p.label}" for p in phases)
                   + frontier):
             vals = [g.get(k) for g in got]
