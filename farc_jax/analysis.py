@@ -131,7 +131,9 @@ class RunCheckpoints:
         stepped through the observation warm-up): env 0 then follows the seed exactly as a fresh
         env of the same seed does (`farc video`'s colour frames rely on it)."""
         from . import envs
+        from .trainer import wait_for_envs
 
+        wait_for_envs(state.handle)
         self.trainer.pool.close()
         self.trainer.pool = envs.make_pool(self.cfg.env, self.trainer.S * self.trainer.N, self.cfg.seed)
         self._rollout = None

@@ -283,7 +283,7 @@ class Trainer:
             # Donated: FAR's LTM is the bulk of the agent, and a second copy would double peak memory.
             warmed = jax.jit(self._over_seeds(self._after_warmup), donate_argnums=(0,))
             agent = warmed(agent, self._per_seed(env.obs))
-            handle, env = self.pool.reset()
+            handle, env = self._reset_after(handle)
         return TrainState(agent=agent, env=env, handle=handle, iteration=jnp.zeros((), jnp.int32))
 
     def _init_agent(self, key, obs0):
@@ -457,9 +457,14 @@ class Trainer:
 
     def restart_envs(self, state: TrainState) -> TrainState:
         """Fresh envs (envpool's state cannot be saved): reset the pool and the policy's carry."""
-        handle, env = self.pool.reset()
+        handle, env = self._reset_after(state.handle)
         agent = state.agent.replace(carry=jax.tree.map(jnp.zeros_like, state.agent.carry))
         return state.replace(env=env, handle=handle, agent=agent)
+
+    def _reset_after(self, handle: Any) -> tuple[Any, EnvCarry]:
+        """Reset the pool once the program that returned `handle` has run (`wait_for_envs`)."""
+        wait_for_envs(handle)
+        return self.pool.reset()
 
     def restore(self, state: TrainState, saved: dict) -> TrainState:
         """`state` with a checkpoint's tree (`checkpoint_tree`) in it, on fresh envs."""
@@ -477,6 +482,14 @@ class Trainer:
             pass
 
 
+def wait_for_envs(handle: Any) -> None:
+    """Block until the program that returned `handle` has run. JAX dispatches a program without
+    waiting for it, and envpool's envs live outside XLA: a host reset or close while a program still
+    steps them would land in the middle of its steps. (A handle already donated to a later call has
+    nothing left to wait for.)"""
+    jax.block_until_ready([x for x in jax.tree.leaves(handle) if not (isinstance(x, jax.Array) and x.is_deleted())])
+
+
 def make_train(cfg: TrainConfig) -> Trainer:
     """Validate `cfg` (before anything compiles) and build its trainer."""
     cfg.validate()
@@ -485,4 +498,4 @@ def make_train(cfg: TrainConfig) -> Trainer:
 
 
 __all__ = ["Agent", "Metrics", "TrainState", "Trainer", "Transition", "advantages", "checkpoint_tree", "episode_metrics",
-           "make_train"]
+           "make_train", "wait_for_envs"]

@@ -643,6 +643,31 @@ def _run_calls(cfg, calls):
     return tr, state, out
 
 
+def test_init_resets_the_pool_only_after_the_warmup_steps_have_run():
+    """`init` steps envpool's envs for the observation statistics in a jitted program that JAX
+    dispatches without waiting, then resets the pool on the host. The reset must wait for that
+    program: a reset in the middle of its steps changes the statistics and the first observations.
+    Two inits of one config, the second of programs the compilation cache already holds (so nothing
+    is left to compile between dispatch and reset), give the same state as an init that waits at
+    every step."""
+    cfg = replace(_cfg("rnd"), num_seeds=2)
+    ref = trainer.make_train(cfg)
+    handle, env = ref.pool.reset()
+    keys = ref.seed_keys()
+    agent = jax.jit(ref._over_seeds(ref._init_agent))(keys, ref._per_seed(env.obs))
+    _, rms = jax.block_until_ready(ref._init_norm(handle, env, agent.obs_rms, keys))
+    _, env0 = ref.pool.reset()
+    want = (np.asarray(rms.mean), np.asarray(rms.var), np.asarray(env0.obs))
+    ref.close()
+    for _ in range(2):
+        tr = trainer.make_train(cfg)
+        state = tr.init()
+        got = (np.asarray(state.agent.obs_rms.mean), np.asarray(state.agent.obs_rms.var), np.asarray(state.env.obs))
+        tr.close()
+        for a, b in zip(got, want):
+            np.testing.assert_array_equal(a, b)
+
+
 def test_packed_seeds_equal_separate_single_seed_runs():
     """S = 2 seeds packed in one pool and one vmapped program give, seed for seed, the metrics and
     params of two single-seed runs with seeds 0 and 1: same envs (envpool seed (seed + s) * N + n),
