@@ -1,13 +1,14 @@
 """Whole-trainer A/B of two checkouts of this repository, the bench's config (docs/perf.md section 11).
 
     python experiments/perf/ab_checkouts.py DIR_A DIR_B [--method rnd] [--full-nets] [--rounds 5]
-        [--calls 2] [--out results/perf_ab/ab.json]
+        [--calls 2] [--preset NAME [--game GAME]] [--out results/perf_ab/ab.json]
 
 Each checkout's trainer is built in its own worker process that imports `farc_jax` from that
 directory (`git worktree add /tmp/a REV` makes one; two envpool pools in one process have hung
 here). Both are compiled first, one after the other, then `--rounds` rounds of `--calls` timed calls
 each, the order alternating. Prints and writes the per-checkout median and range of the seconds per
-iteration and the median over rounds of the B/A ratio of the round medians.
+iteration and the median over rounds of the B/A ratio of the round medians. `--preset` times a
+preset's trainer (e.g. `minigrid`, on `--game`'s level) instead of the bench's Atari config.
 """
 
 from __future__ import annotations
@@ -23,15 +24,24 @@ from pathlib import Path
 import numpy as np
 
 
-def _worker(conn, root: str, method: str, full: bool) -> None:
-    sys.path.insert(0, root)
+def _config(method: str, full: bool, preset_name: str, game: str):
     from farc_jax.commands import bench
+    from farc_jax.config import preset, replace
+
+    if not preset_name:
+        return bench.train_config(bench.BenchConfig(full_nets=full), method)
+    cfg = replace(preset(preset_name), method=method)
+    return replace(cfg, env=replace(cfg.env, game=game)) if game else cfg
+
+
+def _worker(conn, root: str, method: str, full: bool, preset_name: str, game: str) -> None:
+    sys.path.insert(0, root)
     from farc_jax.trainer import make_train
 
     import farc_jax
 
     assert Path(farc_jax.__file__).resolve().is_relative_to(Path(root).resolve()), farc_jax.__file__
-    trainer = make_train(bench.train_config(bench.BenchConfig(full_nets=full), method))
+    trainer = make_train(_config(method, full, preset_name, game))
     state = trainer.init()
     state, _ = trainer.step(state)
     conn.send("ready")
@@ -62,12 +72,13 @@ def main() -> None:
     if len(roots) != 2:
         sys.exit("give two checkout directories (each with a farc_jax/ folder)")
     method, rounds, calls, full = opt("--method", "rnd"), opt("--rounds", 5), opt("--calls", 2), "--full-nets" in args
+    preset_name, game = opt("--preset", ""), opt("--game", "")
     out_path = Path(opt("--out", "results/perf_ab/ab.json"))
     ctx = mp.get_context("spawn")
     workers = []
     for root in roots:  # compiled one after the other, not side by side
         parent, child = ctx.Pipe()
-        proc = ctx.Process(target=_worker, args=(child, root, method, full), daemon=True)
+        proc = ctx.Process(target=_worker, args=(child, root, method, full, preset_name, game), daemon=True)
         proc.start()
         if parent.recv() != "ready":
             sys.exit(f"worker for {root} failed")
@@ -86,6 +97,7 @@ def main() -> None:
         conn.send(None)
         proc.join(timeout=60)
     out = {"command": "python experiments/perf/ab_checkouts.py " + " ".join(args), "method": method, "full_nets": full,
+           "preset": preset_name or None, "game": game or None,
            "load_avg_after": os.getloadavg(),
            "checkouts": [{"dir": r, "rev": _rev(r), "s_per_iteration": {"median": float(np.median(t)), "min": float(min(t)),
                                                                           "max": float(max(t))}}
