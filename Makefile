@@ -25,12 +25,11 @@ $(STAMP): pyproject.toml constraints.txt
 	$(PY) -m pip install -q -c constraints.txt -e '.[dev]'
 	touch $(STAMP)
 
-# Test processes: each test runs single-threaded XLA (farc_jax/__init__.py), so JOBS=2 pytest-xdist
-# workers use both cores of a 2-core box. Whole files go to one worker (--dist loadfile): a module's
-# fixtures are built once; the workers share one compilation cache (tests/conftest.py). The default,
-# JOBS=0, runs in this process: in one of two full runs with JOBS=2, test_trainer_wiring's
-# packed-seeds test failed its tolerance (docs/tests.md), and why is not known yet.
-JOBS   ?= 0
+# Test processes: each test runs single-threaded XLA (farc_jax/__init__.py), so the default JOBS=2
+# pytest-xdist workers use both cores of a 2-core box. Whole files go to one worker (--dist
+# loadfile): a module's fixtures are built once; the workers share one compilation cache
+# (tests/conftest.py). JOBS=0 runs the tests in this process.
+JOBS   ?= 2
 XDIST  := $(if $(filter 0,$(JOBS)),,-n $(JOBS) --dist loadfile)
 
 test: $(STAMP)
