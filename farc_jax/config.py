@@ -352,6 +352,9 @@ class TrainConfig:
                f"far.key_stats must be 'running' or 'frozen', got {self.far.key_stats!r}.")
         _check(self.far.gate_features in ("query", "observation"),
                f"far.gate_features must be 'query' or 'observation', got {self.far.gate_features!r}.")
+        _check(self.far.gate_features == "query" or self.far.query_window > 1,
+               "far.gate_features observation needs far.query_window > 1 (with one frame the query is the "
+               "observation, so the gate would be the paper's).")
         _check(self.method in METHODS, f"method must be one of {', '.join(METHODS)}, got {self.method!r}.")
         _check(self.env.suite in ("atari", "minigrid"), f"env.suite must be atari or minigrid, got {self.env.suite!r}.")
         if self.env.suite == "minigrid":

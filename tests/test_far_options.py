@@ -193,3 +193,16 @@ def test_bad_option_values_are_refused_in_one_sentence(field, value, message):
     with pytest.raises(ConfigError) as err:
         replace(cfg, method="far", far=replace(cfg.far, **{field: value})).validate()
     assert str(err.value) == message + "."
+
+
+def test_the_observation_gate_without_a_window_is_refused():
+    """With `query_window` 1 the query is the observation's unit phi, so `gate_features`
+    observation would run the paper's rule under another name."""
+    from farc_jax.config import ConfigError
+
+    cfg = preset("minigrid-test")
+    with pytest.raises(ConfigError) as err:
+        replace(cfg, method="far", far=replace(cfg.far, gate_features="observation")).validate()
+    assert str(err.value) == ("far.gate_features observation needs far.query_window > 1 (with one frame the query "
+                              "is the observation, so the gate would be the paper's).")
+    replace(cfg, method="far", far=replace(cfg.far, gate_features="observation", query_window=2)).validate()
