@@ -649,7 +649,7 @@ def test_init_resets_the_pool_only_after_the_warmup_steps_have_run():
     program: a reset in the middle of its steps changes the statistics and the first observations.
     Two inits of one config, the second of programs the compilation cache already holds (so nothing
     is left to compile between dispatch and reset), give the state of an init whose reset waits for
-    the warm-up's program. Both inits failed it before `init` waited."""
+    the warm-up's program. It failed on both of two runs before `init` waited."""
     cfg = replace(_cfg("rnd"), num_seeds=2)
     ref = trainer.make_train(cfg)
     handle, env = ref.pool.reset()
