@@ -365,6 +365,7 @@ class Resume:
             self._say(f"removed {name}: a save that did not complete")
         latest = ckpts.latest() if self.resume else 0
         trainer = trainers.start(latest)  # a phase-shift run: the call it starts at picks the trainer
+        event(run_dir, f"env step: {trainer.pool.env_step}")
         state = trainer.init()
         if not self.resume:
             return trainer, state

@@ -13,6 +13,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import backend
+
 
 def scaled_normal(gain: float) -> nn.initializers.Initializer:
     """Gaussian kernels with variance gain**2 / fan_in: the scale of an orthogonal init of that gain.
@@ -160,7 +162,7 @@ class PatchConv(nn.Module):
         c = x.channels if given else x.shape[-1]
         kernel = self.param("kernel", _ORTHO, (k, k, c, self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
-        if not given and jax.default_backend() != "cpu":
+        if not given and not backend.is_cpu():
             # Accelerators have fast convolutions (cuDNN): use the real one there.
             *lead, h, w, _ = x.shape
             y = jax.lax.conv_general_dilated(
@@ -229,7 +231,7 @@ def frame_patches(obs: jnp.ndarray) -> FramePatches | jnp.ndarray:
     only. The PPO update passes these to the policy: each of its epochs x minibatches then takes its
     rows instead of gathering the patches from the frames again (docs/perf.md section 11). Elsewhere
     (accelerators use a real convolution) the frames are returned unchanged."""
-    if jax.default_backend() != "cpu":
+    if not backend.is_cpu():
         return obs
     k, s = FIRST_CONV
     return FramePatches(patches(jnp.moveaxis(obs, -3, -1), k, s))

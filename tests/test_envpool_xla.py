@@ -10,10 +10,16 @@ import jax
 import numpy as np
 import pytest
 
+from farc_jax import backend
 from farc_jax.config import EnvConfig
 from farc_jax.envs import atari, envpool_xla
 
 pytestmark = pytest.mark.slow  # builds pools and compiles: not in `make test-fast`
+
+cpu_targets = pytest.mark.skipif(
+    jax.default_backend() != "cpu",
+    reason="farc_jax's fixed-name targets are registered for the CPU backend only; on an accelerator the pools step "
+           "through envpool's own targets (test_on_a_gpu_the_pools_step_through_envpools_own_gpu_targets)")
 
 CFG = EnvConfig(num_envs=2, max_episode_steps=50, episodic_life=False)
 STEPS = 20
@@ -57,6 +63,7 @@ def first():
     pool.close()
 
 
+@cpu_targets
 def test_two_pools_share_one_executable_and_step_their_own_envs(first):
     pool, fn = first
     other = atari.make_pool(CFG, 2, seed=1)
@@ -98,6 +105,7 @@ print(json.dumps([hits, misses]))
 """
 
 
+@cpu_targets
 def test_a_second_process_hits_the_cache(first):
     """The child (same cache folder: conftest sets it in the environment) compiles nothing."""
     root = Path(__file__).resolve().parents[1]
@@ -107,6 +115,7 @@ def test_a_second_process_hits_the_cache(first):
     assert hits >= 1 and misses == 0  # the rollout (and the child's PRNG programs) read from the cache
 
 
+@cpu_targets
 def test_the_step_is_envpools_own_bit_for_bit():
     """The same seed and actions through envpool's own XLA step: every output equal."""
     import envpool
@@ -128,6 +137,7 @@ def test_the_step_is_envpools_own_bit_for_bit():
     env.close()
 
 
+@cpu_targets
 def test_a_handle_of_no_open_pool_is_refused():
     """A handle the registry does not hold (a freed pool, another process's) fails the step."""
     pool = atari.make_pool(CFG, 2, seed=0)
@@ -142,6 +152,7 @@ def test_a_handle_of_no_open_pool_is_refused():
     pool.close()
 
 
+@cpu_targets
 def test_without_the_library_the_pool_steps_through_envpools_own_targets(monkeypatch):
     """No C++ compiler (or another backend): one warning, and envpool's own per-pool step."""
 
@@ -159,6 +170,7 @@ def test_without_the_library_the_pool_steps_through_envpools_own_targets(monkeyp
     pool.close()
 
 
+@cpu_targets
 def test_envpool_minigrid_pools_lower_to_one_program():
     from farc_jax.envs import envpool_minigrid
 
@@ -167,3 +179,75 @@ def test_envpool_minigrid_pools_lower_to_one_program():
     assert texts[0] == texts[1] and envpool_xla.RECV in texts[0]
     for p in pools:
         p.close()
+
+
+def test_on_a_gpu_the_pools_step_through_envpools_own_gpu_targets(monkeypatch):
+    """With the backend seen as a GPU: one warning that names envpool's own step, the fixed-name
+    library never built or loaded, envpool's `_xla()` hands GPU capsules for the send and recv it
+    registers, and a rollout lowered for CUDA calls envpool's per-pool targets, none of ours."""
+
+    def not_on_a_gpu():
+        raise AssertionError("envpool_xla.library() was called for a GPU pool")
+
+    monkeypatch.setattr(envpool_xla, "library", not_on_a_gpu)
+    envpool_xla._warn_once.cache_clear()
+    with backend.seen_as("gpu"):
+        with pytest.warns(RuntimeWarning, match="envpool's own XLA step is used .the gpu backend"):
+            pool = atari.make_pool(CFG, 2, seed=0)
+        text = rollout(pool.xla_step, pool.num_actions).trace(pool.handle, jax.random.PRNGKey(0)) \
+            .lower(lowering_platforms=("cuda",)).as_text()
+    assert pool.env_step.startswith(envpool_xla.OWN) and "gpu backend" in pool.env_step
+    for name, (_, _, (cpu_capsule, gpu_capsule)) in pool.env._xla():
+        assert gpu_capsule is not None and type(gpu_capsule).__name__ == "PyCapsule", name
+    assert f"AtariGymnasiumEnvPool_{id(pool.env)}_send" in text and f"AtariGymnasiumEnvPool_{id(pool.env)}_recv" in text
+    assert envpool_xla.SEND not in text and envpool_xla.RECV not in text
+    pool.close()
+
+
+def _raising(exc):
+    def f(*_a, **_k):
+        raise exc
+
+    return f
+
+
+def test_an_envpool_whose_xla_import_failed_stops_with_one_sentence():
+    """envpool raises RuntimeError from `_xla()` and `xla()` when its XLA support failed to import:
+    no step at all, so the pool cannot be built; the error says why in one sentence (a ConfigError:
+    the command ends with it, exit 2), whichever backend."""
+    import envpool
+
+    for side in ("cpu", "gpu"):
+        env = envpool.make(f"{CFG.game}-v5", **atari.envpool_settings(CFG, 2, 0))
+        env._xla = _raising(RuntimeError("XLA is not available"))
+        env.xla = _raising(RuntimeError("XLA is not available"))
+        with backend.seen_as(side), pytest.raises(envpool_xla.EnvStepUnavailable, match=r"gives no XLA step .*XLA is "
+                                                                                      r"not available.*needs envpool's XLA support"):
+            envpool_xla.native_step(env)
+        assert issubclass(envpool_xla.EnvStepUnavailable, envpool_xla.ConfigError)
+        env.close()
+
+
+def test_a_failing_xla_layout_falls_back_to_envpools_own_step():
+    """`_xla()` raising RuntimeError while `xla()` works: envpool's own step, with the warning."""
+    import envpool
+
+    env = envpool.make(f"{CFG.game}-v5", **atari.envpool_settings(CFG, 2, 0))
+    real = env._xla
+    calls = {"n": 0}
+
+    def first_call_fails():
+        calls["n"] += 1
+        if calls["n"] == 1:
+            raise RuntimeError("layout")
+        return real()
+
+    env._xla = first_call_fails
+    envpool_xla._warn_once.cache_clear()
+    with pytest.warns(RuntimeWarning, match="RuntimeError: layout"):
+        step = envpool_xla.native_step(env)
+    assert step.kind.startswith(envpool_xla.OWN)
+    text = rollout(step.step, int(env.action_space.n)).lower(step.handle, jax.random.PRNGKey(0)).as_text()
+    assert "AtariGymnasiumEnvPool_" in text and envpool_xla.SEND not in text
+    env.close()
+

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from farc_jax import loop, run, trainer
+from farc_jax.envs import envpool_xla
 from farc_jax.commands import train as train_cmd
 from farc_jax.config import ConfigError, preset, replace, to_dict
 from farc_jax.log import read_jsonl
@@ -69,6 +70,7 @@ def test_resume_after_a_crash_continues_the_run(tmp_path, monkeypatch, capsys):
     assert not any("rooms_reached" in r or "cells_visited" in r for r in rows_a)  # Atari has no rooms
     assert json.loads((a / "config.json").read_text())["preset"] == "test"
     assert any((a / "tb").iterdir())  # TensorBoard event file
+    assert f"env step: {envpool_xla.FIXED}" in (a / "events.log").read_text()  # which step stepped the envs
 
     real_call = trainer.Trainer.step
     calls = {"n": 0}

@@ -55,6 +55,8 @@ class AtariPool:
     xla_step: Callable
     handle: Any
     """envpool's XLA handle (it names the pool; the step returns it unchanged)."""
+    env_step: str
+    """Which XLA step steps the pool (`envpool_xla.EnvStep.kind`)."""
     obs_shape: tuple[int, ...] = (4, 84, 84)
     """Shape of one observation: (stack, 84, 84) uint8."""
 
@@ -114,9 +116,9 @@ def make_pool(cfg: EnvConfig, num_envs: int, seed: int) -> AtariPool:
 
     check_game(cfg.game)
     env = envpool.make(f"{cfg.game}-v5", **envpool_settings(cfg, num_envs, seed))
-    handle, step = native_step(env)
+    handle, step, kind = native_step(env)
     return AtariPool(env=env, num_envs=num_envs, num_actions=int(env.action_space.n), xla_step=step, handle=handle,
-                     obs_shape=(cfg.stack, 84, 84))
+                     env_step=kind, obs_shape=(cfg.stack, 84, 84))
 
 
 __all__ = ["AtariPool", "EnvCarry", "StepOut", "atari_games", "check_game", "envpool_settings", "make_pool"]

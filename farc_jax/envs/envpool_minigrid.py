@@ -68,6 +68,8 @@ class MiniGridPool:
     xla_step: Callable
     handle: Any
     """envpool's XLA handle (it names the pool; the step returns it unchanged)."""
+    env_step: str
+    """Which XLA step steps the pool (`envpool_xla.EnvStep.kind`)."""
     obs_shape: tuple[int, ...] = OBS_SHAPE
     """Shape of one observation: the 7x7x3 uint8 view."""
 
@@ -94,7 +96,7 @@ def make_pool(env_id: str, num_envs: int, seed: int) -> MiniGridPool:
 
     check_env(env_id)
     env = envpool.make(env_id, env_type="gymnasium", num_envs=num_envs, batch_size=num_envs, seed=int(seed))
-    handle, step = native_step(env)  # one compiled program for every pool of one shape (envpool_xla)
+    handle, step, kind = native_step(env)  # one compiled program for every pool of one shape (envpool_xla)
     return MiniGridPool(
         env=env,
         env_id=env_id,
@@ -103,6 +105,7 @@ def make_pool(env_id: str, num_envs: int, seed: int) -> MiniGridPool:
         max_steps=int(env.spec.config.max_episode_steps),
         xla_step=step,
         handle=handle,
+        env_step=kind,
     )
 
 

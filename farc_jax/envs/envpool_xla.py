@@ -13,8 +13,12 @@ through jit. The handlers look the pointer up in a registry of this process's po
 envpool's own handler of that pool's class with the same buffers, so the step is envpool's
 native code, bit for bit, with no Python on its path.
 
-Where the targets cannot serve (no C++ compiler, a backend other than the CPU, an envpool whose
-`_xla()` does not have 1.2.5's layout), `native_step` returns envpool's own step and warns once.
+Where the targets cannot serve (no C++ compiler, a backend other than the CPU, as on a GPU, where
+envpool's own step runs its GPU handlers; an envpool whose `_xla()` does not have 1.2.5's layout or
+raises), `native_step` returns envpool's own step and warns once, in one sentence that names the
+step. Where envpool has no XLA step at all (`env.xla()` raises: its XLA import failed), it stops
+with `EnvStepUnavailable`, one sentence. `EnvStep.kind` says which step a pool uses; a run writes it
+to events.log.
 """
 
 from __future__ import annotations
@@ -30,13 +34,34 @@ import tempfile
 import warnings
 import weakref
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import numpy as np
 
+from .. import backend
+from ..fields import ConfigError
+
 _SOURCE = Path(__file__).with_name("envpool_ffi.cc")
 SEND, RECV = "farc_envpool_send", "farc_envpool_recv"
+CPU_ONLY_TARGETS = (SEND, RECV)
+"""The targets this module registers, for the CPU backend only: a GPU program must not name them."""
+FIXED = "farc_jax's fixed-name targets (envpool's native CPU step; one program for every pool of a shape)"
+OWN = "envpool's own XLA step"
+
+
+class EnvStepUnavailable(ConfigError):
+    """envpool gives no XLA step at all (`env.xla()` raised: its XLA import failed, or its jaxlib does
+    not match): the trainer cannot step the pool inside jit."""
+
+
+class EnvStep(NamedTuple):
+    """A pool's XLA step: its handle, `step(handle, action)`, and which step it is (`FIXED`, or `OWN`
+    with the reason)."""
+
+    handle: np.ndarray
+    step: Callable
+    kind: str
 
 
 def cache_dir() -> Path:
@@ -112,26 +137,37 @@ def _native(env: Any) -> tuple[bytes, Any, Any, Any, Any]:
         native = dict(env._xla())
         handle, (_, send_out), (send_cpu, _) = native["send"]
         handle_recv, (_, recv_out), (recv_cpu, _) = native["recv"]
-    except (AttributeError, KeyError, TypeError, ValueError) as e:
+    except (AttributeError, KeyError, TypeError, ValueError, RuntimeError) as e:
         raise OSError(f"envpool's _xla() is not 1.2.5's ({type(e).__name__}: {e})") from e
     if handle != handle_recv or len(handle) != 8:
         raise OSError("envpool's _xla() is not 1.2.5's (send's and recv's handles differ or are not 8 bytes)")
     return handle, send_out, recv_out, send_cpu, recv_cpu
 
 
-def native_step(env: Any) -> tuple[np.ndarray, Callable]:
-    """`(handle, step)` of an envpool pool, as `env.xla()`'s handle and step: `step(handle, action)`
-    returns `(handle, (obs, reward, terminated, truncated, info))`, a native custom call pair whose
-    compiled program is the same for every pool of one shape."""
+def _envpools_own(env: Any, reason: str) -> EnvStep:
+    """envpool's `env.xla()` step (warned once), or `EnvStepUnavailable` when envpool has none."""
     try:
-        if jax.default_backend() != "cpu":
-            raise OSError(f"the {jax.default_backend()} backend: the stable targets are CPU-only")
+        handle, _recv, _send, step = env.xla()
+    except (OSError, RuntimeError, AttributeError) as e:
+        raise EnvStepUnavailable(
+            f"envpool gives no XLA step for {type(env).__name__} ({type(e).__name__}: {e}); farc_jax steps its envs "
+            "inside jit, so it needs envpool's XLA support (envpool 1.2.5 with a matching jax/jaxlib).") from e
+    _warn_once(reason)
+    return EnvStep(handle, step, f"{OWN} ({reason})")
+
+
+def native_step(env: Any) -> EnvStep:
+    """`(handle, step, kind)` of an envpool pool, as `env.xla()`'s handle and step: `step(handle,
+    action)` returns `(handle, (obs, reward, terminated, truncated, info))`. On the CPU a native
+    custom call pair whose compiled program is the same for every pool of one shape (`FIXED`);
+    elsewhere, or where those targets cannot serve, envpool's own step (`OWN`)."""
+    try:
+        if not backend.is_cpu():
+            raise OSError(f"the {backend.name()} backend: the fixed-name targets are CPU-only")
         handle_bytes, send_out, recv_out, send_cpu, recv_cpu = _native(env)
         lib = library()
     except OSError as e:
-        _warn_once(str(e))
-        handle, _recv, _send, step = env.xla()
-        return handle, step
+        return _envpools_own(env, str(e))
     pool = int.from_bytes(handle_bytes, sys.byteorder)
     lib.farc_envpool_add(pool, _pointer(send_cpu), _pointer(recv_cpu))
     weakref.finalize(env, lib.farc_envpool_remove, pool)  # a freed pool's pointer must not step
@@ -144,7 +180,7 @@ def native_step(env: Any) -> tuple[np.ndarray, Callable]:
         out = recv(send(handle, *arrays))
         return out[0], env._to(out[1:], reset=False, return_info=True)
 
-    return np.frombuffer(handle_bytes, dtype=np.uint8), step
+    return EnvStep(np.frombuffer(handle_bytes, dtype=np.uint8), step, FIXED)
 
 
 def open_pools() -> int:
@@ -152,4 +188,5 @@ def open_pools() -> int:
     return library().farc_envpool_count()
 
 
-__all__ = ["RECV", "SEND", "cache_dir", "library", "native_step", "open_pools"]
+__all__ = ["CPU_ONLY_TARGETS", "FIXED", "OWN", "RECV", "SEND", "EnvStep", "EnvStepUnavailable", "cache_dir", "library",
+           "native_step", "open_pools"]

@@ -276,6 +276,11 @@ class MultiRoomPool:
         """Agent steps before truncation (the bank's levels all share it)."""
         return self.bank.max_steps
 
+    @property
+    def env_step(self) -> str:
+        """Which step steps the pool (as envpool pools say it)."""
+        return "the JAX MultiRoom's own step (pure JAX: the envs' state lives on the device)"
+
     def __post_init__(self):
         self._reset = jax.jit(partial(_reset_all, num_envs=self.num_envs))
         self._bank = (jnp.asarray(self.bank.cells), jnp.asarray(self.bank.pos), jnp.asarray(self.bank.dir),
