@@ -44,6 +44,10 @@ class FARState:
     carried from rollout to rollout; None: zeros."""
 
 
+DECISION_SCOPE = "far_decision_scan"
+"""The name scope of the decision scan in lowered programs."""
+
+
 def init_state(num_envs: int, feature_dim: int = 0) -> FARState:
     """Every env on slot 0 (the module `ltm.init` makes), no events; a zero query [N, feature_dim]
     when feature_dim > 0."""
@@ -284,9 +288,9 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
     minus1 = jnp.full((N,), -1, jnp.int32)
     carry0 = (meta0, start, events0, jnp.ones((N,), bool), jnp.zeros((C,), bool), jnp.full((N,), C, jnp.int32),
               jnp.zeros((N, F), jnp.float32), minus1, minus1)
-    (meta, slot, events, _, _, frag_slot, new_key, new_parent, new_created), (event, src, dst, scored, gate, stat) = jax.lax.scan(
-        step, carry0, xs
-    )
+    with jax.named_scope(DECISION_SCOPE):  # the GPU program's census finds this scan's `while` by it (gpu_program.py)
+        (meta, slot, events, _, _, frag_slot, new_key, new_parent, new_created), (event, src, dst, scored, gate, stat) = \
+            jax.lax.scan(step, carry0, xs)
     put = lambda x, v: x.at[frag_slot].set(v, mode="drop")  # noqa: E731
     ltm = ltm.replace(
         **meta,

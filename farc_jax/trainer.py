@@ -455,6 +455,22 @@ class Trainer:
         state, metrics = self._step(state)
         return state, jax.device_get(metrics)
 
+    def abstract_state(self) -> TrainState:
+        """The train state's shapes and dtypes (`jax.ShapeDtypeStruct` leaves) after one host reset of
+        the envs, with no program run: what `lower` traces the train call on."""
+        handle, env = self.pool.reset()
+        agent = jax.eval_shape(self._over_seeds(self._init_agent), self.seed_keys(), self._per_seed(env.obs))
+        spec = lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x))  # noqa: E731
+        return TrainState(agent=agent, env=jax.tree.map(spec, env), handle=jax.tree.map(spec, handle),
+                          iteration=jax.ShapeDtypeStruct((), jnp.int32))
+
+    def lower(self, platform: str = "cuda") -> Any:
+        """`step`'s program (the jitted train call) lowered for `platform` ("cuda", "cpu", ...) on any
+        machine, a CPU-only one included: traced on `abstract_state()`, nothing compiled or run. The
+        backend branches (the nets' convolutions, envpool's step) take the side of the backend the
+        trainer was built under (`backend.seen_as`; `gpu_program.lower_train_call` builds it so)."""
+        return self._step.trace(self.abstract_state()).lower(lowering_platforms=(platform,))
+
     def restart_envs(self, state: TrainState) -> TrainState:
         """Fresh envs (envpool's state cannot be saved): reset the pool and the policy's carry."""
         handle, env = self._reset_after(state.handle)
