@@ -15,7 +15,7 @@ GAMMA  ?= 0.9995
 RUN    ?=
 SUITE  ?= minigrid atari
 
-.PHONY: install test test-fast slurm-test gpu-wheels video toy toy-bench rooms bench bench-ltm sweep report atari minigrid minigrid-fig3 minigrid-far shift heterogeneity probe clean
+.PHONY: install install-cuda gpu-check test test-fast slurm-test gpu-wheels video toy toy-bench rooms bench bench-ltm sweep report atari minigrid minigrid-fig3 minigrid-far shift heterogeneity probe clean
 
 install: $(STAMP)
 
@@ -56,6 +56,17 @@ video: $(STAMP)
 
 gpu-wheels: $(STAMP)
 	$(PY) experiments/gpu_wheels.py --dest .whl
+
+# A CUDA build of jaxlib beside the pinned versions (docs/gpu.md): the one install step that differs
+# on a machine with an NVIDIA GPU. CUDA=cuda13 for CUDA 13 drivers.
+CUDA   ?= cuda12
+install-cuda: $(STAMP)
+	$(PY) -m pip install -q -c constraints.txt "jax[$(CUDA)]"
+	$(PY) -c "import jax; print('jax', jax.__version__, 'backend', jax.default_backend(), jax.devices())"
+
+# The GPU check (experiments/gpu_check.sh) with this checkout's .venv: results/gpu_check/summary.md.
+gpu-check: $(STAMP)
+	FARC_PYTHON=$(PY) bash experiments/gpu_check.sh $(ARGS)
 
 toy: $(STAMP)
 	$(PY) -m farc_jax.cli toy --steps $(STEPS) $(ARGS)
