@@ -55,8 +55,10 @@ def runs(out: Path) -> dict[str, dict]:
             lines = []
         if lines:
             last = lines[-1]
-            info |= {"iteration": last.get("iteration"), "frames": last.get("frames"), "sps": last.get("sps"),
-                     "lines": len(lines)}
+            # steps/s: the median over the lines after the first (whose call compiled)
+            sps = sorted(float(x["sps"]) for x in (lines[1:] or lines) if x.get("sps") is not None)
+            info |= {"iteration": last.get("iteration"), "frames": last.get("frames"),
+                     "sps": sps[len(sps) // 2] if sps else None, "lines": len(lines)}
         try:
             env_step = [x.split("env step: ", 1)[1] for x in (run_dir / "events.log").read_text().splitlines()
                         if "env step: " in x]
