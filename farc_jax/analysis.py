@@ -96,7 +96,6 @@ class RunCheckpoints:
     def state(self, checkpoint: int | None = None):
         """The train state of a checkpoint, on fresh envs."""
         from . import checkpoint as ckpt_lib
-        from .trainer import checkpoint_tree
 
         if checkpoint is not None and checkpoint in kept_checkpoints(self.run_dir):
             folder = self.run_dir / "kept"
@@ -106,10 +105,17 @@ class RunCheckpoints:
             raise ConfigError(f"{self.run_dir} has no checkpoints.")
         ck = ckpt_lib.Checkpointer(folder)
         try:
-            _, saved, _ = ck.restore(checkpoint_tree(self.template), checkpoint)
+            layouts = self.trainer.checkpoint_layouts(self.template)
+            for i, layout in enumerate(layouts):
+                try:
+                    _, saved, _ = ck.restore(layout, checkpoint)
+                    break
+                except ckpt_lib.CheckpointMismatch:
+                    if i + 1 == len(layouts):
+                        raise
         finally:
             ck.close()
-        return self.trainer.restore(self.template, saved)
+        return self.trainer.restore(self.template, saved, fresh_envs=True)
 
     def trajectory(self, state, steps: int, all_envs: bool = False) -> np.ndarray:
         """[steps, *obs] uint8 observations of env 0 of seed 0 under the state's policy, sampling

@@ -30,7 +30,7 @@ from .config import ConfigError, TrainConfig
 from .faults import event
 from .rundir import FreshStart, next_step
 from .shift import Phases
-from .trainer import Trainer, checkpoint_tree
+from .trainer import Trainer
 
 HANG_EXIT = 75
 """Exit status of a run the hang watchdog ended (EX_TEMPFAIL): resume it (`farc sweep` does)."""
@@ -268,16 +268,21 @@ class Checkpoints:
     def latest(self) -> int | None:
         return self.latest_ckpts.latest()
 
-    def after_call(self, state, done_calls: int, steps_per_iter: int, force: bool = False) -> None:
+    def after_call(self, tree: dict, done_calls: int, steps_per_iter: int, force: bool = False,
+                   meta: dict | None = None) -> None:
+        """Save `tree` (`Trainer.checkpoint_tree` of the state after call `done_calls`) where one is
+        due, with `meta` (JSON: what the host loop must restore, e.g. the pools' reset counts) beside
+        the call and iteration."""
         cfg = self.cfg
-        iteration = int(state.iteration)
+        iteration = int(tree["iteration"])
+        extra = dict(meta or {})
         if self.kept is not None:
             frames = iteration * steps_per_iter * cfg.env.frames_per_step
             before = frames - cfg.iters_per_call * steps_per_iter * cfg.env.frames_per_step
             if any(before < f <= frames for f in cfg.checkpoint_keep_at) and frames not in self.kept.steps():
-                self.kept.save(frames, checkpoint_tree(state), {"iteration": iteration, "call": done_calls, "frames": frames})
+                self.kept.save(frames, tree, {"iteration": iteration, "call": done_calls, "frames": frames, **extra})
         if done_calls % cfg.checkpoint_every == 0 or force:
-            self.latest_ckpts.save(done_calls, checkpoint_tree(state), {"iteration": iteration, "call": done_calls})
+            self.latest_ckpts.save(done_calls, tree, {"iteration": iteration, "call": done_calls, **extra})
 
     def wait(self, kept: bool = False) -> None:
         """Until the latest checkpoint's save is complete (with `kept`, the kept ones' too)."""
@@ -326,6 +331,28 @@ class PhaseSwitches:
         self.trainer, state = self.phases.switch(state, done_calls)
         return self.trainer, state
 
+    def lines_kept(self, lines: int) -> None:
+        """A resumed run's metrics lines before its first call: the probe schedule counts on from them."""
+        if self.phases is not None:
+            self.phases.lines = lines
+
+    def env_resets(self) -> dict:
+        """What a checkpoint's meta records of the pools: their reset counts (pools that draw their
+        resets from a count, the JAX MultiRoom), by phase name ("" for a plain run)."""
+        if self.phases is not None:
+            return {"env_resets": self.phases.env_resets()}
+        resets = getattr(self.trainer.pool, "resets", None) if self.trainer is not None else None
+        return {"env_resets": {"": resets}} if resets is not None else {}
+
+    def set_env_resets(self, counts: dict | None) -> None:
+        """Give the pools the reset counts a checkpoint recorded (`env_resets`)."""
+        if counts is None:
+            return
+        if self.phases is not None:
+            self.phases.set_env_resets(counts)
+        elif self.trainer is not None and "" in counts and hasattr(self.trainer.pool, "resets"):
+            self.trainer.pool.resets = counts[""]
+
     def close(self) -> None:
         if self.phases is not None:
             self.phases.close()
@@ -340,8 +367,10 @@ class Resume:
     checkpoint that can be read: damaged newer ones are moved to damaged_checkpoints/ (their
     numbers are reused), another config's checkpoint stops the resume with one sentence; the
     metrics lines written after that checkpoint belong to the lost interval and are dropped, and
-    `time_before` lets the lines' `time` run on. envpool's state cannot be saved: the envs restart
-    from fresh resets."""
+    `time_before` lets the lines' `time` run on. Where the checkpoint holds the envs' state (the JAX
+    MultiRoom) the run goes on exactly; envpool's state cannot be saved, so its envs restart from
+    fresh resets, as they do after a checkpoint taken at a phase's end (docs/atari.md, "What a
+    resume keeps")."""
 
     def __init__(self, cfg: TrainConfig, run_dir: Path, resume: bool, log=print):
         self.cfg, self.run_dir, self.resume, self.log = cfg, Path(run_dir), resume, log
@@ -369,28 +398,54 @@ class Resume:
         state = trainer.init()
         if not self.resume:
             return trainer, state
-        try:
-            start_call, saved, meta, skipped = ckpts.latest_ckpts.restore_intact(checkpoint_tree(state))
-        except (checkpoint.CheckpointDamaged, checkpoint.CheckpointMismatch) as e:
-            hint = ("move the run directory aside or pick another --name to start again"
-                    if isinstance(e, checkpoint.CheckpointDamaged) else "it was written by another config")
-            raise ConfigError(f"cannot resume {run_dir}: {str(e).rstrip('.')}; {hint}.") from None
+        start_call, saved, meta, skipped = self._read(ckpts, trainer, state)
         for call, why in skipped:
             dest = ckpts.latest_ckpts.set_aside(call, run_dir / "damaged_checkpoints")
             self._say(f"skipped checkpoint {call}: {why} Moved to {dest}; resuming from checkpoint {start_call}.")
         if start_call != latest:
             trainer = trainers.start(start_call)  # an older checkpoint may lie in an earlier phase
-        state = trainer.restore(state, saved)
+        trainers.set_env_resets(meta.get("env_resets"))  # the pools' reset counts as the uncut run had them
+        at_switch = trainers.is_end(start_call)  # saved at a phase's end: the uncut run restarted the envs here
+        state = trainer.restore(state, saved, fresh_envs=at_switch)
+        exact = "handle" in saved and not at_switch
         last_iter = int(meta["iteration"])
         metrics_path = run_dir / "metrics.jsonl"
         rows = [r for r in read_jsonl(metrics_path) if r.get("iteration", 0) <= last_iter] if metrics_path.exists() else []
         metrics_path.write_text("".join(json.dumps(r) + "\n" for r in rows))
         self.start_call = start_call
         self.time_before = max((float(r.get("time", 0.0)) for r in rows), default=0.0)  # `time` runs on across resumes
-        self.log(f"resumed {run_dir} from the checkpoint at iteration {last_iter} (call {start_call}); "
-                 "envpool state cannot be saved, so the envs restarted from fresh resets.")
-        event(run_dir, f"resumed at iteration {last_iter}: envs restarted")
+        trainers.lines_kept(len(rows) // self.cfg.num_seeds)  # a phase-shift run probes every probe_every-th line
+        if exact:
+            self.log(f"resumed {run_dir} from the checkpoint at iteration {last_iter} (call {start_call}); "
+                     "the envs go on from their saved state.")
+            event(run_dir, f"resumed at iteration {last_iter}: envs and every RNG restored from the checkpoint (exact)")
+        else:
+            why = ("the phase switched there" if at_switch else "their state was not saved" if trainer.pool.state_savable
+                   else "envpool state cannot be saved")
+            self.log(f"resumed {run_dir} from the checkpoint at iteration {last_iter} (call {start_call}); "
+                     f"{why}, so the envs restarted from fresh resets and the policy's recurrent state from zeros.")
+            event(run_dir, f"resumed at iteration {last_iter}: envs restarted ({why}); agent, optimizers, statistics, "
+                           "LTM, counts and RNG restored")
         return trainer, state
+
+    def _read(self, ckpts: "Checkpoints", trainer: Trainer, state):
+        """(call, saved tree, meta, skipped) of the newest checkpoint that reads, in the layout this
+        trainer writes or the one written before env states were saved."""
+        from . import checkpoint
+
+        layouts = trainer.checkpoint_layouts(state)
+        for i, layout in enumerate(layouts):
+            try:
+                return ckpts.latest_ckpts.restore_intact(layout)
+            except checkpoint.CheckpointMismatch as e:
+                if i + 1 < len(layouts):
+                    continue
+                raise ConfigError(f"cannot resume {self.run_dir}: {str(e).rstrip('.')}; it was written by another "
+                                  "config.") from None
+            except checkpoint.CheckpointDamaged as e:
+                raise ConfigError(f"cannot resume {self.run_dir}: {str(e).rstrip('.')}; move the run directory aside "
+                                  "or pick another --name to start again.") from None
+        raise AssertionError("unreachable")
 
 
 def close_all(parts: list) -> None:

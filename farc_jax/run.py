@@ -31,7 +31,6 @@ from .loop import (HANG_EXIT, STOP_SIGNALS, Checkpoints, PhaseSwitches, Resume, 
 from .rundir import (RESUMABLE_CHANGES, UNUSED_GROUPS, FreshStart, check_resumable, check_start, config_change, next_step,
                      run_name, run_path, status)
 from .sinks import LOSS_KEYS, MetricAccumulator, MetricLines
-from .trainer import checkpoint_tree
 
 
 class RunWriteError(RuntimeError):
@@ -97,7 +96,7 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
         begin = Resume(cfg, run_dir, resume, log)
         trainer, state = begin.start(ckpts, trainers, preset_name, took_over)
         steps_per_iter, start_call = trainer.T * trainer.N, begin.start_call
-        warn_low_space(run_dir, checkpoint_tree(state), ckpts.copies,
+        warn_low_space(run_dir, trainer.checkpoint_tree(state), ckpts.copies,
                        cfg.num_seeds * ((trainer.num_calls - start_call) // cfg.log_every + 1), log)
         stops = Stops(cfg, run_dir, stop, stop_after_calls, start_call, ckpts, fresh, log)
         parts.insert(0, stops)
@@ -117,7 +116,7 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
             force = done == trainer.num_calls or phase_end or stopping
             if lines.due(done, force):
                 lines.write(state, done, trainers.row_fields(trainer, state, done))
-            ckpts.after_call(state, done, steps_per_iter, force)
+            ckpts.after_call(trainer.checkpoint_tree(state), done, steps_per_iter, force, trainers.env_resets())
             if stopping:
                 stops.interrupt(done)
             if phase_end:

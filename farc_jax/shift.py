@@ -256,6 +256,7 @@ class Phases:
         self.cfg, self.run_dir, self.log = cfg, Path(run_dir), log
         self.phases = schedule(cfg)
         self.trainers: dict = {}
+        self.pending_resets: dict[str, int] = {}
         self.scorers: dict[str, ProbeScorer] = {}
         self.probes: list[ProbeSet] = []
         self.lines = 0
@@ -276,8 +277,25 @@ class Phases:
                 raise ConfigError(f"phase {name}'s env has {t.pool.num_actions} actions and observations "
                                   f"{t.pool.obs_shape}, unlike the other phase's {first.pool.num_actions} and "
                                   f"{first.pool.obs_shape}.")
+            if name in self.pending_resets and hasattr(t.pool, "resets"):
+                t.pool.resets = self.pending_resets.pop(name)
             self.trainers[name] = t
         return self.trainers[name]
+
+    def env_resets(self) -> dict[str, int]:
+        """The reset count of every phase's pool that draws its resets from one (the JAX MultiRoom):
+        the built ones', and those a resumed run has not built yet (from its checkpoint)."""
+        counts = dict(self.pending_resets)
+        counts.update({n: t.pool.resets for n, t in self.trainers.items() if hasattr(t.pool, "resets")})
+        return counts
+
+    def set_env_resets(self, counts: dict[str, int]) -> None:
+        """Reset counts from a checkpoint: a built pool takes its phase's (0 when the run that saved
+        had not built it yet), a pool built later takes it then."""
+        self.pending_resets = {n: int(c) for n, c in counts.items() if n not in self.trainers}
+        for n, t in self.trainers.items():
+            if hasattr(t.pool, "resets"):
+                t.pool.resets = int(counts.get(n, 0))
 
     def at(self, call: int) -> Phase:
         return self.phases[phase_at(self.phases, call)]

@@ -76,10 +76,16 @@ class TrainState:
     """Iterations done (the same for every seed)."""
 
 
-def checkpoint_tree(state: TrainState) -> dict:
-    """What a checkpoint holds: the state without the env handle (envpool's cannot be saved; the envs
-    restart on resume). Its tree (agent, env, iteration) is the one checkpoints always had."""
-    return {"agent": state.agent, "env": state.env, "iteration": state.iteration}
+def checkpoint_tree(state: TrainState, with_handle: bool = False) -> dict:
+    """What a checkpoint holds: the agent (policy carry and RNG included), the env carry and the
+    iteration, and with `with_handle` the env handle too. A pool whose envs' state is a pytree (the
+    JAX MultiRoom: `pool.state_savable`) saves it, and a resume goes on from it exactly; envpool's
+    handle names a C++ pool and cannot be saved, so its envs restart on resume. Without the handle
+    the tree (agent, env, iteration) is the one checkpoints always had."""
+    tree = {"agent": state.agent, "env": state.env, "iteration": state.iteration}
+    if with_handle:
+        tree["handle"] = state.handle
+    return tree
 
 
 class Transition(NamedTuple):
@@ -482,9 +488,25 @@ class Trainer:
         wait_for_envs(handle)
         return self.pool.reset()
 
-    def restore(self, state: TrainState, saved: dict) -> TrainState:
-        """`state` with a checkpoint's tree (`checkpoint_tree`) in it, on fresh envs."""
-        state = self.restart_envs(state.replace(agent=saved["agent"], iteration=saved["iteration"]))
+    def checkpoint_tree(self, state: TrainState) -> dict:
+        """What this trainer's checkpoints hold (`checkpoint_tree`): the env handle too where the pool's
+        state can be saved."""
+        return checkpoint_tree(state, self.pool.state_savable)
+
+    def checkpoint_layouts(self, state: TrainState) -> list[dict]:
+        """The trees a checkpoint of this trainer's config may hold, the one it writes first: where
+        the pool's state can be saved, also the tree of checkpoints written before it was."""
+        return [self.checkpoint_tree(state)] + ([checkpoint_tree(state)] if self.pool.state_savable else [])
+
+    def restore(self, state: TrainState, saved: dict, fresh_envs: bool = False) -> TrainState:
+        """`state` with a checkpoint's tree in it. Where the tree holds the env handle (and not
+        `fresh_envs`) the envs go on exactly where the checkpoint left them: handle, env carry and
+        policy carry; otherwise they restart from fresh resets (`restart_envs`)."""
+        state = state.replace(agent=saved["agent"], iteration=saved["iteration"])
+        if "handle" in saved and not fresh_envs:
+            state = state.replace(env=saved["env"], handle=saved["handle"])
+        else:
+            state = self.restart_envs(state)
         return jax.device_put(state, jax.devices()[0])
 
     def non_finite(self, metrics: Metrics) -> list[str]:

@@ -22,10 +22,20 @@ class State:
     env: dict = field(default_factory=lambda: {"e": np.zeros(2, np.int32)})
 
 
+def tree(state):
+    """A stand-in state's checkpoint tree (`Trainer.checkpoint_tree` of a pool whose state is not saved)."""
+    return {"agent": state.agent, "env": state.env, "iteration": state.iteration}
+
+
+class FakePool:
+    env_step, state_savable = "a stand-in step", False
+
+
 class FakeTrainer:
     """Calls that add one iteration and set the weights to it; a call may come back non-finite."""
 
     T, N, num_calls = 8, 4, 6
+    pool = FakePool()
 
     def __init__(self, bad_at: int | None = None):
         self.bad_at, self.restored, self.closed = bad_at, None, False
@@ -33,7 +43,13 @@ class FakeTrainer:
     def init(self):
         return State()
 
-    def restore(self, state, saved):
+    def checkpoint_tree(self, state):
+        return tree(state)
+
+    def checkpoint_layouts(self, state):
+        return [tree(state)]
+
+    def restore(self, state, saved, fresh_envs=False):
         self.restored = saved
         return State(int(saved["iteration"]), {"w": np.asarray(saved["agent"]["w"])}, state.env)
 
@@ -58,6 +74,15 @@ class FakeTrainers:
         self.started.append(call)
         return self.trainer
 
+    def is_end(self, call):
+        return False
+
+    def set_env_resets(self, counts):
+        self.env_resets = counts
+
+    def lines_kept(self, lines):
+        self.lines = lines
+
 
 def _cfg(tmp_path, **kw):
     return replace(preset("test"), run_dir=str(tmp_path), name="r", hang_factor=0.0, **kw)
@@ -69,7 +94,7 @@ def _saved_run(tmp_path, cfg, calls):
     d.mkdir(exist_ok=True)
     ck = loop.Checkpoints(cfg, d)
     for c in calls:
-        ck.after_call(State(c, {"w": np.full(3, c, np.float32)}), c, 32, force=True)
+        ck.after_call(tree(State(c, {"w": np.full(3, c, np.float32)})), c, 32, force=True)
     ck.close()
     (d / "metrics.jsonl").write_text("".join(json.dumps({"iteration": i, "time": 10.0 * i}) + "\n" for i in range(1, 6)))
     return d
@@ -81,7 +106,7 @@ def test_checkpoints_save_every_n_calls_when_forced_and_keep_the_frames_asked_fo
     ck = loop.Checkpoints(cfg, tmp_path / "r")
     assert ck.copies == 4 and ck.latest() is None
     for done in range(1, 6):
-        ck.after_call(State(done), done, 32, force=done == 5)
+        ck.after_call(tree(State(done)), done, 32, force=done == 5)
     ck.wait(kept=True)
     assert ck.latest_ckpts.steps() == [3, 5]  # every 3rd call, and the forced last one
     assert ck.kept.steps() == [256, 512]  # the first calls at or past 200 and 512 frames
@@ -107,7 +132,7 @@ def test_stops_end_the_loop_on_a_count_a_signal_or_a_non_finite_loss(tmp_path):
     assert not stops.stopping(3, 6)
     request.request(signal.SIGTERM)
     assert stops.stopping(3, 6) and not stops.stopping(6, 6)
-    ck.after_call(State(3), 3, 32, force=True)
+    ck.after_call(tree(State(3)), 3, 32, force=True)
     with pytest.raises(loop.RunInterrupted, match=f"stopped by SIGTERM after call 3; the newest checkpoint is 3. "
                                                   f"Continue with --resume {d}"):
         stops.interrupt(3)

@@ -300,7 +300,9 @@ def test_resume_across_a_switch_keeps_the_schedule(shift_out):
     assert all("probe_A1_error" in r for r in rows[1:]) and all("probe_B1_error" in r for r in rows[3:])
     events = (run_dir / "events.log").read_text().splitlines()
     assert [e.split(" ", 1)[1].split(":")[0] for e in events] == [
-        "phase switch at call 2 (step 64 per seed)", "resumed at iteration 3", "phase switch at call 4 (step 128 per seed)"]
+        "env step", "phase switch at call 2 (step 64 per seed)", "env step", "resumed at iteration 3",
+        "phase switch at call 4 (step 128 per seed)"]
+    assert "resumed at iteration 3: envs and every RNG restored from the checkpoint (exact)" in events[3]
     assert json.loads((run_dir / "done.json").read_text())["step"] == 192
     # Resumed in B1: its trainer ran B's painted levels.
     assert (shift.ProbeSet.load(run_dir / "probes" / "B1.npz").obs[..., 0] == 3).any()

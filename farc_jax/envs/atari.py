@@ -59,6 +59,8 @@ class AtariPool:
     """Which XLA step steps the pool (`envpool_xla.EnvStep.kind`)."""
     obs_shape: tuple[int, ...] = (4, 84, 84)
     """Shape of one observation: (stack, 84, 84) uint8."""
+    state_savable = False
+    """The envs' state lives in envpool's C++ pool: a checkpoint cannot hold it (a resume restarts them)."""
 
     def reset(self) -> tuple[Any, EnvCarry]:
         """Reset every env (host call); returns the XLA handle and the carry for the first rollout."""

@@ -72,6 +72,8 @@ class MiniGridPool:
     """Which XLA step steps the pool (`envpool_xla.EnvStep.kind`)."""
     obs_shape: tuple[int, ...] = OBS_SHAPE
     """Shape of one observation: the 7x7x3 uint8 view."""
+    state_savable = False
+    """The envs' state lives in envpool's C++ pool: a checkpoint cannot hold it (a resume restarts them)."""
 
     def reset(self) -> tuple[Any, EnvCarry]:
         """Reset every env (host call); returns the XLA handle and the carry for the first rollout."""

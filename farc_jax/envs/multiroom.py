@@ -281,6 +281,20 @@ class MultiRoomPool:
         """Which step steps the pool (as envpool pools say it)."""
         return "the JAX MultiRoom's own step (pure JAX: the envs' state lives on the device)"
 
+    state_savable = True
+    """The envs' state is the handle, a pytree: a checkpoint holds it and a resume goes on from it."""
+
+    @property
+    def resets(self) -> int:
+        """Resets so far: the next reset draws its levels with key `fold_in(PRNGKey(seed), resets)`.
+        A checkpoint records it (a phase-shift run restarts its envs at each switch), so that a
+        resumed run's later resets draw the levels the uncut run drew."""
+        return self._resets
+
+    @resets.setter
+    def resets(self, n: int) -> None:
+        self._resets = int(n)
+
     def __post_init__(self):
         self._reset = jax.jit(partial(_reset_all, num_envs=self.num_envs))
         self._bank = (jnp.asarray(self.bank.cells), jnp.asarray(self.bank.pos), jnp.asarray(self.bank.dir),
