@@ -75,7 +75,7 @@ class RunCheckpoints:
     call number of checkpoints/ (None: the newest). Close it (or use `with`)."""
 
     def __init__(self, run_dir: str | Path):
-        from .run import saved_config
+        from .log import saved_config
         from .trainer import Trainer
 
         self.run_dir = Path(run_dir)
@@ -124,7 +124,7 @@ class RunCheckpoints:
         import jax
 
         if self._rollout is None:
-            self._rollout = jax.jit(self.trainer._rollout)
+            self._rollout = jax.jit(self.trainer.rollout)
         out = []
         while sum(len(o) for o in out) < steps:
             agent, env, handle, traj, _ = self._rollout(state)
@@ -152,7 +152,7 @@ class RunCheckpoints:
         import jax
 
         if self._rollout is None:
-            self._rollout = jax.jit(self.trainer._rollout)
+            self._rollout = jax.jit(self.trainer.rollout)
         out: dict[str, list] = {"obs": [], "first": [], "reward": [], "action": []}
         while sum(len(o) for o in out["obs"]) < steps:
             agent, env, handle, traj, _ = self._rollout(state)
@@ -234,7 +234,7 @@ def probe_run(run_dir: Path, steps: int, log=print) -> dict:
     policy of the earliest one, scored by the curiosity of every one (`score_observations`), each
     step divided by the earliest checkpoint's score; with module memory (FAR), the routing and every
     live module's scores too (`module_scores`). Returns probe.json's content."""
-    from .run import saved_config
+    from .log import saved_config
 
     cfg, _ = saved_config(run_dir)
     kept = kept_checkpoints(run_dir)

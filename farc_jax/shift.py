@@ -93,7 +93,7 @@ def collect(trainer, state, size: int, label: str, step: int) -> ProbeSet:
     (FAR) each env's active module."""
     import jax
 
-    roll = jax.jit(trainer._rollout)
+    roll = jax.jit(trainer.rollout)
     per = trainer.T * trainer.N
     chunks, s = [], state
     for _ in range(math.ceil(size / per)):
@@ -124,7 +124,7 @@ class ProbeScorer:
 
         self.trainer = trainer
         cfg, cur = trainer.cfg, trainer.curiosity
-        over = trainer._over_seeds
+        over = trainer.over_seeds
 
         def feats(agent, obs, mean, var, count):
             frozen = RunningMeanStd(mean=mean, var=var, count=count)

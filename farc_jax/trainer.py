@@ -4,7 +4,8 @@ the seeds' keys, after a host reset of the envs) and `Trainer.step(state) -> (st
 `iters_per_call` iterations in one jitted call that donates the state. The state holds everything
 that changes (env handle included); the trainer holds only what the config fixes.
 
-One iteration, top to bottom (`Trainer._iteration`):
+One iteration, top to bottom (`Trainer._iteration`; `rollout`, `learn_phases`, `over_seeds` and
+`per_seed` are public for probes, the bench and the phase shift):
 1. rollout: `lax.scan` over `rollout_len` steps of (policy step for every seed, one env step for the
    whole pool of S x N envs);
 2. curiosity: the method's features of every next observation (RND/FAR: the shared target's, once)
@@ -248,7 +249,7 @@ class Trainer:
 
     # ---- shapes -------------------------------------------------------------------------------
 
-    def _over_seeds(self, f):
+    def over_seeds(self, f):
         """`jax.vmap(f)` over the leading seed axis; with one seed, a plain call (XLA:CPU runs the
         vmapped convolutions of a size-1 batch markedly slower)."""
         if self.S > 1:
@@ -260,7 +261,8 @@ class Trainer:
 
         return one
 
-    def _per_seed(self, x):
+    def per_seed(self, x):
+        """[S * N, ...] (the pool's envs) -> [S, N, ...] (each seed's envs)."""
         return x.reshape((self.S, self.N) + x.shape[1:])
 
     def _pooled(self, x):
@@ -282,13 +284,13 @@ class Trainer:
         if keys.shape != (self.S, 2):
             raise ValueError(f"init needs one raw key per packed seed, shape ({self.S}, 2); got {keys.shape}.")
         handle, env = self.pool.reset()
-        agent = jax.jit(self._over_seeds(self._init_agent))(keys, self._per_seed(env.obs))
+        agent = jax.jit(self.over_seeds(self._init_agent))(keys, self.per_seed(env.obs))
         if cur.obs_norm_steps > 0:
             handle, rms = self._init_norm(handle, env, agent.obs_rms, keys)
             agent = agent.replace(obs_rms=rms)
             # Donated: FAR's LTM is the bulk of the agent, and a second copy would double peak memory.
-            warmed = jax.jit(self._over_seeds(self._after_warmup), donate_argnums=(0,))
-            agent = warmed(agent, self._per_seed(env.obs))
+            warmed = jax.jit(self.over_seeds(self._after_warmup), donate_argnums=(0,))
+            agent = warmed(agent, self.per_seed(env.obs))
             handle, env = self._reset_after(handle)
         return TrainState(agent=agent, env=env, handle=handle, iteration=jnp.zeros((), jnp.int32))
 
@@ -321,8 +323,8 @@ class Trainer:
             handle, env, rms = c
             actions = jax.vmap(lambda ki: jax.random.randint(ki, (self.N,), 0, self.pool.num_actions))(k).reshape(-1)
             handle, env, _ = self.pool.step(handle, env, actions)
-            x = self._per_seed(self.curiosity.encode(env.obs))
-            rms = self._over_seeds(lambda r, xi: r.update(xi))(rms, x)
+            x = self.per_seed(self.curiosity.encode(env.obs))
+            rms = self.over_seeds(lambda r, xi: r.update(xi))(rms, x)
             return (handle, env, rms), None
 
         # Each seed draws its own actions from its own key, so packed seed s warms up exactly as a
@@ -339,14 +341,18 @@ class Trainer:
         logp = jax.nn.log_softmax(logits[0])[jnp.arange(self.N), action]
         return carry, action, logp, v_ext[0], v_int[0]
 
-    def _rollout(self, state: TrainState):
+    def rollout(self, state: TrainState):
+        """One rollout of `rollout_len` steps of every env under the state's policy, without learning
+        (jit it): (agent with its carry and RNG moved on, env carry, handle, the trajectory as
+        `Transition` leaves [S, T, N, ...], the policy's carry at the rollout's start). The
+        iteration's first phase; probes and the bench call it alone."""
         def step(c, _):
             agent, env, handle = c
             rngs = jax.vmap(jax.random.split)(agent.rng)
-            obs, first = self._per_seed(env.obs), self._per_seed(env.first)
-            carry, action, logp, v_ext, v_int = self._over_seeds(self._act)(agent, obs, first, rngs[:, 1])
+            obs, first = self.per_seed(env.obs), self.per_seed(env.first)
+            carry, action, logp, v_ext, v_int = self.over_seeds(self._act)(agent, obs, first, rngs[:, 1])
             handle, env, out = self.pool.step(handle, env, self._pooled(action))
-            ps = self._per_seed
+            ps = self.per_seed
             tr = Transition(
                 obs=obs,
                 first=first,
@@ -440,10 +446,10 @@ class Trainer:
                 ("ppo epochs", ppo_epochs), ("curiosity update", curiosity_update))
 
     def _iteration(self, state: TrainState) -> tuple[TrainState, Metrics]:
-        agent, env, handle, traj, start_carry = self._rollout(state)
-        last_obs, last_first = self._per_seed(env.obs), self._per_seed(env.first)
+        agent, env, handle, traj, start_carry = self.rollout(state)
+        last_obs, last_first = self.per_seed(env.obs), self.per_seed(env.first)
         it = jnp.broadcast_to(state.iteration, (self.S,))
-        agent, metrics = self._over_seeds(self._learn)(agent, traj, start_carry, last_obs, last_first, it)
+        agent, metrics = self.over_seeds(self._learn)(agent, traj, start_carry, last_obs, last_first, it)
         return TrainState(agent=agent, env=env, handle=handle, iteration=state.iteration + 1), metrics
 
     def _train_call(self, state: TrainState) -> tuple[TrainState, Metrics]:
@@ -465,7 +471,7 @@ class Trainer:
         """The train state's shapes and dtypes (`jax.ShapeDtypeStruct` leaves) after one host reset of
         the envs, with no program run: what `lower` traces the train call on."""
         handle, env = self.pool.reset()
-        agent = jax.eval_shape(self._over_seeds(self._init_agent), self.seed_keys(), self._per_seed(env.obs))
+        agent = jax.eval_shape(self.over_seeds(self._init_agent), self.seed_keys(), self.per_seed(env.obs))
         spec = lambda x: jax.ShapeDtypeStruct(jnp.shape(x), jnp.result_type(x))  # noqa: E731
         return TrainState(agent=agent, env=jax.tree.map(spec, env), handle=jax.tree.map(spec, handle),
                           iteration=jax.ShapeDtypeStruct((), jnp.int32))

@@ -138,3 +138,52 @@ def test_the_circle_check_sees_an_import_inside_a_function(tmp_path):
     assert import_circle(pkg, top_level_only=True) is None
     (pkg / "low.py").write_text('"""Low."""\n\n\nclass C:\n    def m(self):\n        import farc_jax.sub.mid\n')
     assert import_circle(pkg) == ["farc_jax.low", "farc_jax.sub.mid", "farc_jax.low"]
+
+
+def private_names(tree: ast.AST) -> set[str]:
+    """The `_names` a module defines: its functions, classes, methods and the attributes it assigns
+    (`self._x = ...`, `_x = ...`)."""
+    out = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+            out.add(node.name)
+        elif isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store):
+            out.add(node.attr)
+        elif isinstance(node, ast.Name) and isinstance(node.ctx, ast.Store):
+            out.add(node.id)
+    return {n for n in out if n.startswith("_") and not n.startswith("__")}
+
+
+def private_access(root: Path = ROOT) -> list[str]:
+    """Uses of another package module's private names (`obj._name`, where `_name` is defined in a
+    module of the package other than the one using it and not in that one): `path:line: code`.
+    A module's own privates and other libraries' (`os._exit`, envpool's `env._xla`, a NamedTuple's
+    `_asdict`) are not counted."""
+    mods = modules(root)
+    trees = {n: ast.parse(p.read_text()) for n, p in mods.items()}
+    defined = {n: private_names(t) for n, t in trees.items()}
+    found = []
+    for name, tree in trees.items():
+        elsewhere = set().union(*(d for m, d in defined.items() if m != name)) - defined[name]
+        for node in ast.walk(tree):
+            if (isinstance(node, ast.Attribute) and node.attr in elsewhere
+                    and not (isinstance(node.value, ast.Name) and node.value.id in ("self", "cls"))):
+                found.append(f"{mods[name]}:{node.lineno}: {ast.unparse(node)}")
+    return found
+
+
+def test_no_module_reaches_into_another_module_s_privates():
+    """What other modules need of a trainer (`rollout`, `over_seeds`, `per_seed`, `learn_phases`)
+    is public API; `trainer._x` and every other module's `_x` stay inside their module."""
+    assert private_access() == []
+
+
+def test_the_private_access_check_sees_a_planted_use(tmp_path):
+    pkg = tmp_path / "farc_jax"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text('"""Package."""\n')
+    (pkg / "trainer.py").write_text('"""T."""\n\n\nclass Trainer:\n    def _rollout(self):\n        return self._x\n')
+    (pkg / "shift.py").write_text('"""S."""\nimport os\n\n\ndef probe(trainer):\n    os._exit(0)\n    return trainer.run()\n')
+    assert private_access(pkg) == []
+    (pkg / "shift.py").write_text('"""S."""\n\n\ndef probe(trainer):\n    return trainer._rollout()\n')
+    assert private_access(pkg) == [f"{pkg / 'shift.py'}:5: trainer._rollout"]

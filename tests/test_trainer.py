@@ -119,7 +119,7 @@ def test_lstm_state_resets_at_episode_starts(far_run):
     tr, state, _, _ = far_run
     ones = jax.tree.map(jnp.ones_like, state.agent.carry)
     state = state.replace(agent=state.agent.replace(carry=ones))
-    agent, env, handle, traj, start_carry = jax.jit(tr._rollout)(state)
+    agent, env, handle, traj, start_carry = jax.jit(tr.rollout)(state)
     params = jax.tree.map(lambda x: x[0], agent.policy)
     obs, first = traj.obs[0], traj.first[0]
     actions = traj.action[0]

@@ -35,10 +35,10 @@ def _cfg(method, suite="atari", **kw):
 def _split_iteration(tr, state):
     """One iteration through the trainer's own pieces, split at the rollout: returns (agent after
     the rollout, its trajectory, the rollout's start carry, the agent after `_learn`, the metrics)."""
-    agent, env, handle, traj, start_carry = jax.jit(tr._rollout)(state)
-    last_obs, last_first = tr._per_seed(env.obs), tr._per_seed(env.first)
+    agent, env, handle, traj, start_carry = jax.jit(tr.rollout)(state)
+    last_obs, last_first = tr.per_seed(env.obs), tr.per_seed(env.first)
     it = jnp.broadcast_to(state.iteration, (tr.S,))
-    learned, metrics = jax.jit(tr._over_seeds(tr._learn))(agent, traj, start_carry, last_obs, last_first, it)
+    learned, metrics = jax.jit(tr.over_seeds(tr._learn))(agent, traj, start_carry, last_obs, last_first, it)
     return agent, traj, last_obs, learned, metrics
 
 
@@ -70,8 +70,8 @@ def _split_to_gae(tr, state):
     """One iteration split at the rollout and again after GAE: (agent after the rollout, trajectory,
     last observation, what `score` handed on, the curiosity state after scoring, the batch GAE made,
     the agent after `_learn`, the next state); seed 0 for all but the state."""
-    agent, env, handle, traj, start_carry = jax.jit(tr._rollout)(state)
-    last_obs, last_first = tr._per_seed(env.obs), tr._per_seed(env.first)
+    agent, env, handle, traj, start_carry = jax.jit(tr.rollout)(state)
+    last_obs, last_first = tr.per_seed(env.obs), tr.per_seed(env.first)
     it = jnp.broadcast_to(state.iteration, (tr.S,))
 
     def until_gae(agent, traj, start_carry, last_obs, last_first, it):
@@ -82,8 +82,8 @@ def _split_to_gae(tr, state):
                 return c["scored"], c["cstate"], c["batch"]
 
     args = (agent, traj, start_carry, last_obs, last_first, it)
-    scored, cstate, batch = jax.jit(tr._over_seeds(until_gae))(*args)
-    learned, _ = jax.jit(tr._over_seeds(tr._learn))(*args)
+    scored, cstate, batch = jax.jit(tr.over_seeds(until_gae))(*args)
+    learned, _ = jax.jit(tr.over_seeds(tr._learn))(*args)
     nxt = state.replace(agent=learned, env=env, handle=handle, iteration=state.iteration + 1)
     return (_seed0(agent), _seed0(traj), np.asarray(last_obs[0]), _seed0(scored), _seed0(cstate), _seed0(batch),
             _seed0(learned), nxt)
@@ -315,7 +315,7 @@ def test_first_minibatch_ratio_is_one_with_an_lstm_policy(lstm_one_minibatch):
 def test_lstm_carry_matters_for_the_replay(lstm_one_minibatch):
     """The test above can fail: replaying from the rollout's final carry gives other log-probs."""
     tr, state, _ = lstm_one_minibatch
-    agent, env, handle, traj, start_carry = jax.jit(tr._rollout)(state)
+    agent, env, handle, traj, start_carry = jax.jit(tr.rollout)(state)
     params, t0 = _seed0(agent.policy), _seed0(traj)
     apply = jax.jit(tr.policy.apply)
 
@@ -618,7 +618,7 @@ def test_gae_receives_the_error_over_the_scoring_modules_reward_std(normalizatio
 def test_rnd_predictor_loss_on_a_fixed_batch_falls(rnd_trainer):
     tr = rnd_trainer
     state = tr.init()
-    agent, env, handle, traj, _ = jax.jit(tr._rollout)(state)
+    agent, env, handle, traj, _ = jax.jit(tr.rollout)(state)
     x, phi = _rnd_inputs(tr, _seed0(state.agent), _seed0(traj).obs)  # a fixed batch, fixed statistics
     t, n = x.shape[:2]
     x, phi = x.reshape((t * n,) + x.shape[2:]), phi.reshape(t * n, -1)
@@ -654,7 +654,7 @@ def test_init_resets_the_pool_only_after_the_warmup_steps_have_run():
     ref = trainer.make_train(cfg)
     handle, env = ref.pool.reset()
     keys = ref.seed_keys()
-    agent = jax.jit(ref._over_seeds(ref._init_agent))(keys, ref._per_seed(env.obs))
+    agent = jax.jit(ref.over_seeds(ref._init_agent))(keys, ref.per_seed(env.obs))
     _, rms = jax.block_until_ready(ref._init_norm(handle, env, agent.obs_rms, keys))
     _, env0 = ref.pool.reset()
     want = (np.asarray(rms.mean), np.asarray(rms.var), np.asarray(env0.obs))

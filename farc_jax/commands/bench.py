@@ -198,15 +198,15 @@ def phase_split(trainer, holder: list, repeats: int = 2) -> dict:
     cfg = trainer.cfg
     loops = cfg.ppo.num_epochs * cfg.ppo.num_minibatches
     trips = {"rollout": trainer.T, "ppo epochs": loops, "curiosity update": loops}
-    seconds, flops, (agent, env, handle, traj, start_carry) = _time_and_flops(trainer._rollout, state, repeats)
+    seconds, flops, (agent, env, handle, traj, start_carry) = _time_and_flops(trainer.rollout, state, repeats)
     out = {"rollout": {"s": seconds, "gflop": flops * trainer.T / 1e9}}
     iteration = jnp.broadcast_to(state.iteration, (trainer.S,))
     del state
-    c = dict(agent=agent, traj=traj, start_carry=start_carry, last_obs=trainer._per_seed(env.obs),
-             last_first=trainer._per_seed(env.first), iteration=iteration)
+    c = dict(agent=agent, traj=traj, start_carry=start_carry, last_obs=trainer.per_seed(env.obs),
+             last_first=trainer.per_seed(env.first), iteration=iteration)
     del agent
     for name, phase in trainer.learn_phases():
-        seconds, flops, new = _time_and_flops(_new_values(trainer._over_seeds(phase)), c, repeats)
+        seconds, flops, new = _time_and_flops(_new_values(trainer.over_seeds(phase)), c, repeats)
         out[name] = {"s": seconds, "gflop": flops * trips.get(name, 1) / 1e9}
         c = {**c, **new}
         if "cstate" in c and name == "score":
