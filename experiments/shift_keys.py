@@ -27,7 +27,7 @@ import jax
 import numpy as np
 
 from farc_jax import shift
-from farc_jax.commands import shift as shift_cmd
+from farc_jax import shift_bench
 from farc_jax.trainer import Trainer
 
 QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95)
@@ -83,8 +83,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="", help="write the measurement as JSON here")
     args = ap.parse_args(argv)
-    sargs = shift_cmd.resolved(shift_cmd.ShiftArgs(methods=("far",), seeds=1, seed=args.seed))
-    cfg = shift_cmd.run_config(sargs, "far", None)
+    sargs = shift_bench.resolved(shift_bench.ShiftArgs(methods=("far",), seeds=1, seed=args.seed))
+    cfg = shift_bench.run_config(sargs, "far", None)
     feats = {}
     state = None
     for name in ("A", "B"):

@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from farc_jax import shift
-from farc_jax.commands import shift as shift_cmd
+from farc_jax import shift_bench
 from farc_jax.config import TrainConfig, from_dict
 from farc_jax.report.stats import aggregates, probability_of_improvement
 
@@ -64,9 +64,9 @@ def read_curves(path: Path, label: str) -> dict[int, list[dict]]:
 
 def summarize(name: str, path: Path, label: str, phases, window: int) -> dict:
     method = "rnd" if label == "rnd" else "far"
-    per_seed = [shift_cmd.seed_summary(rows, phases, method, window) for rows in read_curves(path, label).values()]
+    per_seed = [shift_bench.seed_summary(rows, phases, method, window) for rows in read_curves(path, label).values()]
     if method == "far":
-        per_seed = [s | shift_cmd.routing_summary(rows, phases, window)
+        per_seed = [s | shift_bench.routing_summary(rows, phases, window)
                     for s, rows in zip(per_seed, read_curves(path, label).values())]
     return {"name": name, "source": f"{path}:{label}", "method": method, "per_seed": per_seed}
 
@@ -166,7 +166,7 @@ def main(argv=None) -> list[dict]:
         raw.pop("preset", None)
         cfg = from_dict(TrainConfig, raw)
     else:
-        cfg = shift_cmd.run_config(shift_cmd.resolved(shift_cmd.ShiftArgs(methods=("far",))), "far", None)
+        cfg = shift_bench.run_config(shift_bench.resolved(shift_bench.ShiftArgs(methods=("far",))), "far", None)
     phases = shift.schedule(cfg)
     configs = []
     for item in args.configs:

@@ -5,7 +5,7 @@ import dataclasses
 
 import pytest
 
-from farc_jax.commands import bench
+from farc_jax import benchmark as bench
 
 pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
 

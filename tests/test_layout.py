@@ -187,3 +187,13 @@ def test_the_private_access_check_sees_a_planted_use(tmp_path):
     assert private_access(pkg) == []
     (pkg / "shift.py").write_text('"""S."""\n\n\ndef probe(trainer):\n    return trainer._rollout()\n')
     assert private_access(pkg) == [f"{pkg / 'shift.py'}:5: trainer._rollout"]
+
+
+def test_experiments_import_the_library_never_a_command():
+    """experiments/ build on farc_jax's library, as the commands do; a command is a thin main."""
+    for path in sorted((ROOT.parent / "experiments").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([node.module or ""] + [f"{node.module}.{a.name}" for a in node.names]
+                     if isinstance(node, ast.ImportFrom) else [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+            hits = [n for n in names if n.startswith("farc_jax.commands")]
+            assert not hits, f"{path} imports {hits[0]}: what it needs belongs in the library"

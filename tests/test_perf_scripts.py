@@ -16,7 +16,7 @@ sys.path.insert(0, str(ROOT / "experiments" / "perf"))
 import cleanrl_ab  # noqa: E402
 
 from farc_jax import nets  # noqa: E402
-from farc_jax.commands import bench  # noqa: E402
+from farc_jax import benchmark as bench  # noqa: E402
 
 
 def test_every_adaptation_applies_once_or_the_run_stops_naming_it():

@@ -14,6 +14,7 @@ import pytest
 import far_reference
 from farc_jax import cli, run, shift
 from farc_jax.analysis import RunCheckpoints
+from farc_jax import shift_bench
 from farc_jax.commands import shift as shift_cmd
 from farc_jax.config import ConfigError, preset, replace
 from farc_jax.log import read_jsonl
@@ -92,10 +93,10 @@ def test_configs_that_cannot_shift_are_refused():
 
 def _rnd_cfg(out):
     """The config `farc shift` gives its RND run with `COMMON` and `RND_SET` under `out`."""
-    args = shift_cmd.resolved(shift_cmd.ShiftArgs(methods=("rnd",), game="MiniGrid-MultiRoom-N2-S4-v0", levels=64,
+    args = shift_bench.resolved(shift_bench.ShiftArgs(methods=("rnd",), game="MiniGrid-MultiRoom-N2-S4-v0", levels=64,
                                                   phases=("A:64", "B:64", "A:64"), seeds=1, probe_size=40, window=64,
                                                   rhos=(), set=RND_SET, out=str(out)))
-    return shift_cmd.run_config(args, "rnd", None)
+    return shift_bench.run_config(args, "rnd", None)
 
 
 @pytest.fixture(scope="module")
@@ -169,20 +170,20 @@ def test_the_summary_carries_the_frontier_and_its_regain(shift_out, tmp_path):
     """The command's runs with a frontier written into their lines by hand (A1 climbs to 3 rooms,
     B1 and A2 start low): per-phase means, A1's final level and A2's regain steps, in summary.csv
     and summary.md."""
-    runs = shift_cmd.collect(shift_out)
+    runs = shift_bench.collect(shift_out)
     for info in runs.values():
         for r in info["metrics"]:
             r["rooms_reached"] = {32: 1.0, 64: 3.0, 96: 1.0, 128: 2.0, 160: 2.0, 192: 5.0}[r["step"]]
             r["cells_visited"] = 4.0 * r["rooms_reached"]
-    rows, per_seed = shift_cmd.summarize(runs, window=64, reps=200)
+    rows, per_seed = shift_bench.summarize(runs, window=64, reps=200)
     for s in per_seed:
         assert s["rooms_reached_A1"] == 2.0 and s["rooms_reached_B1"] == 1.5 and s["final_rooms_reached_A1"] == 3.0
         # A2's lines: 2 (3-line mean 2), then 5 (mean 3.5 >= 3) at step 192, 64 steps into A2.
         assert s["rooms_reached_regain_steps"] == 64.0 and s["cells_visited_regain_steps"] == 64.0
     assert rows[0]["rooms_reached_regain_steps"] == 64.0
-    md = shift_cmd.write_summary(tmp_path, rows, per_seed, "t").read_text()
+    md = shift_bench.write_summary(tmp_path, rows, per_seed, "t").read_text()
     assert "Exploration frontier, per episode" in md and "| rooms regain steps |" in md and "| 64 [n/a] | 64 |" in md
-    shift_cmd.plot(tmp_path / "shift.png", runs, "t")  # with the frontier's row of panels
+    shift_bench.plot(tmp_path / "shift.png", runs, "t")  # with the frontier's row of panels
     assert (tmp_path / "shift.png").stat().st_size > 10_000
 
 
@@ -191,8 +192,8 @@ def test_frontier_regain_by_hand():
     rows = [{"step": 100, "rooms_reached": 9.0}] + [{"step": 100 + 10 * i, "rooms_reached": v}
                                                     for i, v in enumerate([1.0, None, 2.0, 4.0, 3.0], start=1)]
     # 3-line means over the lines with episodes: 1, 1.5, 2.33, 3 (at step 150).
-    assert shift_cmd.regain_steps(rows, phase, 3.0, field="rooms_reached") == 50.0
-    assert np.isnan(shift_cmd.regain_steps(rows, phase, 3.5, field="rooms_reached"))
+    assert shift_bench.regain_steps(rows, phase, 3.0, field="rooms_reached") == 50.0
+    assert np.isnan(shift_bench.regain_steps(rows, phase, 3.5, field="rooms_reached"))
 
 
 def test_probability_that_far_forgets_less_than_rnd_by_hand():
@@ -201,18 +202,18 @@ def test_probability_that_far_forgets_less_than_rnd_by_hand():
             # Below both RND seeds, below one and above one, equal to one: (1 + 1 + 1 + 0 + 0.5 + 0) / 6.
             {"label": "far", "method": "far", "forgetting_per_seed": [1.0, 3.0, 4.0]},
             {"label": "far_rho5", "method": "far", "forgetting_per_seed": [0.5, 1.5]}]
-    shift_cmd.forgetting_below_rnd(rows, reps=300)
+    shift_bench.forgetting_below_rnd(rows, reps=300)
     assert rows[2]["p_forgetting_below_rnd"] == pytest.approx(3.5 / 6)
     lo, hi = rows[2]["p_forgetting_below_rnd_ci"]
     assert 0.0 <= lo < 3.5 / 6 < hi <= 1.0
     assert rows[3]["p_forgetting_below_rnd"] == 1.0 and rows[3]["p_forgetting_below_rnd_ci"] == (1.0, 1.0)
     assert "p_forgetting_below_rnd" not in rows[0] and "p_forgetting_below_rnd" not in rows[1]
-    line = shift_cmd.forgetting_line(rows)
+    line = shift_bench.forgetting_line(rows)
     assert f"far: **0.58** (95% CI [{lo:.2f}, {hi:.2f}]); far_rho5: **1.00** (95% CI [1.00, 1.00])." in line
     alone = [dict(r) for r in rows if r["label"] != "rnd"]
-    shift_cmd.forgetting_below_rnd(alone)
+    shift_bench.forgetting_below_rnd(alone)
     assert np.isnan(alone[1]["p_forgetting_below_rnd"])
-    assert shift_cmd.forgetting_line(alone) == "P(FAR's forgetting < RND's): needs an rnd and a far run with forgetting ratios."
+    assert shift_bench.forgetting_line(alone) == "P(FAR's forgetting < RND's): needs an rnd and a far run with forgetting ratios."
 
 
 def test_rnd_probe_error_equals_numpy_under_the_frozen_statistics(shift_out):

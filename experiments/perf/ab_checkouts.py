@@ -25,7 +25,7 @@ import numpy as np
 
 
 def _config(method: str, full: bool, preset_name: str, game: str):
-    from farc_jax.commands import bench
+    from farc_jax import benchmark as bench
     from farc_jax.config import preset, replace
 
     if not preset_name:

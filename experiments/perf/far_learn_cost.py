@@ -8,7 +8,7 @@ import numpy as np
 import jax, jax.numpy as jnp
 from farc_jax import curiosity, far, ltm
 from farc_jax.stats import RunningMeanStd
-from farc_jax.commands import bench
+from farc_jax import benchmark as bench
 cap, dtype = int(sys.argv[1]), sys.argv[2]
 cfg = bench.train_config(bench.BenchConfig(full_nets="--small" not in sys.argv, capacity=cap, far_storage_dtype=dtype), "far")
 cur = curiosity.FARCuriosity(cfg, (4, 84, 84))

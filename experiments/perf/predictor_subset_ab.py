@@ -19,7 +19,7 @@ import numpy as np
 import optax
 
 from farc_jax import curiosity, rnd
-from farc_jax.commands import bench
+from farc_jax import benchmark as bench
 
 
 def masked_learn(cur, state, x, phi, key):

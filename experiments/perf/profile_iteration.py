@@ -40,7 +40,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from farc_jax.commands import bench
+from farc_jax import benchmark as bench
 from farc_jax.trainer import make_train
 
 # `%name = shape opcode(...), ... metadata={op_name="..." stack_frame_id=N}`

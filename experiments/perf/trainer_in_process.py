@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from farc_jax.commands import bench
+from farc_jax import benchmark as bench
 from farc_jax.trainer import make_train
 
 

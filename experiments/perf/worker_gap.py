@@ -29,7 +29,7 @@ import numpy as np
 def inner(mode: str, method: str, full: bool, calls: int) -> dict:
     """Seconds and CPU seconds (of the process that runs the trainer) of each timed call; for
     `worker`, also the CPU seconds the parent used while the worker compiled and ran."""
-    from farc_jax.commands import bench
+    from farc_jax import benchmark as bench
 
     cfg = bench.BenchConfig(full_nets=full, methods=(method,), rounds=calls, iterations=1, phase_methods=())
     if mode == "worker":

@@ -16,7 +16,7 @@ for rep in 1 2; do
 import json, os, time
 import jax, jax.numpy as jnp, numpy as np
 from farc_jax import curiosity
-from farc_jax.commands import bench
+from farc_jax import benchmark as bench
 cfg = bench.train_config(bench.BenchConfig(full_nets=True), "rnd")
 cur = curiosity.RNDCuriosity(cfg, (4, 84, 84))
 T, N = cfg.rollout_len, cfg.env.num_envs
