@@ -240,7 +240,8 @@ def _improvement_lines(rep: Report) -> list[str]:
             "same game, averaged over the games (rliable's probability of improvement; 0.5 is a tie)."]
 
 
-def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef], root: Path, last_episodes: int, reps: int) -> list[str]:
+def _md_head(rep: Report, runs: Sequence[SeedRun], root: Path, last_episodes: int, reps: int) -> list[str]:
+    """The title, P(FAR > X) and the definitions."""
     L: list[str] = []
     n_dirs = len({r.path for r in runs})
     L += [f"# FARCuriosity report: {root}", ""]
@@ -270,7 +271,12 @@ def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef
         "- Paper numbers: FARCuriosity paper, 100M frames, 3 seeds, LSTM policies. Compare only when the frames column says 100M.",
         "",
     ]
-    # Runs.
+    return L
+
+
+def _md_runs(runs: Sequence[SeedRun]) -> list[str]:
+    """One row per run directory and seed."""
+    L: list[str] = []
     L += ["## Runs", ""]
     rows = []
     for r in sorted(runs, key=lambda r: (r.run, r.seed)):
@@ -279,9 +285,12 @@ def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef
         rows.append([r.run, r.seed, r.game, METHOD_LABEL.get(r.method, r.method), var, f"{_frames(r.frames)} / {_frames(r.total_frames)}", int(eps), "yes" if r.done else "no"])
     L += _table(["run", "seed", "game", "method", "thresholds", "frames / budget", "episodes", "done"], rows) + [""]
 
-    games = _game_order([g for g, _ in rep.scores], refs)
-    methods = [m for m in METHODS if any(mm == m for _, mm in rep.scores)]
-    # Scores.
+    return L
+
+
+def _md_scores(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef], games: list[str], methods: list[str]) -> list[str]:
+    """Final and human-normalized scores per game, beside the paper's."""
+    L: list[str] = []
     L += ["## Final scores", ""]
     header = ["game", "frames"]
     for m in methods:
@@ -313,7 +322,12 @@ def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef
     missing = [g for g in games if g not in refs]
     if missing:
         L += [f"Games without reference scores (left out of normalization, aggregates and profiles; P(FAR > X) counts them): {', '.join(missing)}.", ""]
-    # Aggregates (rliable).
+    return L
+
+
+def _md_aggregates(rep: Report, methods: list[str]) -> list[str]:
+    """rliable's aggregates with CIs, and the profiles."""
+    L: list[str] = []
     L += ["## Aggregates of human-normalized scores", ""]
     rows = []
     for m in methods:
@@ -332,7 +346,12 @@ def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef
     if "performance_profiles.png" in rep.figures:
         L += ["Performance profiles: the fraction of runs (seed, game) whose human-normalized score is above tau, with 95% "
               "stratified bootstrap bands.", "", "![performance profiles](performance_profiles.png)", ""]
-    # Relative improvement.
+    return L
+
+
+def _md_relative(rep: Report, refs: dict[str, GameRef]) -> list[str]:
+    """FAR over RND per game."""
+    L: list[str] = []
     L += ["## Relative improvement of FARCuriosity over RND", ""]
     rows = []
     for g in _game_order(rep.relative, refs):
@@ -348,7 +367,12 @@ def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef
             L += [f"FAR above RND on {sum(v > 0 for v in vals)} of {len(vals)} games; median relative improvement {np.median(vals) * 100:.1f}%.", ""]
     else:
         L += ["No game has both RND and FAR main-table runs.", ""]
-    # Heterogeneity and fragments.
+    return L
+
+
+def _md_heterogeneity(rep: Report, refs: dict[str, GameRef]) -> list[str]:
+    """Heterogeneity and FAR's fragments per game, and their trend figures."""
+    L: list[str] = []
     L += ["## Heterogeneity and fragments", ""]
     het_games = _game_order(set(rep.heterogeneity) | set(rep.fragments), refs)
     rows = []
@@ -374,7 +398,12 @@ def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef
         if png in rep.figures:
             L += [f"Relative improvement of FAR over RND against {what} (the paper's trend figure), with a least-squares line:", "",
                   f"![relative improvement vs {what}]({png})", ""]
-    # Sensitivity.
+    return L
+
+
+def _md_sensitivity(rep: Report) -> list[str]:
+    """FAR at several rho and psi, beside the paper's tables."""
+    L: list[str] = []
     L += ["## Sensitivity to rho and psi", ""]
     if not rep.sensitivity:
         L += ["No sensitivity runs (FAR runs of one game with more than one rho/psi).", ""]
@@ -401,7 +430,12 @@ def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef
         L += _table(["method", "rho", "psi", "final score", "seeds", "paper"], rows) + [""]
     if rep.sensitivity and any(g == PAPER_SENSITIVITY_GAME for g in rep.sensitivity):
         L += ["The paper's rho table (psi 0.99) gives 11917.5 at rho 10 and its psi table (rho 10) gives 10407.8 at psi 0.99: the same setting, two numbers; both are shown.", ""]
-    # Figures.
+    return L
+
+
+def _md_curves(rep: Report) -> list[str]:
+    """Learning curves and the first observation's intrinsic reward."""
+    L: list[str] = []
     L += ["## Learning curves", ""]
     L += ["![learning curves](learning_curves.png)" if "learning_curves.png" in rep.figures else "No episodes finished yet.", ""]
     L += ["## Intrinsic reward of the first observation", ""]
@@ -413,6 +447,12 @@ def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef
                   "![first observation, normalized](first_obs_intrinsic_normalized.png)", ""]
     else:
         L += ["No `first_obs_intrinsic` values in the metrics.", ""]
+    return L
+
+
+def _md_probe(rep: Report) -> list[str]:
+    """The checkpoint probe (paper Fig. 4)."""
+    L: list[str] = []
     L += ["## Checkpoint probe", ""]
     if rep.probes:
         rows = []
@@ -435,6 +475,15 @@ def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef
     else:
         L += [f"No `{PROBE_FILE}` files found.", ""]
     return L
+
+
+def write_markdown(rep: Report, runs: Sequence[SeedRun], refs: dict[str, GameRef], root: Path, last_episodes: int, reps: int) -> list[str]:
+    """report.md's lines, section by section."""
+    games = _game_order([g for g, _ in rep.scores], refs)
+    methods = [m for m in METHODS if any(mm == m for _, mm in rep.scores)]
+    return (_md_head(rep, runs, root, last_episodes, reps) + _md_runs(runs) + _md_scores(rep, runs, refs, games, methods)
+            + _md_aggregates(rep, methods) + _md_relative(rep, refs) + _md_heterogeneity(rep, refs) + _md_sensitivity(rep)
+            + _md_curves(rep) + _md_probe(rep))
 
 
 def write_scores_csv(runs: Sequence[SeedRun], refs: dict[str, GameRef], path: Path, last_episodes: int = 100) -> Path:
