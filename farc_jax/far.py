@@ -11,7 +11,7 @@ optimizer step on its envs' pooled samples. The exact order of operations is in 
 from __future__ import annotations
 
 import functools
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -173,6 +173,77 @@ class _Limits:
     centroid: jax.Array
 
 
+class _Meta(NamedTuple):
+    """The LTM's per-slot surprisal statistics and LRU clock, as the decision scan changes them."""
+
+    count: jax.Array
+    mean: jax.Array
+    m2: jax.Array
+    last_used: jax.Array
+    clock: jax.Array
+
+
+class _Carry(NamedTuple):
+    """What the decision scan carries from one step to the next (leading axis N: the envs)."""
+
+    meta: _Meta
+    slot: jax.Array
+    """[N] each env's active module."""
+    events: jax.Array
+    """[N] events so far in this rollout."""
+    fresh: jax.Array
+    """[N] no event at the previous step (the sample may be tested and counted)."""
+    alloc_prot: jax.Array
+    """[C] slots given to new modules during this call (protected, and their stored keys stale)."""
+    frag_slot: jax.Array
+    """[N] the slot of each env's new module this call (C: none yet): the key buffer's rows."""
+    new_key: jax.Array
+    """[N, F] the key of each env's new module (the buffer best matches compare with)."""
+    new_parent: jax.Array
+    new_created: jax.Array
+
+
+def _best_match(x, sim_x, c: _Carry, capacity: int):
+    """Best similarity of x [N, F] to the keys as they stand at this step (the stored ones, less the
+    slots given away during the call, plus the buffer of new keys), and its slot (C: none)."""
+    sim = jnp.where(c.alloc_prot[None, :], -jnp.inf, sim_x)
+    sim_new = jnp.dot(x, c.new_key.T, precision=_HIGHEST)  # [N envs, N buffer rows]
+    sim = sim.at[:, c.frag_slot].set(sim_new, mode="drop")
+    b = jnp.max(sim, axis=-1)
+    return b, jnp.where(jnp.isfinite(b), jnp.argmax(sim, axis=-1), capacity).astype(jnp.int32)
+
+
+def _test(cfg: _Limits, meta: _Meta, slot, s, can, recall, fresh):
+    """The fragmentation test of each env's sample against its module's statistics: (tested, fires,
+    the test statistic, the module's count and mean)."""
+    n_k, mu_k = meta.count[slot], meta.mean[slot]
+    std_k = jnp.sqrt(meta.m2[slot] / jnp.maximum(n_k, 1.0))
+    z = (s - mu_k) / jnp.maximum(std_k, 1e-30)
+    fires = jnp.where(cfg.zscore, z >= cfg.rho, s >= cfg.rho * mu_k)
+    tested = can & ~recall & fresh & (n_k >= cfg.warmup) & (std_k >= cfg.min_std)
+    stat = jnp.where(tested, jnp.where(cfg.zscore, z, s / jnp.maximum(mu_k, 1e-30)), -jnp.inf)
+    return tested, fires, stat
+
+
+def _pooled_stats(meta: _Meta, slot, s, contributes) -> _Meta:
+    """Each env's pre-step module's surprisal statistics, updated with the samples that count,
+    pooled over the envs on that slot (Chan et al.'s parallel update)."""
+    n_k, mu_k, m2_k = meta.count[slot], meta.mean[slot], meta.m2[slot]
+    same, rep = _same_slot(slot)
+    w = jnp.where(same & contributes[None, :], 1.0, 0.0)
+    nb = jnp.sum(w, axis=1)
+    mb = jnp.sum(w * s[None, :], axis=1) / jnp.maximum(nb, 1.0)
+    m2b = jnp.sum(w * jnp.square(s[None, :] - mb[:, None]), axis=1)
+    tot = n_k + nb
+    delta = mb - mu_k
+    new_mean = mu_k + delta * nb / jnp.maximum(tot, 1.0)
+    new_m2 = m2_k + m2b + jnp.square(delta) * n_k * nb / jnp.maximum(tot, 1.0)
+    upd = nb > 0
+    return meta._replace(count=meta.count.at[slot].set(jnp.where(upd, tot, n_k)[rep]),
+                         mean=meta.mean.at[slot].set(jnp.where(upd, new_mean, mu_k)[rep]),
+                         m2=meta.m2.at[slot].set(jnp.where(upd, new_m2, m2_k)[rep]))
+
+
 @functools.partial(jax.jit, static_argnums=(0, 7, 8))
 def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal, phi, rng, window: int = 1,
             gate_obs: bool = False):
@@ -197,120 +268,78 @@ def _decide(spec: ModuleSpec, cfg: _Limits, ltm: LTM, state: FARState, surprisal
         return jnp.where(ltm.key_valid[None, None, :], sim, -jnp.inf)
 
     gate_apart = gate_obs and window > 1  # the gate compares the observation, recall the query
-    sim0 = similarities(q_all)
-    xs = (surprisal, q_all, sim0) + ((u_all, similarities(u_all)) if gate_apart else ())
+    xs = (surprisal, q_all, similarities(q_all)) + ((u_all, similarities(u_all)) if gate_apart else ())
     view = ltm.replace(params=None, opt_state=None)
 
-    def step(carry, xs):
-        meta, slot, events, fresh, alloc_prot, frag_slot, new_key, new_parent, new_created = carry
-        s, u, sim_t = xs[:3]
-        s = s.astype(jnp.float32)
-
-        def best_of(x, sim_x):
-            """Best similarity of x [N, F] to the keys as they stand at this step, and its slot."""
-            sim = jnp.where(alloc_prot[None, :], -jnp.inf, sim_x)
-            sim_new = jnp.dot(x, new_key.T, precision=_HIGHEST)  # [N envs, N buffer rows]
-            sim = sim.at[:, frag_slot].set(sim_new, mode="drop")
-            b = jnp.max(sim, axis=-1)
-            return b, jnp.where(jnp.isfinite(b), jnp.argmax(sim, axis=-1), C).astype(jnp.int32)
-
-        best, best_slot = best_of(u, sim_t)
-        gate_best, gate_slot = best_of(*xs[3:]) if gate_apart else (best, best_slot)
-        can = (cfg.cap == 0) | (events < cfg.cap)
-        recall = can & (best >= cfg.psi) & (best_slot != slot)
-
-        n_k = meta["count"][slot]
-        mu_k = meta["mean"][slot]
-        std_k = jnp.sqrt(meta["m2"][slot] / jnp.maximum(n_k, 1.0))
-        z = (s - mu_k) / jnp.maximum(std_k, 1e-30)
-        fires = jnp.where(cfg.zscore, z >= cfg.rho, s >= cfg.rho * mu_k)
-        tested = can & ~recall & fresh & (n_k >= cfg.warmup) & (std_k >= cfg.min_std)
+    def step(c: _Carry, xs):
+        s, u, sim_t = xs[0].astype(jnp.float32), xs[1], xs[2]
+        # 1. The best match: recall's (the query) and the cosine gate's (the observation, or the query).
+        best, best_slot = _best_match(u, sim_t, c, C)
+        gate_best, gate_slot = _best_match(*xs[3:], c, C) if gate_apart else (best, best_slot)
+        can = (cfg.cap == 0) | (c.events < cfg.cap)
+        recall = can & (best >= cfg.psi) & (best_slot != c.slot)
+        # 2. The test, where no recall: it fires, and the cosine gate holds it back or lets it through.
+        tested, fires, stat = _test(cfg, c.meta, c.slot, s, can, recall, c.fresh)
         cos_blocked = gate_best >= cfg.cos_skip
-        want = tested & ~cos_blocked & fires
-        join = cfg.join & tested & cos_blocked & fires & (gate_slot != slot) & (gate_slot < C)
-        moves = recall | join
-        target = jnp.where(recall, best_slot, gate_slot)  # the slot a recall or a join moves to
         gate = jnp.where(tested, TESTED + COS_BLOCKED * cos_blocked + FIRES * fires, 0).astype(jnp.int8)
-        stat = jnp.where(tested, jnp.where(cfg.zscore, z, s / jnp.maximum(mu_k, 1e-30)), -jnp.inf)
+        # 3. The event: recall; join (a held fire moves to the holding key's module); fragmentation.
+        want = tested & ~cos_blocked & fires
+        join = cfg.join & tested & cos_blocked & fires & (gate_slot != c.slot) & (gate_slot < C)
+        moves = recall | join
+        target = jnp.where(recall, best_slot, gate_slot)
 
         def allocate(_):
-            protected = start_prot | alloc_prot | _onehot_mask(C, slot) | _onehot_mask(C, jnp.where(moves, target, C))
-            return ltm_lib.allocate_lru(view.replace(last_used=meta["last_used"]), want, protected)
+            protected = start_prot | c.alloc_prot | _onehot_mask(C, c.slot) | _onehot_mask(C, jnp.where(moves, target, C))
+            return ltm_lib.allocate_lru(view.replace(last_used=c.meta.last_used), want, protected)
 
         none = (jnp.full((N,), C, jnp.int32), jnp.zeros((N,), bool))
         new_slot, frag = jax.lax.cond(jnp.any(want), allocate, lambda _: none, None)
         has_event = moves | frag
-        contributes = fresh & ~has_event
-
-        # Surprisal statistics of each env's pre-step module, pooled over the envs on that slot.
-        same, rep = _same_slot(slot)
-        w = jnp.where(same & contributes[None, :], 1.0, 0.0)
-        nb = jnp.sum(w, axis=1)
-        mb = jnp.sum(w * s[None, :], axis=1) / jnp.maximum(nb, 1.0)
-        m2b = jnp.sum(w * jnp.square(s[None, :] - mb[:, None]), axis=1)
-        tot = n_k + nb
-        delta = mb - mu_k
-        new_mean = mu_k + delta * nb / jnp.maximum(tot, 1.0)
-        new_m2 = meta["m2"][slot] + m2b + jnp.square(delta) * n_k * nb / jnp.maximum(tot, 1.0)
-        upd = nb > 0
-        new_count = jnp.where(upd, tot, n_k)[rep]
-        new_mean = jnp.where(upd, new_mean, mu_k)[rep]
-        new_m2 = jnp.where(upd, new_m2, meta["m2"][slot])[rep]
-        meta = dict(meta)
-        meta["count"] = meta["count"].at[slot].set(new_count)
-        meta["mean"] = meta["mean"].at[slot].set(new_mean)
-        meta["m2"] = meta["m2"].at[slot].set(new_m2)
-
-        # New modules: fresh statistics now; key, parent, creation stamp and liveness after the scan.
+        contributes = c.fresh & ~has_event
+        # 4. The statistics of each env's pre-step module; a new module's start fresh.
+        meta = _pooled_stats(c.meta, c.slot, s, contributes)
         idx = jnp.where(frag, new_slot, C)
-        clock = meta["clock"]
-        z = jnp.zeros((N,), jnp.float32)
-        for name in ("count", "mean", "m2"):
-            meta[name] = meta[name].at[idx].set(z, mode="drop")
-        new_key = jnp.where(frag[:, None], u, new_key)
-        new_parent = jnp.where(frag, slot, new_parent)
-        new_created = jnp.where(frag, clock, new_created)
-
-        after = jnp.where(moves, target, jnp.where(frag, new_slot, slot)).astype(jnp.int32)
-        stamp = jnp.full((N,), clock, jnp.int32)
-        meta["last_used"] = meta["last_used"].at[slot].set(stamp).at[after].set(stamp)
-        meta["clock"] = clock + 1
-        alloc_prot = alloc_prot | _onehot_mask(C, idx)
-        frag_slot = jnp.where(frag, new_slot, frag_slot)
+        zeros = jnp.zeros((N,), jnp.float32)
+        meta = meta._replace(count=meta.count.at[idx].set(zeros, mode="drop"), mean=meta.mean.at[idx].set(zeros, mode="drop"),
+                             m2=meta.m2.at[idx].set(zeros, mode="drop"))
+        # 5. Where each env goes, the LRU stamps, and the new modules' buffer rows (written to the LTM
+        #    after the scan: key, parent, creation stamp, liveness).
+        after = jnp.where(moves, target, jnp.where(frag, new_slot, c.slot)).astype(jnp.int32)
+        stamp = jnp.full((N,), meta.clock, jnp.int32)
+        meta = meta._replace(last_used=meta.last_used.at[c.slot].set(stamp).at[after].set(stamp), clock=meta.clock + 1)
         event = jnp.where(recall, RECALL, jnp.where(join, JOIN, jnp.where(frag, FRAGMENT, NONE))).astype(jnp.int8)
-        out = (event, slot, after, contributes, gate, stat)
-        carry = (meta, after, events + has_event.astype(events.dtype), contributes, alloc_prot, frag_slot,
-                 new_key, new_parent, new_created)
-        return carry, out
+        carry = _Carry(meta=meta, slot=after, events=c.events + has_event.astype(c.events.dtype), fresh=contributes,
+                       alloc_prot=c.alloc_prot | _onehot_mask(C, idx), frag_slot=jnp.where(frag, new_slot, c.frag_slot),
+                       new_key=jnp.where(frag[:, None], u, c.new_key), new_parent=jnp.where(frag, c.slot, c.new_parent),
+                       new_created=jnp.where(frag, c.meta.clock, c.new_created))
+        return carry, (event, c.slot, after, contributes, gate, stat)
 
-    meta0 = {"count": ltm.count, "mean": ltm.mean, "m2": ltm.m2, "last_used": ltm.last_used, "clock": ltm.clock}
-    F = phi.shape[-1]
     minus1 = jnp.full((N,), -1, jnp.int32)
-    carry0 = (meta0, start, events0, jnp.ones((N,), bool), jnp.zeros((C,), bool), jnp.full((N,), C, jnp.int32),
-              jnp.zeros((N, F), jnp.float32), minus1, minus1)
+    carry0 = _Carry(meta=_Meta(ltm.count, ltm.mean, ltm.m2, ltm.last_used, ltm.clock), slot=start, events=events0,
+                    fresh=jnp.ones((N,), bool), alloc_prot=jnp.zeros((C,), bool), frag_slot=jnp.full((N,), C, jnp.int32),
+                    new_key=jnp.zeros((N, phi.shape[-1]), jnp.float32), new_parent=minus1, new_created=minus1)
     with jax.named_scope(DECISION_SCOPE):  # the GPU program's census finds this scan's `while` by it (gpu_program.py)
-        (meta, slot, events, _, _, frag_slot, new_key, new_parent, new_created), (event, src, dst, scored, gate, stat) = \
-            jax.lax.scan(step, carry0, xs)
-    put = lambda x, v: x.at[frag_slot].set(v, mode="drop")  # noqa: E731
+        c, (event, src, dst, scored, gate, stat) = jax.lax.scan(step, carry0, xs)
+    put = lambda x, v: x.at[c.frag_slot].set(v, mode="drop")  # noqa: E731
     ltm = ltm.replace(
-        **meta,
-        key=put(ltm.key, new_key),
+        **c.meta._asdict(),
+        key=put(ltm.key, c.new_key),
         key_valid=put(ltm.key_valid, jnp.ones((N,), bool)),
-        centroid=put(ltm.centroid, new_key),
+        centroid=put(ltm.centroid, c.new_key),
         key_count=put(ltm.key_count, jnp.zeros((N,), jnp.float32)),
-        parent=put(ltm.parent, new_parent),
-        created=put(ltm.created, new_created),
+        parent=put(ltm.parent, c.new_parent),
+        created=put(ltm.created, c.new_created),
         live=put(ltm.live, jnp.ones((N,), bool)),
     )
     merged = ltm_lib.merge_centroids(ltm, dst, u_all)
     ltm = merged.replace(key=jnp.where(cfg.centroid, merged.key, ltm.key))
-    fragmented = frag_slot < C
+    fragmented = c.frag_slot < C
     # Only the N new modules' inits sit in a conditional; the write is unconditional (nothing is
     # written without a fragmentation), so XLA updates the LTM in place instead of copying it.
     copies = ltm_lib.fresh_copies(spec, N, rng, draw=jnp.any(fragmented))
-    ltm = ltm_lib.fresh_modules(spec, ltm, frag_slot, fragmented, rng, copies)
+    ltm = ltm_lib.fresh_modules(spec, ltm, c.frag_slot, fragmented, rng, copies)
     decision = Decision(event=event, src=src, dst=dst, scored=scored, start_slot=start, gate=gate, stat=stat)
-    return ltm, FARState(slot=slot, events=events, query=query), decision
+    return ltm, FARState(slot=c.slot, events=c.events, query=query), decision
 
 
 def prediction_errors(spec: ModuleSpec, ltm: LTM, slots: jax.Array, inputs: jax.Array, targets: jax.Array) -> jax.Array:

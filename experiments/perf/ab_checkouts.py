@@ -5,7 +5,7 @@
 
 Each checkout's trainer is built in its own worker process that imports `farc_jax` from that
 directory (`git worktree add /tmp/a REV` makes one; two envpool pools in one process have hung
-here). Both are compiled first, one after the other, then `--rounds` rounds of `--calls` timed calls
+here); both must have `farc_jax.benchmark` (checkouts from before it: an older copy of this script). Both are compiled first, one after the other, then `--rounds` rounds of `--calls` timed calls
 each, the order alternating. Prints and writes the per-checkout median and range of the seconds per
 iteration and the median over rounds of the B/A ratio of the round medians. `--preset` times a
 preset's trainer (e.g. `minigrid`, on `--game`'s level) instead of the bench's Atari config.
