@@ -10,7 +10,9 @@ One module fixture launches three sweeps at once and disturbs them as a cluster 
   its next job, its time limit cut (`scontrol update TimeLimit`) to expire within the minute; the
   limit is restored once that job was requeued. Breakout's job is `scancel`led;
 - D (steady), launched with a client config whose accounting is off, so that the launcher's sacct
-  fails as on a cluster without accounting: its one job is `scancel`led.
+  fails as on a cluster without accounting: its one job is `scancel`led;
+- E (steady): a JAX MultiRoom run (`--preset minigrid-test`, whose envs' state a checkpoint holds)
+  gets `scontrol requeue` mid-run; its metrics lines must equal an uncut run's.
 The tests then read what each case left behind.
 """
 
@@ -118,6 +120,29 @@ result_grace_s = 5
 """
 
 
+SPEC_E = """
+name = "e"
+[[groups]]
+preset = "minigrid-test"
+games = ["MiniGrid-MultiRoom-N2-S4-v0"]
+methods = ["rnd"]
+seeds = [0, 1]
+pack_seeds = 2               # both seeds in one run (one pool, one process)
+[groups.overrides]
+total_frames = 3840          # 120 calls of 4 envs x 8 steps
+log_every = 1
+checkpoint_every = 40
+"env.num_levels" = 16
+[slurm]
+partition = "steady"
+time_min = 30
+signal_delay_s = 30
+gpus_per_job = 0
+cpus_per_task = 1
+result_grace_s = 5
+"""
+
+
 def _without_accounting(conf: Path) -> Path:
     """A copy of the cluster's client config with accounting off: sacct then fails for whoever
     uses it, as on a cluster without slurmdbd."""
@@ -180,6 +205,7 @@ class Launched:
     a: Sweep
     c: Sweep
     d: Sweep
+    e: Sweep
     runs: Path
     noacct: Path
     events: dict
@@ -200,14 +226,17 @@ def _restarts(job_id: str) -> int:
 def launched(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("slurm")
     runs = tmp / "runs"
-    specs = {k: _spec(tmp / f"{k}.toml", runs / k, body) for k, body in (("a", SPEC_A), ("c", SPEC_C), ("d", SPEC_D))}
+    specs = {k: _spec(tmp / f"{k}.toml", runs / k, body)
+             for k, body in (("a", SPEC_A), ("c", SPEC_C), ("d", SPEC_D), ("e", SPEC_E))}
     noacct = _without_accounting(tmp / "noacct.conf")
     t0 = time.time()
     c = Sweep.start(specs["c"])  # the steady ones first: their jobs start at once
     d = Sweep.start(specs["d"], {"SLURM_CONF": str(noacct)})
+    e = Sweep.start(specs["e"])
     time.sleep(3)
     a = Sweep.start(specs["a"])
-    sweeps = (a, c, d)
+    sweeps = (a, c, d, e)
+    (minigrid,) = load_spec(specs["e"]).runs
     spec_a = load_spec(specs["a"])
     pong = runs / "c" / "Pong_ppo_s0"
     events: dict = {}
@@ -237,6 +266,10 @@ def launched(tmp_path_factory):
                 if minutes * 60 - used <= 30 + 25:
                     subprocess.run(["scontrol", "update", f"JobId={job}", f"TimeLimit={minutes}"], check=True)
                     events["cut"] = time.time()
+            # E: `scontrol requeue` (SIGTERM) once the MultiRoom run has 4 lines
+            if "requeue_e" not in events and len(_lines(minigrid.path)) >= 4:
+                subprocess.run(["scontrol", "requeue", e.jobs()[minigrid.name]], check=True)
+                events["requeue_e"] = time.time()
             if "cut" in events and "restore" not in events and _restarts(job) >= 2:
                 subprocess.run(["scontrol", "update", f"JobId={job}", "TimeLimit=30"], check=True)
                 events["restore"] = time.time()
@@ -259,7 +292,7 @@ def launched(tmp_path_factory):
         if ids:
             subprocess.run(["scancel", *{j.split("_")[0] for j in ids}], capture_output=True)
     time.sleep(0.5)  # the reader threads take the last lines
-    return Launched(a, c, d, runs, noacct, events, states, time.time() - t0)
+    return Launched(a, c, d, e, runs, noacct, events, states, time.time() - t0)
 
 
 def _resumed_where_stopped(run_dir: Path, signal_name: str) -> list[int]:
@@ -331,6 +364,29 @@ def test_sigterm_requeue_resumes_from_the_checkpoint_instead_of_starting_over(la
               if l.startswith("# ") and " on slurm job " in l]
     assert len(starts) == 3 and "--resume" not in starts[0] and all("--resume" in s for s in starts[1:])
     print(f"\nSIGTERM: {len(starts)} starts, the later ones resuming")
+
+
+def test_a_requeued_minigrid_run_equals_an_uncut_run(launched, tmp_path):
+    """The JAX MultiRoom run requeued mid-run (SIGTERM, then a new job that resumes) has the metrics
+    lines of the same run made in one go here, every field but the wall-clock ones."""
+    from farc_jax import run as run_lib
+    from farc_jax.commands import train as train_cmd
+    from farc_jax.config import replace
+
+    (r,) = load_spec(launched.e.spec).runs
+    assert (r.path / "done.json").exists(), f"{r.path} did not finish"
+    assert _lines(r.path) == [i for i in range(1, 121) for _ in range(2)]  # two packed seeds: a line each, none repeated
+    assert len(_resumed_where_stopped(r.path, "SIGTERM")) == 1, (r.path / "events.log").read_text()
+    assert "(exact)" in (r.path / "events.log").read_text()
+    cfg, _, _ = train_cmd.parse_args(r.train_args())
+    uncut = run_lib.train(replace(cfg, run_dir=str(tmp_path), name="uncut"), "test", progress=False)
+
+    def rows(d):
+        return [{k: v for k, v in json.loads(l).items() if k not in ("time", "sps")}
+                for l in (d / "metrics.jsonl").read_text().splitlines() if l.strip()]
+
+    assert rows(r.path) == rows(uncut) and len(rows(uncut)) == 120 * cfg.num_seeds
+    print(f"\nrequeued MiniGrid run: {len(rows(uncut)) // cfg.num_seeds} lines equal to the uncut run's")
 
 
 def test_a_run_past_its_time_limit_is_requeued_and_resumes(launched):
