@@ -383,7 +383,6 @@ class Resume:
     def start(self, ckpts: Checkpoints, trainers: PhaseSwitches, preset_name: str = "custom",
               took_over: str | None = None):
         """(trainer, state) of the call the run starts at (`self.start_call`)."""
-        from . import checkpoint
         from .log import read_jsonl, save_config
 
         run_dir = self.run_dir
