@@ -5,8 +5,9 @@ to do around every jitted call, so that a new feature is a new part, not a branc
   checkpoint, damaged ones set aside, the metrics lines of the lost interval dropped;
 * `Checkpoints`: the latest checkpoint (periodic, and forced at the run's last call, a phase's end
   and a stop) and the kept ones (`checkpoint_keep_at`);
-* `PhaseSwitches`: the run's trainer, or a phase-shift run's trainers (`shift.Phases`): probe sets
-  frozen at a phase's end, probe scores on the metric lines, the switch of env;
+* the run's trainers (`trainers_for`): `PlainRun`, one trainer, or for a phase-shift run
+  `shift.Phases` itself: probe sets frozen at a phase's end, probe scores on the metric lines, the
+  switch of env;
 * `Stops`: when a run ends early: `stop_after_calls`, a stop request (a signal, `StopRequest`), a
   non-finite loss (`RunStopped`) and the hang watchdog (`Watchdog`, exit `HANG_EXIT`);
 * the metric lines and their sinks are `sinks.MetricLines`.
@@ -295,69 +296,54 @@ class Checkpoints:
         close_all([c for c in (self.latest_ckpts, self.kept) if c is not None])
 
 
-class PhaseSwitches:
-    """The run's trainers, a part of the run loop: one `Trainer` for a plain run, built on first
-    use; for a phase-shift run (`cfg.shift.phases`) `shift.Phases`, one trainer per phase. At a
-    phase's last call the loop asks it to freeze the phase's probe set (`freeze_probe`, before the
-    line, so that the phase's last line scores it), for the probe scores of every line
-    (`row_fields`) and for the next phase's trainer and state (`switch`). A plain run has no
-    phase end and no extra fields."""
+class PlainRun:
+    """A plain run's trainers, a part of the run loop: one `Trainer`, built on first use. It answers
+    what `shift.Phases` answers for a phase-shift run (`trainers_for`), so the loop asks one owner:
+    which trainer runs a call (`start`), whether a phase ends (never), the fields a line adds (none),
+    and what a checkpoint records of the pool (`env_resets`)."""
 
-    def __init__(self, cfg: TrainConfig, run_dir: Path, log=print):
+    def __init__(self, cfg: TrainConfig):
         self.cfg = cfg
-        self.phases = Phases(cfg, run_dir, log) if cfg.shift.phases else None
         self.trainer: Trainer | None = None
 
     def start(self, call: int) -> Trainer:
-        """The trainer that runs call number `call` (the call a run starts or resumes at)."""
-        if self.phases is not None:
-            self.trainer = self.phases.start(call)
-        elif self.trainer is None:
+        """The trainer (the same for every call)."""
+        if self.trainer is None:
             self.trainer = Trainer(self.cfg)
         return self.trainer
 
     def is_end(self, done_calls: int) -> bool:
-        return self.phases is not None and self.phases.is_end(done_calls)
+        return False
 
-    def freeze_probe(self, trainer, state, done_calls: int) -> None:
-        self.phases.freeze_probe(trainer, state, done_calls)
-
-    def row_fields(self, trainer, state, done_calls: int) -> list[dict] | None:
-        """Per seed, the fields a phase-shift run adds to a metrics line (probe scores); None for a plain run."""
-        return None if self.phases is None else self.phases.row_fields(trainer, state, done_calls)
-
-    def switch(self, state, done_calls: int):
-        """(trainer, state) of the phase that starts after call `done_calls`."""
-        self.trainer, state = self.phases.switch(state, done_calls)
-        return self.trainer, state
+    def row_fields(self, trainer, state, done_calls: int) -> None:
+        return None
 
     def lines_kept(self, lines: int) -> None:
-        """A resumed run's metrics lines before its first call: the probe schedule counts on from them."""
-        if self.phases is not None:
-            self.phases.lines = lines
+        """A plain run has no probe schedule."""
 
     def env_resets(self) -> dict:
-        """What a checkpoint's meta records of the pools: their reset counts (pools that draw their
-        resets from a count, the JAX MultiRoom), by phase name ("" for a plain run)."""
-        if self.phases is not None:
-            return {"env_resets": self.phases.env_resets()}
+        """What a checkpoint's meta records of the pool: its reset count, for a pool that draws its
+        resets from one (the JAX MultiRoom; key "" for the one phase)."""
         resets = getattr(self.trainer.pool, "resets", None) if self.trainer is not None else None
         return {"env_resets": {"": resets}} if resets is not None else {}
 
     def set_env_resets(self, counts: dict | None) -> None:
-        """Give the pools the reset counts a checkpoint recorded (`env_resets`)."""
-        if counts is None:
-            return
-        if self.phases is not None:
-            self.phases.set_env_resets(counts)
-        elif self.trainer is not None and "" in counts and hasattr(self.trainer.pool, "resets"):
+        """Give the pool the reset count a checkpoint recorded (`env_resets`)."""
+        if counts and "" in counts and self.trainer is not None and hasattr(self.trainer.pool, "resets"):
             self.trainer.pool.resets = counts[""]
 
     def close(self) -> None:
-        if self.phases is not None:
-            self.phases.close()
-        elif self.trainer is not None:
+        if self.trainer is not None:
             self.trainer.close()
+
+
+def trainers_for(cfg: TrainConfig, run_dir: Path, log=print) -> "PlainRun | Phases":
+    """The run's trainers, a part of the run loop: `shift.Phases` (one trainer per phase, the probe
+    sets, the switch) for a phase-shift run (`cfg.shift.phases`), else `PlainRun`. At a phase's
+    last call the loop asks it to freeze the phase's probe set (`freeze_probe`, before the line, so
+    that the phase's last line scores it), for the probe scores of every line (`row_fields`) and
+    for the next phase's trainer and state (`switch`)."""
+    return Phases(cfg, run_dir, log) if cfg.shift.phases else PlainRun(cfg)
 
 
 class Resume:
@@ -380,7 +366,7 @@ class Resume:
         self.log(text)
         event(self.run_dir, text)
 
-    def start(self, ckpts: Checkpoints, trainers: PhaseSwitches, preset_name: str = "custom",
+    def start(self, ckpts: Checkpoints, trainers: "PlainRun | Phases", preset_name: str = "custom",
               took_over: str | None = None):
         """(trainer, state) of the call the run starts at (`self.start_call`)."""
         from .log import read_jsonl, save_config
@@ -460,5 +446,5 @@ def close_all(parts: list) -> None:
         raise failed[0]
 
 
-__all__ = ["HANG_EXIT", "STOP_SIGNALS", "Checkpoints", "PhaseSwitches", "Resume", "RunInterrupted", "RunStopped",
-           "StopRequest", "Stops", "Watchdog", "close_all"]
+__all__ = ["HANG_EXIT", "STOP_SIGNALS", "Checkpoints", "PlainRun", "Resume", "RunInterrupted", "RunStopped",
+           "StopRequest", "Stops", "Watchdog", "close_all", "trainers_for"]

@@ -3,8 +3,8 @@
 
 * `train(cfg, ...)`: the checks before a start (the config, the env, what the sinks need, one
   writer: `lock.py`), then the host loop around a `trainer.Trainer`: a short loop over the jitted
-  calls that asks its parts what to do after each one (`loop.py`: `Resume`, `Checkpoints`,
-  `PhaseSwitches`, `Stops`; `sinks.py`: `MetricLines`). A start that stops with nothing to
+  calls that asks its parts what to do after each one (`loop.py`: `Resume`, `Checkpoints`, the
+  trainers (`trainers_for`: `PlainRun`, or `shift.Phases`), `Stops`; `sinks.py`: `MetricLines`). A start that stops with nothing to
   continue from is taken back (`FreshStart`).
 * The run directory's state (`status`, `next_step`, `config_change`, `check_resumable`:
   `rundir.py`), the saved config (`saved_config`: `log.py`), the stop signals and errors
@@ -26,8 +26,8 @@ from . import envs
 from .config import TrainConfig
 from .faults import LibraryNoise, check_writable, is_write_error, warn_low_space, write_failure
 from .log import ABSENT_MEANS, saved_config
-from .loop import (HANG_EXIT, STOP_SIGNALS, Checkpoints, PhaseSwitches, Resume, RunInterrupted, RunStopped, StopRequest,
-                   Stops, Watchdog, close_all)
+from .loop import (HANG_EXIT, STOP_SIGNALS, Checkpoints, Resume, RunInterrupted, RunStopped, StopRequest,
+                   Stops, Watchdog, close_all, trainers_for)
 from .rundir import (RESUMABLE_CHANGES, UNUSED_GROUPS, FreshStart, check_resumable, check_start, config_change, next_step,
                      run_name, run_path, status)
 from .sinks import LOSS_KEYS, MetricAccumulator, MetricLines
@@ -89,7 +89,7 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
            fresh: FreshStart | None = None) -> Path:
     """`train` once its run directory is locked: the loop over the jitted calls and its parts."""
     check_start(run_dir, cfg, resume)
-    trainers = PhaseSwitches(cfg, run_dir, log)  # builds nothing yet
+    trainers = trainers_for(cfg, run_dir, log)  # builds nothing yet
     ckpts = Checkpoints(cfg, run_dir, resume)
     parts = [ckpts, trainers]  # closed in this order, the stops and the lines first
     try:

@@ -6,9 +6,10 @@ what the curiosity still knows of each phase.
   frames per seed (MiniGrid: steps), each rounded up to whole jitted calls; `schedule(cfg)` gives
   every phase's calls, steps and frames, and `total_frames` must be their sum (`farc shift` sets it).
   The switch is on the step count, never on what the agent does.
-* `Phases`: the run loop's side of it (`run.train`). One `Trainer` per phase name, built on first
-  use and kept, so a return to A reuses A's pool and compiled step. At a switch the pool is swapped
-  on the host and the envs restart from fresh resets (as a resume does); events.log says so.
+* `Phases`: the run loop's part for it (`run.train`; `loop.trainers_for` picks it). One `Trainer`
+  per phase name, built on first use and kept, so a return to A reuses A's pool and compiled step.
+  At a switch the pool is swapped on the host and the envs restart from fresh resets; events.log
+  says so.
 * Probe sets: at the end of every phase but the last, `collect` plays the current policy (no
   learning) for `shift.probe_size` observations of every packed seed and freezes them, with a
   snapshot of the observation statistics and, for FAR, each env's active module, in
@@ -282,20 +283,27 @@ class Phases:
             self.trainers[name] = t
         return self.trainers[name]
 
-    def env_resets(self) -> dict[str, int]:
-        """The reset count of every phase's pool that draws its resets from one (the JAX MultiRoom):
-        the built ones', and those a resumed run has not built yet (from its checkpoint)."""
+    def env_resets(self) -> dict:
+        """What a checkpoint's meta records of the pools: the reset count of every phase's pool that
+        draws its resets from one (the JAX MultiRoom), the built ones' and those a resumed run has
+        not built yet (from its checkpoint)."""
         counts = dict(self.pending_resets)
         counts.update({n: t.pool.resets for n, t in self.trainers.items() if hasattr(t.pool, "resets")})
-        return counts
+        return {"env_resets": counts}
 
-    def set_env_resets(self, counts: dict[str, int]) -> None:
+    def set_env_resets(self, counts: dict[str, int] | None) -> None:
         """Reset counts from a checkpoint: a built pool takes its phase's (0 when the run that saved
         had not built it yet), a pool built later takes it then."""
+        if counts is None:
+            return
         self.pending_resets = {n: int(c) for n, c in counts.items() if n not in self.trainers}
         for n, t in self.trainers.items():
             if hasattr(t.pool, "resets"):
                 t.pool.resets = int(counts.get(n, 0))
+
+    def lines_kept(self, lines: int) -> None:
+        """A resumed run's metrics lines before its first call: the probe schedule counts on from them."""
+        self.lines = lines
 
     def at(self, call: int) -> Phase:
         return self.phases[phase_at(self.phases, call)]
