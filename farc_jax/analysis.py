@@ -105,14 +105,8 @@ class RunCheckpoints:
             raise ConfigError(f"{self.run_dir} has no checkpoints.")
         ck = ckpt_lib.Checkpointer(folder)
         try:
-            layouts = self.trainer.checkpoint_layouts(self.template)
-            for i, layout in enumerate(layouts):
-                try:
-                    _, saved, _ = ck.restore(layout, checkpoint)
-                    break
-                except ckpt_lib.CheckpointMismatch:
-                    if i + 1 == len(layouts):
-                        raise
+            _, saved, _ = ckpt_lib.restore_any(lambda layout: ck.restore(layout, checkpoint),
+                                               self.trainer.checkpoint_layouts(self.template))
         finally:
             ck.close()
         return self.trainer.restore(self.template, saved, fresh_envs=True)

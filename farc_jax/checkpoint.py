@@ -17,7 +17,7 @@ import shutil
 import time
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import numpy as np
@@ -157,6 +157,18 @@ class Checkpointer:
                 pass
 
 
+def restore_any(read: Callable[[Any], tuple], layouts: list[Any]) -> tuple:
+    """`read(layout)` (a `Checkpointer.restore` or `restore_intact`) with the first of `layouts`
+    (templates of the trees a checkpoint may hold, newest first) that the checkpoint matches; a
+    `CheckpointMismatch` falls through to the next layout, the last layout's is raised."""
+    for layout in layouts[:-1]:
+        try:
+            return read(layout)
+        except CheckpointMismatch:
+            continue
+    return read(layouts[-1])
+
+
 def os_reason(e: BaseException) -> str:
     """The operating system's words for an error (orbax and tensorstore carry the errno in their
     text as `os_error_code='28'`), else the error's type and first line."""
@@ -195,4 +207,4 @@ class CheckpointWriteError(OSError):
 
 
 __all__ = ["CheckpointDamaged", "CheckpointMismatch", "CheckpointWriteError", "Checkpointer", "os_reason",
-           "remove_unfinished"]
+           "remove_unfinished", "restore_any"]

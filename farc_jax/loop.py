@@ -418,19 +418,12 @@ class Resume:
         trainer writes or the one written before env states were saved."""
         from . import checkpoint
 
-        layouts = trainer.checkpoint_layouts(state)
-        for i, layout in enumerate(layouts):
-            try:
-                return ckpts.latest_ckpts.restore_intact(layout)
-            except checkpoint.CheckpointMismatch as e:
-                if i + 1 < len(layouts):
-                    continue
-                raise ConfigError(f"cannot resume {self.run_dir}: {str(e).rstrip('.')}; it was written by another "
-                                  "config.") from None
-            except checkpoint.CheckpointDamaged as e:
-                raise ConfigError(f"cannot resume {self.run_dir}: {str(e).rstrip('.')}; move the run directory aside "
-                                  "or pick another --name to start again.") from None
-        raise AssertionError("unreachable")
+        try:
+            return checkpoint.restore_any(ckpts.latest_ckpts.restore_intact, trainer.checkpoint_layouts(state))
+        except (checkpoint.CheckpointDamaged, checkpoint.CheckpointMismatch) as e:
+            hint = ("move the run directory aside or pick another --name to start again"
+                    if isinstance(e, checkpoint.CheckpointDamaged) else "it was written by another config")
+            raise ConfigError(f"cannot resume {self.run_dir}: {str(e).rstrip('.')}; {hint}.") from None
 
 
 def close_all(parts: list) -> None:
