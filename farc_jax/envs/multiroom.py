@@ -284,29 +284,21 @@ class MultiRoomPool:
     state_savable = True
     """The envs' state is the handle, a pytree: a checkpoint holds it and a resume goes on from it."""
 
-    @property
-    def resets(self) -> int:
-        """Resets so far: the next reset draws its levels with key `fold_in(PRNGKey(seed), resets)`.
-        A checkpoint records it (a phase-shift run restarts its envs at each switch), so that a
-        resumed run's later resets draw the levels the uncut run drew."""
-        return self._resets
-
-    @resets.setter
-    def resets(self, n: int) -> None:
-        self._resets = int(n)
-
     def __post_init__(self):
         self._reset = jax.jit(partial(_reset_all, num_envs=self.num_envs))
         self._bank = (jnp.asarray(self.bank.cells), jnp.asarray(self.bank.pos), jnp.asarray(self.bank.dir),
                       jnp.asarray(self.bank.rooms))
-        self._resets = 0
+        self.resets = 0
+        """Resets so far: the next reset draws its levels with key `fold_in(PRNGKey(seed), resets)`.
+        A checkpoint records it (a phase-shift run restarts its envs at each switch), so that a
+        resumed run's later resets draw the levels the uncut run drew."""
 
     def reset(self) -> tuple[GridState, EnvCarry]:
         """Start every env on a freshly drawn level; returns the envs' state (the handle) and the
         carry for the first rollout. Each reset draws other levels (the n-th reset's key is
         `fold_in(PRNGKey(seed), n)`)."""
-        key = jax.random.fold_in(jax.random.PRNGKey(self.seed), self._resets)
-        self._resets += 1
+        key = jax.random.fold_in(jax.random.PRNGKey(self.seed), self.resets)
+        self.resets += 1
         handle, obs = self._reset(key, *self._bank)
         return handle, EnvCarry.fresh(obs)
 
