@@ -4,8 +4,8 @@
 * `train(cfg, ...)`: the checks before a start (the config, the env, what the sinks need, one
   writer: `lock.py`), then the host loop around a `trainer.Trainer`: a short loop over the jitted
   calls that asks its parts what to do after each one (`loop.py`: `Resume`, `Checkpoints`, the
-  trainers (`trainers_for`: `PlainRun`, or `shift.Phases`), `Stops`; `sinks.py`: `MetricLines`). A start that stops with nothing to
-  continue from is taken back (`FreshStart`).
+  trainers (`trainers_for`: `PlainRun`, or `shift.Phases`), `Stops`; `sinks.py`: `MetricLines`).
+  A start that stops with nothing to continue from is taken back (`FreshStart`).
 * The run directory's state (`status`, `next_step`, `config_change`, `check_resumable`:
   `rundir.py`), the saved config (`saved_config`: `log.py`), the stop signals and errors
   (`StopRequest`, `RunStopped`, `RunInterrupted`, `HANG_EXIT`, `Watchdog`: `loop.py`) and the

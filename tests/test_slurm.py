@@ -88,6 +88,17 @@ cpus_per_task = 1
 result_grace_s = 5
 """
 
+STEADY = """
+[slurm]
+partition = "steady"
+time_min = 30
+signal_delay_s = 30
+gpus_per_job = 0
+cpus_per_task = 1
+result_grace_s = 5
+"""
+"""The sweeps on the never-preempted partition (C and E)."""
+
 SPEC_C = """
 name = "c"
 games = ["Pong", "Breakout"]
@@ -97,14 +108,7 @@ total_frames = 61440         # 480 calls: with a warm compile cache a resumed ru
                              # calls a second, and the cut at call 16 must land before it ends
 log_every = 1
 checkpoint_every = 16
-[slurm]
-partition = "steady"
-time_min = 30
-signal_delay_s = 30
-gpus_per_job = 0
-cpus_per_task = 1
-result_grace_s = 5
-"""
+""" + STEADY
 
 
 SPEC_D = """
@@ -133,14 +137,7 @@ total_frames = 3840          # 120 calls of 4 envs x 8 steps
 log_every = 1
 checkpoint_every = 40
 "env.num_levels" = 16
-[slurm]
-partition = "steady"
-time_min = 30
-signal_delay_s = 30
-gpus_per_job = 0
-cpus_per_task = 1
-result_grace_s = 5
-"""
+""" + STEADY
 
 
 def _without_accounting(conf: Path) -> Path:
