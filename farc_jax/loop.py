@@ -5,12 +5,11 @@ to do around every jitted call, so that a new feature is a new part, not a branc
   checkpoint, damaged ones set aside, the metrics lines of the lost interval dropped;
 * `Checkpoints`: the latest checkpoint (periodic, and forced at the run's last call, a phase's end
   and a stop) and the kept ones (`checkpoint_keep_at`);
-* the run's trainers (`trainers_for`): `PlainRun`, one trainer, or for a phase-shift run
-  `shift.Phases` itself: probe sets frozen at a phase's end, probe scores on the metric lines, the
-  switch of env;
 * `Stops`: when a run ends early: `stop_after_calls`, a stop request (a signal, `StopRequest`), a
   non-finite loss (`RunStopped`) and the hang watchdog (`Watchdog`, exit `HANG_EXIT`);
-* the metric lines and their sinks are `sinks.MetricLines`.
+* the metric lines and their sinks are `sinks.MetricLines`, and the run's trainers
+  (`trainers.trainers_for`: `PlainRun`, or `shift.Phases` for a phase-shift run) the one part that
+  builds them. None of these parts imports the trainer: they are handed one.
 
 Each part has `close()`; the loop closes every part even when one close fails.
 """
@@ -24,14 +23,18 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .config import ConfigError, TrainConfig
 from .faults import event
 from .rundir import FreshStart, next_step
-from .shift import Phases
-from .trainer import Trainer
+
+if TYPE_CHECKING:  # names for the annotations only: the loop's parts never build a trainer
+    from .shift import Phases
+    from .trainer import Trainer
+    from .trainers import PlainRun
 
 HANG_EXIT = 75
 """Exit status of a run the hang watchdog ended (EX_TEMPFAIL): resume it (`farc sweep` does)."""
@@ -296,56 +299,6 @@ class Checkpoints:
         close_all([c for c in (self.latest_ckpts, self.kept) if c is not None])
 
 
-class PlainRun:
-    """A plain run's trainers, a part of the run loop: one `Trainer`, built on first use. It answers
-    what `shift.Phases` answers for a phase-shift run (`trainers_for`), so the loop asks one owner:
-    which trainer runs a call (`start`), whether a phase ends (never), the fields a line adds (none),
-    and what a checkpoint records of the pool (`env_resets`)."""
-
-    def __init__(self, cfg: TrainConfig):
-        self.cfg = cfg
-        self.trainer: Trainer | None = None
-
-    def start(self, call: int) -> Trainer:
-        """The trainer (the same for every call)."""
-        if self.trainer is None:
-            self.trainer = Trainer(self.cfg)
-        return self.trainer
-
-    def is_end(self, done_calls: int) -> bool:
-        return False
-
-    def row_fields(self, trainer, state, done_calls: int) -> None:
-        return None
-
-    def lines_kept(self, lines: int) -> None:
-        """A plain run has no probe schedule."""
-
-    def env_resets(self) -> dict:
-        """What a checkpoint's meta records of the pool: its reset count, for a pool that draws its
-        resets from one (the JAX MultiRoom; key "" for the one phase)."""
-        resets = getattr(self.trainer.pool, "resets", None) if self.trainer is not None else None
-        return {"env_resets": {"": resets}} if resets is not None else {}
-
-    def set_env_resets(self, counts: dict | None) -> None:
-        """Give the pool the reset count a checkpoint recorded (`env_resets`)."""
-        if counts and "" in counts and self.trainer is not None and hasattr(self.trainer.pool, "resets"):
-            self.trainer.pool.resets = counts[""]
-
-    def close(self) -> None:
-        if self.trainer is not None:
-            self.trainer.close()
-
-
-def trainers_for(cfg: TrainConfig, run_dir: Path, log=print) -> "PlainRun | Phases":
-    """The run's trainers, a part of the run loop: `shift.Phases` (one trainer per phase, the probe
-    sets, the switch) for a phase-shift run (`cfg.shift.phases`), else `PlainRun`. At a phase's
-    last call the loop asks it to freeze the phase's probe set (`freeze_probe`, before the line, so
-    that the phase's last line scores it), for the probe scores of every line (`row_fields`) and
-    for the next phase's trainer and state (`switch`)."""
-    return Phases(cfg, run_dir, log) if cfg.shift.phases else PlainRun(cfg)
-
-
 class Resume:
     """Where the run starts, a part of the run loop. `start` writes config.json (with the preset's
     name), says in events.log what the start took over (a stale lock, unfinished saves) and builds
@@ -439,5 +392,5 @@ def close_all(parts: list) -> None:
         raise failed[0]
 
 
-__all__ = ["HANG_EXIT", "STOP_SIGNALS", "Checkpoints", "PlainRun", "Resume", "RunInterrupted", "RunStopped",
-           "StopRequest", "Stops", "Watchdog", "close_all", "trainers_for"]
+__all__ = ["HANG_EXIT", "STOP_SIGNALS", "Checkpoints", "Resume", "RunInterrupted", "RunStopped",
+           "StopRequest", "Stops", "Watchdog", "close_all"]

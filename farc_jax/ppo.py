@@ -1,6 +1,7 @@
-"""PPO pieces as pure functions: GAE (a reverse `lax.scan`), the clipped loss with two value heads,
-and the epoch x minibatch update (`lax.scan` over both, whole envs per minibatch so that the recurrent
-policy replays each env's rollout from its stored initial state)."""
+"""PPO pieces as pure functions: GAE (a reverse `lax.scan`) and the two-stream advantage PPO sees
+(`advantages`), the clipped loss with two value heads, and the epoch x minibatch update
+(`lax.scan` over both, whole envs per minibatch so that the recurrent policy replays each env's
+rollout from its stored initial state)."""
 
 from __future__ import annotations
 
@@ -38,6 +39,27 @@ def gae(
 
     _, adv = jax.lax.scan(step, jnp.zeros_like(last_value), (deltas, not_done), reverse=True)
     return adv, adv + values
+
+
+def advantages(p: PPOConfig, traj, reward_int: jax.Array, last_v_ext: jax.Array, last_v_int: jax.Array,
+               use_int: bool) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Two-stream GAE of one seed's [T, N] rollout `traj` (a `trainer.Transition`: `reward`,
+    `v_ext`, `v_int`, `done`, `terminated`): (combined advantage, extrinsic return, intrinsic
+    return). The extrinsic stream is cut at every `done`; the intrinsic stream too when
+    `p.int_episodic`, else it runs on through episode ends (RND's non-episodic intrinsic return).
+    A cut at a time limit bootstraps from the final observation's value when
+    `p.bootstrap_truncation` (`terminated` steps do not). The advantage PPO sees is
+    `ext_adv_coef * A_ext + int_adv_coef * A_int` (A_int only when the method has an intrinsic
+    reward)."""
+    terminals = traj.terminated if p.bootstrap_truncation else traj.done
+    adv_ext, ret_ext = gae(traj.reward, traj.v_ext, last_v_ext, traj.done, p.gamma_ext, p.gae_lambda, terminals)
+    if p.int_episodic:
+        adv_int, ret_int = gae(reward_int, traj.v_int, last_v_int, traj.done, p.gamma_int, p.gae_lambda, terminals)
+    else:
+        never = jnp.zeros_like(traj.done)
+        adv_int, ret_int = gae(reward_int, traj.v_int, last_v_int, never, p.gamma_int, p.gae_lambda)
+    adv = p.ext_adv_coef * adv_ext + (p.int_adv_coef * adv_int if use_int else 0.0)
+    return adv, ret_ext, ret_int
 
 
 class Batch(NamedTuple):
@@ -162,4 +184,4 @@ def update(
     return params, opt_state, jax.tree.map(jnp.mean, aux)
 
 
-__all__ = ["Batch", "LossAux", "gae", "loss_terms", "make_optimizer", "update"]
+__all__ = ["Batch", "LossAux", "advantages", "gae", "loss_terms", "make_optimizer", "update"]

@@ -3,8 +3,9 @@
 
 * `train(cfg, ...)`: the checks before a start (the config, the env, what the sinks need, one
   writer: `lock.py`), then the host loop around a `trainer.Trainer`: a short loop over the jitted
-  calls that asks its parts what to do after each one (`loop.py`: `Resume`, `Checkpoints`, the
-  trainers (`trainers_for`: `PlainRun`, or `shift.Phases`), `Stops`; `sinks.py`: `MetricLines`).
+  calls that asks its parts what to do after each one (`loop.py`: `Resume`, `Checkpoints`,
+  `Stops`; `sinks.py`: `MetricLines`; `trainers.py`: the run's trainers, `PlainRun` or
+  `shift.Phases`, the one part that builds a trainer).
   A start that stops with nothing to continue from is taken back (`FreshStart`).
 * The run directory's state (`status`, `next_step`, `config_change`, `check_resumable`:
   `rundir.py`), the saved config (`saved_config`: `log.py`), the stop signals and errors
@@ -27,10 +28,11 @@ from .config import TrainConfig
 from .faults import LibraryNoise, check_writable, is_write_error, warn_low_space, write_failure
 from .log import ABSENT_MEANS, saved_config
 from .loop import (HANG_EXIT, STOP_SIGNALS, Checkpoints, Resume, RunInterrupted, RunStopped, StopRequest,
-                   Stops, Watchdog, close_all, trainers_for)
+                   Stops, Watchdog, close_all)
 from .rundir import (RESUMABLE_CHANGES, UNUSED_GROUPS, FreshStart, check_resumable, check_start, config_change, next_step,
                      run_name, run_path, status)
 from .sinks import LOSS_KEYS, MetricAccumulator, MetricLines
+from .trainers import trainers_for
 
 
 class RunWriteError(RuntimeError):

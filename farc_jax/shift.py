@@ -6,7 +6,7 @@ what the curiosity still knows of each phase.
   frames per seed (MiniGrid: steps), each rounded up to whole jitted calls; `schedule(cfg)` gives
   every phase's calls, steps and frames, and `total_frames` must be their sum (`farc shift` sets it).
   The switch is on the step count, never on what the agent does.
-* `Phases`: the run loop's part for it (`run.train`; `loop.trainers_for` picks it). One `Trainer`
+* `Phases`: the run loop's part for it (`run.train`; `trainers.trainers_for` picks it). One `Trainer`
   per phase name, built on first use and kept, so a return to A reuses A's pool and compiled step.
   At a switch the pool is swapped on the host and the envs restart from fresh resets; events.log
   says so.

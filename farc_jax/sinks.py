@@ -17,12 +17,15 @@ from __future__ import annotations
 import math
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import jax
 import numpy as np
 
 from .config import TrainConfig
-from .trainer import Metrics
+
+if TYPE_CHECKING:  # the annotations' name only: the sinks are handed metrics, they never build a trainer
+    from .trainer import Metrics
 
 LOSS_KEYS = ("policy_loss", "value_loss_ext", "value_loss_int", "predictor_loss", "entropy", "approx_kl", "clip_frac")
 

@@ -10,7 +10,7 @@ One iteration, top to bottom (`Trainer._iteration`; `rollout`, `learn_phases`, `
    whole pool of S x N envs);
 2. curiosity: the method's features of every next observation (RND/FAR: the shared target's, once)
    and its scores (`curiosity.Curiosity.score`);
-3. two-stream GAE (`advantages`; extrinsic cut at episode ends, intrinsic episodic or not);
+3. two-stream GAE (`ppo.advantages`; extrinsic cut at episode ends, intrinsic episodic or not);
 4. PPO update: `lax.scan` over epochs and minibatches of whole envs (the LSTM replays each env's
    rollout from its stored start state, reset at episode starts);
 5. the method's predictor update and observation statistics;
@@ -33,7 +33,7 @@ import numpy as np
 from flax import struct
 
 from . import curiosity, envs, nets, ppo
-from .config import PPOConfig, TrainConfig
+from .config import TrainConfig
 from .curiosity import Context
 from .envs.common import EnvCarry
 from .stats import RunningMeanStd
@@ -184,26 +184,6 @@ class Metrics:
 # --------------------------------------------------------------------------------------------
 # Pieces
 # --------------------------------------------------------------------------------------------
-
-
-def advantages(p: PPOConfig, traj: Transition, reward_int: jax.Array, last_v_ext: jax.Array, last_v_int: jax.Array,
-               use_int: bool) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Two-stream GAE of one seed's [T, N] rollout: (combined advantage, extrinsic return, intrinsic
-    return). The extrinsic stream is cut at every `done`; the intrinsic stream too when
-    `p.int_episodic`, else it runs on through episode ends (RND's non-episodic intrinsic return).
-    A cut at a time limit bootstraps from the final observation's value when
-    `p.bootstrap_truncation` (`terminated` steps do not). The advantage PPO sees is
-    `ext_adv_coef * A_ext + int_adv_coef * A_int` (A_int only when the method has an intrinsic
-    reward)."""
-    terminals = traj.terminated if p.bootstrap_truncation else traj.done
-    adv_ext, ret_ext = ppo.gae(traj.reward, traj.v_ext, last_v_ext, traj.done, p.gamma_ext, p.gae_lambda, terminals)
-    if p.int_episodic:
-        adv_int, ret_int = ppo.gae(reward_int, traj.v_int, last_v_int, traj.done, p.gamma_int, p.gae_lambda, terminals)
-    else:
-        never = jnp.zeros_like(traj.done)
-        adv_int, ret_int = ppo.gae(reward_int, traj.v_int, last_v_int, never, p.gamma_int, p.gae_lambda)
-    adv = p.ext_adv_coef * adv_ext + (p.int_adv_coef * adv_int if use_int else 0.0)
-    return adv, ret_ext, ret_int
 
 
 def episode_metrics(traj: Transition, scored: curiosity.Scored, intrinsic: bool) -> dict:
@@ -411,7 +391,7 @@ class Trainer:
             # Value of the observation after the rollout.
             _, _, last_v_ext, last_v_int = self.policy.apply(agent.policy, agent.carry, c["last_obs"][None],
                                                              c["last_first"][None])
-            adv, ret_ext, ret_int = advantages(p, traj, c["scored"].reward, last_v_ext[0], last_v_int[0], cur.intrinsic)
+            adv, ret_ext, ret_int = ppo.advantages(p, traj, c["scored"].reward, last_v_ext[0], last_v_int[0], cur.intrinsic)
             batch = ppo.Batch(obs=nets.update_inputs(self.cfg.ppo.policy, traj.obs), first=traj.first,
                               actions=traj.action, logp=traj.logp, advantages=adv, ret_ext=ret_ext, ret_int=ret_int,
                               valid=traj.valid, carry=c["start_carry"])
@@ -541,5 +521,5 @@ def make_train(cfg: TrainConfig) -> Trainer:
     return Trainer(cfg)
 
 
-__all__ = ["Agent", "Metrics", "TrainState", "Trainer", "Transition", "advantages", "checkpoint_tree", "episode_metrics",
+__all__ = ["Agent", "Metrics", "TrainState", "Trainer", "Transition", "checkpoint_tree", "episode_metrics",
            "make_train", "wait_for_envs"]

@@ -1,6 +1,7 @@
 """The package's layout rules: commands are thin mains that import only the library (never another
 command), no import circle (neither at module level nor through an import inside a function), no
-file over 700 lines, and every module opens with a docstring that says what it owns."""
+file over 700 lines, every module opens with a docstring that says what it owns, no module uses
+another's private names, and the run loop's parts are handed a trainer, never import one."""
 
 import ast
 from pathlib import Path
@@ -21,13 +22,31 @@ def modules(root: Path = ROOT) -> dict[str, Path]:
     return out
 
 
+def _type_checking(node: ast.AST) -> bool:
+    """`if TYPE_CHECKING:` (or `typing.TYPE_CHECKING`): a block that never runs."""
+    test = getattr(node, "test", None)
+    return isinstance(node, ast.If) and ((isinstance(test, ast.Name) and test.id == "TYPE_CHECKING")
+                                         or (isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"))
+
+
+def _nodes_that_run(tree: ast.AST):
+    """Every node of `tree` but those inside `if TYPE_CHECKING:` blocks."""
+    todo = [tree]
+    while todo:
+        node = todo.pop()
+        yield node
+        if not _type_checking(node):
+            todo += list(ast.iter_child_nodes(node))
+
+
 def imported_modules(name: str, path: Path, known: set[str], top_level_only: bool = True) -> set[str]:
     """The package modules `name` imports: when it is loaded (its top-level statements), or with
-    `top_level_only=False` anywhere in it, imports inside functions and methods included."""
+    `top_level_only=False` anywhere in it, imports inside functions and methods included. Imports
+    under `if TYPE_CHECKING:` (names for annotations) never run and are not counted."""
     tree = ast.parse(path.read_text())
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     found = set()
-    for node in (tree.body if top_level_only else ast.walk(tree)):
+    for node in (tree.body if top_level_only else _nodes_that_run(tree)):
         if isinstance(node, ast.Import):
             found |= {a.name for a in node.names if a.name in known}
         elif isinstance(node, ast.ImportFrom):
@@ -138,6 +157,40 @@ def test_the_circle_check_sees_an_import_inside_a_function(tmp_path):
     assert import_circle(pkg, top_level_only=True) is None
     (pkg / "low.py").write_text('"""Low."""\n\n\nclass C:\n    def m(self):\n        import farc_jax.sub.mid\n')
     assert import_circle(pkg) == ["farc_jax.low", "farc_jax.sub.mid", "farc_jax.low"]
+
+
+BUILDS_A_TRAINER = {"farc_jax.trainer", "farc_jax.trainers", "farc_jax.shift"}
+"""The trainer and the two run-loop parts that build one (`trainers.PlainRun`, `shift.Phases`)."""
+HANDED_A_TRAINER = ("farc_jax.loop", "farc_jax.sinks")
+"""The run loop's other parts: handed the trainer the trainers' part built, they never import one,
+so that a run's walk steps down into them and back without climbing (experiments/walk.py)."""
+
+
+def trainer_imports(root: Path = ROOT) -> list[str]:
+    """`part -> module` for every import of a trainer-building module by a part handed a trainer."""
+    mods = modules(root)
+    known = set(mods)
+    return [f"{n} -> {m}" for n in HANDED_A_TRAINER if n in mods
+            for m in sorted(imported_modules(n, mods[n], known, top_level_only=False) & BUILDS_A_TRAINER)]
+
+
+def test_the_loop_s_parts_are_handed_a_trainer_and_never_import_one():
+    assert trainer_imports() == []
+
+
+def test_the_trainer_import_check_sees_a_planted_import_and_passes_annotations(tmp_path):
+    pkg = tmp_path / "farc_jax"
+    pkg.mkdir()
+    for name in ("__init__", "trainer", "shift", "trainers", "sinks"):
+        (pkg / f"{name}.py").write_text(f'"""{name}."""\n')
+    (pkg / "loop.py").write_text('"""L."""\nfrom typing import TYPE_CHECKING\n\nif TYPE_CHECKING:\n'
+                                 '    from .trainer import Trainer\n')
+    assert trainer_imports(pkg) == []
+    (pkg / "loop.py").write_text('"""L."""\n\n\ndef build(cfg):\n    from .trainer import Trainer\n')
+    assert trainer_imports(pkg) == ["farc_jax.loop -> farc_jax.trainer"]
+    (pkg / "sinks.py").write_text('"""S."""\nimport typing\n\nif typing.TYPE_CHECKING:\n    import farc_jax.shift\n'
+                                  'from . import trainers\n')
+    assert trainer_imports(pkg) == ["farc_jax.loop -> farc_jax.trainer", "farc_jax.sinks -> farc_jax.trainers"]
 
 
 def private_names(tree: ast.AST) -> set[str]:

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from farc_jax import loop, shift
+from farc_jax import loop, shift, trainers as run_trainers
 from farc_jax.config import ConfigError, preset, replace
 from farc_jax.log import read_jsonl
 
@@ -65,7 +65,7 @@ class FakeTrainer:
 
 
 class FakeTrainers:
-    """A plain run's trainers (`loop.PlainRun`): one trainer, whatever the call."""
+    """A plain run's trainers (`trainers.PlainRun`): one trainer, whatever the call."""
 
     def __init__(self, trainer):
         self.trainer, self.started = trainer, []
@@ -143,21 +143,21 @@ def test_stops_end_the_loop_on_a_count_a_signal_or_a_non_finite_loss(tmp_path):
     ck.close()
 
 
-def test_phase_switches_build_one_trainer_for_a_plain_run(tmp_path, monkeypatch):
+def test_the_trainers_part_builds_one_trainer_for_a_plain_run(tmp_path, monkeypatch):
     built = []
-    monkeypatch.setattr(loop, "Trainer", lambda cfg: built.append(FakeTrainer()) or built[-1])
-    parts = loop.trainers_for(_cfg(tmp_path), tmp_path, print)
-    assert isinstance(parts, loop.PlainRun)
+    monkeypatch.setattr(run_trainers, "Trainer", lambda cfg: built.append(FakeTrainer()) or built[-1])
+    parts = run_trainers.trainers_for(_cfg(tmp_path), tmp_path, print)
+    assert isinstance(parts, run_trainers.PlainRun)
     assert parts.start(0) is parts.start(4) is built[0] and len(built) == 1
     assert not any(parts.is_end(c) for c in range(10)) and parts.row_fields(built[0], State(), 1) is None
     parts.close()
     assert built[0].closed
 
 
-def test_phase_switches_end_phases_where_the_schedule_does(tmp_path):
+def test_the_trainers_part_ends_phases_where_the_schedule_does(tmp_path):
     cfg = replace(preset("minigrid-test"), run_dir=str(tmp_path), name="s",
                   shift=replace(preset("minigrid-test").shift, phases=("A:100", "B:1k", "A:64"), b=("floor_colour=blue",)))
-    parts = loop.trainers_for(cfg, tmp_path, print)
+    parts = run_trainers.trainers_for(cfg, tmp_path, print)
     assert isinstance(parts, shift.Phases)
     assert [c for c in range(40) if parts.is_end(c)] == [4, 36]  # not the run's last call (38)
     parts.close()

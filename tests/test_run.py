@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from farc_jax import loop, run, trainer
+from farc_jax import run, trainer, trainers as run_trainers
 from farc_jax.envs import envpool_xla
 from farc_jax.commands import train as train_cmd
 from farc_jax.config import ConfigError, preset, replace, to_dict
@@ -296,7 +296,7 @@ def test_a_start_that_fails_before_its_first_call_leaves_the_directory_startable
     """The failed start had written config.json and checkpoints/; it takes them back:
     a directory it made is gone, one that was there keeps what it held (and events.log), and the
     next plain start is not refused (it fails again on the trainer, not on the directory)."""
-    monkeypatch.setattr(loop, "Trainer", _NoTrainer)
+    monkeypatch.setattr(run_trainers, "Trainer", _NoTrainer)
     _NoTrainer.seen.clear()
     cfg = replace(preset("test"), run_dir=str(tmp_path), name="f", hang_factor=0.0)
     with pytest.raises(RuntimeError, match="no trainer"):
@@ -319,7 +319,7 @@ def test_a_run_with_lines_and_no_checkpoint_is_refused_with_how_to_start_it(tmp_
                                                                             library_hooks_restored):
     """A run that wrote metrics lines but stopped before its first checkpoint keeps them; a plain
     start then says in one sentence that it cannot be resumed and how to start it again."""
-    monkeypatch.setattr(loop, "Trainer", _NoTrainer)
+    monkeypatch.setattr(run_trainers, "Trainer", _NoTrainer)
     d = tmp_path / "r"
     (d / "checkpoints").mkdir(parents=True)
     (d / "metrics.jsonl").write_text('{"iteration": 1}\n')

@@ -167,7 +167,7 @@ def test_advantages_cut_the_extrinsic_stream_at_done(int_episodic):
     last_ext, last_int = jnp.asarray([0.3, -0.2, 0.7]), jnp.asarray([1.1, 0.4, -0.5])
     p = PPOConfig(gamma_ext=0.97, gamma_int=0.9, gae_lambda=0.8, ext_adv_coef=2.0, int_adv_coef=0.5,
                   int_episodic=int_episodic)
-    adv, ret_ext, ret_int = trainer.advantages(p, traj, r_int, last_ext, last_int, use_int=True)
+    adv, ret_ext, ret_int = ppo.advantages(p, traj, r_int, last_ext, last_int, use_int=True)
     d = np.asarray(traj.done)
     a_ext, _ = gae_loop(np.asarray(traj.reward), np.asarray(traj.v_ext), np.asarray(last_ext), d, 0.97, 0.8)
     a_int, _ = gae_loop(np.asarray(r_int), np.asarray(traj.v_int), np.asarray(last_int), d if int_episodic else 0 * d,
@@ -176,11 +176,11 @@ def test_advantages_cut_the_extrinsic_stream_at_done(int_episodic):
     np.testing.assert_allclose(np.asarray(ret_int), a_int + np.asarray(traj.v_int), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(adv), 2.0 * a_ext + 0.5 * a_int, rtol=1e-5, atol=1e-5)
     # Without an intrinsic reward PPO sees the extrinsic advantage alone.
-    adv_ppo, _, _ = trainer.advantages(p, traj, r_int, last_ext, last_int, use_int=False)
+    adv_ppo, _, _ = ppo.advantages(p, traj, r_int, last_ext, last_int, use_int=False)
     np.testing.assert_allclose(np.asarray(adv_ppo), 2.0 * a_ext, rtol=1e-5, atol=1e-5)
     # The cut, seen directly: what happens after env 0's done at step 2 does not reach steps 0-2.
     later = traj._replace(reward=traj.reward.at[3:, 0].add(5.0), v_ext=traj.v_ext.at[3:, 0].add(3.0))
-    _, ret_later, _ = trainer.advantages(p, later, r_int, last_ext, last_int, use_int=True)
+    _, ret_later, _ = ppo.advantages(p, later, r_int, last_ext, last_int, use_int=True)
     np.testing.assert_allclose(np.asarray(ret_later[:3, 0]), np.asarray(ret_ext[:3, 0]), rtol=1e-6)
     assert not np.allclose(np.asarray(ret_later[3:, 0]), np.asarray(ret_ext[3:, 0]))
 
@@ -196,7 +196,7 @@ def test_advantages_bootstrap_at_a_time_limit(int_episodic):
     last_ext, last_int = jnp.asarray([0.3, -0.2, 0.7]), jnp.asarray([1.1, 0.4, -0.5])
     p = PPOConfig(gamma_ext=0.97, gamma_int=0.9, gae_lambda=0.8, ext_adv_coef=1.0, int_adv_coef=1.0,
                   int_episodic=int_episodic)
-    _, ret_ext, ret_int = trainer.advantages(p, traj, r_int, last_ext, last_int, use_int=True)
+    _, ret_ext, ret_int = ppo.advantages(p, traj, r_int, last_ext, last_int, use_int=True)
     d, term = np.asarray(traj.done), np.asarray(traj.terminated)
     v, vi, r = np.asarray(traj.v_ext), np.asarray(traj.v_int), np.asarray(traj.reward)
     a_ext, _ = gae_loop(r, v, np.asarray(last_ext), d, 0.97, 0.8, terminals=term)
@@ -208,11 +208,11 @@ def test_advantages_bootstrap_at_a_time_limit(int_episodic):
     np.testing.assert_allclose(np.asarray(ret_int), a_int + vi, rtol=1e-5, atol=1e-5)
     # Rewards after the limit do not reach step 3; the final observation's value does.
     later = traj._replace(reward=traj.reward.at[4:, 1].add(5.0))
-    _, ret_later, _ = trainer.advantages(p, later, r_int, last_ext, last_int, use_int=True)
+    _, ret_later, _ = ppo.advantages(p, later, r_int, last_ext, last_int, use_int=True)
     np.testing.assert_allclose(np.asarray(ret_later[:4, 1]), np.asarray(ret_ext[:4, 1]), rtol=1e-6)
     # The old behaviour: the limit is terminal.
     old = replace(p, bootstrap_truncation=False)
-    _, ret_old, _ = trainer.advantages(old, traj, r_int, last_ext, last_int, use_int=True)
+    _, ret_old, _ = ppo.advantages(old, traj, r_int, last_ext, last_int, use_int=True)
     a_old, _ = gae_loop(r, v, np.asarray(last_ext), d, 0.97, 0.8)
     np.testing.assert_allclose(np.asarray(ret_old), a_old + v, rtol=1e-5, atol=1e-5)
     assert np.isclose(float(ret_old[3, 1]), r[3, 1], atol=1e-5)
