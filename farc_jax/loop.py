@@ -7,9 +7,10 @@ to do around every jitted call, so that a new feature is a new part, not a branc
   and a stop) and the kept ones (`checkpoint_keep_at`);
 * `Stops`: when a run ends early: `stop_after_calls`, a stop request (a signal, `StopRequest`), a
   non-finite loss (`RunStopped`) and the hang watchdog (`Watchdog`, exit `HANG_EXIT`);
-* the metric lines and their sinks are `sinks.MetricLines`, and the run's trainers
-  (`trainers.trainers_for`: `PlainRun`, or `shift.Phases` for a phase-shift run) the one part that
-  builds them. None of these parts imports the trainer: they are handed one.
+* the metric lines and their sinks are `sinks.MetricLines`; the run's trainers
+  (`trainers.trainers_for`: `PlainRun`, or `shift.Phases` for a phase-shift run) are the one part
+  that builds a trainer. The parts in this file and the sinks never import one: they are handed
+  the trainer that part built.
 
 Each part has `close()`; the loop closes every part even when one close fails.
 """
