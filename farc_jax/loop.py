@@ -175,11 +175,17 @@ class Stops:
         self.watchdog = Watchdog(cfg.hang_factor, cfg.hang_floor_s, cfg.hang_first_s, self.on_hang)
 
     def before_call(self, call: int) -> bool:
-        """True when the loop ends here without done.json (`stop_after_calls` reached)."""
+        """True when the loop ends here without done.json (`stop_after_calls` reached). A stop
+        request ends the run here where nothing is lost: before the process's first call (the
+        checkpoint it resumed from, if any, stands), or where the last call's checkpoint is written
+        (a request that came during a phase switch). One that came after the last call's checks,
+        with its checkpoint not written, ends the run after this call, with this call's."""
         if self.stop_after_calls is not None and call - self.start_call >= self.stop_after_calls:
             return True
-        if self.request:  # before the first call: the checkpoint it resumed from (if any) stands
-            self.interrupt(call)
+        if self.request:
+            self.ckpts.wait()
+            if call == self.start_call or self.ckpts.latest() == call:
+                self.interrupt(call)
         return False
 
     def call(self, trainer, state, call: int):
@@ -260,6 +266,8 @@ class Checkpoints:
             raise ConfigError(f"cannot resume {run_dir}: it has no checkpoint.")
         self.kept = (checkpoint.Checkpointer(self.run_dir / "kept", max_to_keep=None, writer=True)
                      if cfg.checkpoint_keep_at else None)
+        self.saved: int | None = None
+        """The call of the latest save this process made: a call is saved once, however often forced."""
 
     @property
     def copies(self) -> int:
@@ -277,7 +285,7 @@ class Checkpoints:
                    meta: dict | None = None) -> None:
         """Save `tree` (`Trainer.checkpoint_tree` of the state after call `done_calls`) where one is
         due, with `meta` (JSON: what the host loop must restore, e.g. the pools' reset counts) beside
-        the call and iteration."""
+        the call and iteration. A call already saved is not saved again."""
         cfg = self.cfg
         iteration = int(tree["iteration"])
         extra = dict(meta or {})
@@ -286,8 +294,9 @@ class Checkpoints:
             before = frames - cfg.iters_per_call * steps_per_iter * cfg.env.frames_per_step
             if any(before < f <= frames for f in cfg.checkpoint_keep_at) and frames not in self.kept.steps():
                 self.kept.save(frames, tree, {"iteration": iteration, "call": done_calls, "frames": frames, **extra})
-        if done_calls % cfg.checkpoint_every == 0 or force:
+        if (done_calls % cfg.checkpoint_every == 0 or force) and done_calls != self.saved:
             self.latest_ckpts.save(done_calls, tree, {"iteration": iteration, "call": done_calls, **extra})
+            self.saved = done_calls
 
     def wait(self, kept: bool = False) -> None:
         """Until the latest checkpoint's save is complete (with `kept`, the kept ones' too)."""

@@ -139,7 +139,17 @@ def test_stops_end_the_loop_on_a_count_a_signal_or_a_non_finite_loss(tmp_path):
     assert "stopped by SIGTERM after call 3" in (d / "events.log").read_text()
     with pytest.raises(loop.RunInterrupted):
         loop.Stops(cfg, d, request, None, 0, ck, None, said.append).before_call(0)  # asked for before the call
+    # Mid-run, a request seen before a call ends the run there only where nothing is lost: the last
+    # call's checkpoint written (a request during a phase switch). Else the run stops after this
+    # call, with this call's checkpoint.
+    later = loop.Stops(cfg, d, request, None, 0, ck, None, said.append)
+    with pytest.raises(loop.RunInterrupted, match="after call 3; the newest checkpoint is 3"):
+        later.before_call(3)
+    assert not later.before_call(4)
+    ck.after_call(tree(State(3)), 3, 32, force=True)  # a call is saved once, however often forced
+    assert ck.saved == 3 and ck.latest() == 3
     stops.close()
+    later.close()
     ck.close()
 
 

@@ -15,7 +15,7 @@ import jax
 import numpy as np
 import pytest
 
-from farc_jax import experiment, run, trainer
+from farc_jax import experiment, loop, run, sinks, trainer
 from farc_jax.checkpoint import Checkpointer
 from farc_jax.config import METHODS, override, preset, replace
 from farc_jax.log import read_jsonl
@@ -112,6 +112,52 @@ def test_a_cut_minigrid_run_resumed_is_the_uncut_run_bit_for_bit(method, tmp_pat
     assert ca == cb == 5 and meta_a == meta_b
     assert_same_state(a, b)
     assert "envs and every RNG restored from the checkpoint (exact)" in (cut / "events.log").read_text()
+
+
+def request_during(monkeypatch, where: str, k: int) -> run.StopRequest:
+    """A stop request that lands after the loop's stop check of call k: while call k's metrics line
+    is written (`line`) or while its checkpoint is saved (`checkpoint`)."""
+    request = run.StopRequest()
+    owner, name = {"line": (sinks.MetricLines, "write"), "checkpoint": (loop.Checkpoints, "after_call")}[where]
+    real = getattr(owner, name)
+
+    def wrapped(self, state_or_tree, done, *args, **kw):
+        out = real(self, state_or_tree, done, *args, **kw)
+        if done == k:
+            request.request(signal.SIGUSR2)
+        return out
+
+    monkeypatch.setattr(owner, name, wrapped)
+    return request
+
+
+@pytest.mark.parametrize("where", ["line", "checkpoint"])
+def test_a_stop_that_lands_after_the_loop_s_check_still_checkpoints_that_call(where, tmp_path, monkeypatch):
+    """SLURM's USR2 can land while a call's line or checkpoint is being written, after the loop
+    asked whether to stop. The run still stops after that call with its checkpoint (no periodic
+    one is due: checkpoint_every 100), and the resumed run is the uncut run."""
+    cfg = minigrid_cfg("rnd", run_dir=str(tmp_path))
+    uncut = run.train(replace(cfg, name="uncut"), "test", progress=False)
+    cut_cfg = replace(cfg, name="cut")
+    with pytest.raises(run.RunInterrupted):
+        run.train(cut_cfg, "test", progress=False, stop=request_during(monkeypatch, where, 2))
+    monkeypatch.undo()
+    cut = run.run_path(cut_cfg)
+    assert "stopped by SIGUSR2 after call 2; the newest checkpoint is 2." in (cut / "events.log").read_text()
+    run.train(cut_cfg, "test", resume=True, progress=False)
+    assert lines(cut) == lines(uncut)
+    assert_same_state(final_state(uncut, cfg)[1], final_state(cut, cfg)[1])
+
+
+def test_a_stop_that_lands_during_a_save_writes_the_line_the_stop_needs(tmp_path, monkeypatch):
+    """With lines every 2 calls, a stop that lands during call 3's save (no line was due) writes
+    call 3's line as well as its checkpoint, and saves the call once."""
+    cfg = replace(minigrid_cfg("rnd", run_dir=str(tmp_path)), name="r", log_every=2, checkpoint_every=3)
+    with pytest.raises(run.RunInterrupted):
+        run.train(cfg, "test", progress=False, stop=request_during(monkeypatch, "checkpoint", 3))
+    d = run.run_path(cfg)
+    assert [r["iteration"] for r in lines(d)] == [2, 2, 3, 3]  # two packed seeds
+    assert "stopped by SIGUSR2 after call 3; the newest checkpoint is 3." in (d / "events.log").read_text()
 
 
 def test_a_run_that_died_between_checkpoints_resumes_as_the_uncut_run(tmp_path):

@@ -72,7 +72,8 @@ name = "a"
 games = ["Pong", "Breakout"]
 methods = ["ppo", "rnd"]
 [overrides]
-total_frames = 5120          # 40 calls of 4 envs x 8 steps x frame skip 4
+total_frames = 15360         # 120 calls of 4 envs x 8 steps x frame skip 4: with a warm compile
+                             # cache a run of 40 calls ended in 6 s, as the preemption at 8 lines landed
 log_every = 1
 checkpoint_every = 16        # a stopped run writes its own checkpoint of its last call
 [[groups]]                   # the four above
