@@ -91,15 +91,21 @@ def walk(cfg) -> list[tuple[str, str, str]]:
     return order
 
 
+def _type_checking(node: ast.AST) -> bool:
+    """`if TYPE_CHECKING:` or `if typing.TYPE_CHECKING:`: a block that never runs."""
+    test = getattr(node, "test", None)
+    return isinstance(node, ast.If) and ((isinstance(test, ast.Name) and test.id == "TYPE_CHECKING")
+                                         or (isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"))
+
+
 def _nodes_that_run(tree: ast.AST):
-    """Every node but those under `if TYPE_CHECKING:` (names for annotations, never imported)."""
+    """Every node but those under `if TYPE_CHECKING:` (names for annotations, never imported;
+    its `else:` runs)."""
     todo = [tree]
     while todo:
         node = todo.pop()
         yield node
-        test = getattr(node, "test", None)
-        if not (isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(test)):
-            todo += list(ast.iter_child_nodes(node))
+        todo += node.orelse if _type_checking(node) else list(ast.iter_child_nodes(node))
 
 
 def imports() -> dict[str, set[str]]:

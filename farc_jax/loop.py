@@ -162,10 +162,10 @@ class Watchdog:
 class Stops:
     """When a run ends before its last call, a part of the run loop. `before_call` ends the loop
     after `stop_after_calls` calls (tests: no done.json) and raises `RunInterrupted` for a stop
-    request that came before the call; `call` runs one jitted call under the hang watchdog and
-    raises `RunStopped` when a loss came back non-finite (the last good checkpoint is kept);
-    `stopping` says that a stop request came during the call, and `interrupt` ends the run after
-    that call's metrics line and checkpoint. A call past the watchdog's limit ends the process with
+    request that came before the call, where stopping there loses nothing; `call` runs one jitted
+    call under the hang watchdog and raises `RunStopped` when a loss came back non-finite (the
+    last good checkpoint is kept); `stopping` says that a stop request came during the call, and
+    `interrupt` ends the run after that call's metrics line and checkpoint. A call past the watchdog's limit ends the process with
     `HANG_EXIT` (a wedged XLA call cannot be interrupted), keeping the last checkpoint."""
 
     def __init__(self, cfg: TrainConfig, run_dir: Path, request: StopRequest, stop_after_calls: int | None,
@@ -174,17 +174,18 @@ class Stops:
         self.ckpts, self.fresh, self.log = ckpts, fresh, log
         self.watchdog = Watchdog(cfg.hang_factor, cfg.hang_floor_s, cfg.hang_first_s, self.on_hang)
 
-    def before_call(self, call: int) -> bool:
+    def before_call(self, call: int, settled: bool = True) -> bool:
         """True when the loop ends here without done.json (`stop_after_calls` reached). A stop
         request ends the run here where nothing is lost: before the process's first call (the
         checkpoint it resumed from, if any, stands), or where the last call's checkpoint is written
-        (a request that came during a phase switch). One that came after the last call's checks,
-        with its checkpoint not written, ends the run after this call, with this call's."""
+        and no metrics wait for a line (`settled`; a request that came during a phase switch).
+        One that came after the last call's checks with something unwritten ends the run after
+        this call, with this call's line and checkpoint."""
         if self.stop_after_calls is not None and call - self.start_call >= self.stop_after_calls:
             return True
         if self.request:
             self.ckpts.wait()
-            if call == self.start_call or self.ckpts.latest() == call:
+            if call == self.start_call or (settled and self.ckpts.latest() == call):
                 self.interrupt(call)
         return False
 

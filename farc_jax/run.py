@@ -106,7 +106,7 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
                             heartbeat_s, log)
         parts.insert(1, lines)
         for call in range(start_call, trainer.num_calls):
-            if stops.before_call(call):
+            if stops.before_call(call, settled=not lines.pending):
                 return run_dir
             state, metrics = stops.call(trainer, state, call)
             lines.add(metrics)
@@ -122,7 +122,7 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
             if not stopping and stops.stopping(done, trainer.num_calls):
                 # asked for while the line or the checkpoint was written: the stop's own ones now
                 stopping = True
-                if not lines.due(done):
+                if not lines.due(done, force):
                     lines.write(state, done, trainers.row_fields(trainer, state, done))
                 ckpts.after_call(trainer.checkpoint_tree(state), done, steps_per_iter, True, trainers.env_resets())
             if stopping:

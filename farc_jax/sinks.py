@@ -211,6 +211,11 @@ class MetricLines:
     def add(self, metrics: Metrics) -> None:
         self.acc.add(metrics)
 
+    @property
+    def pending(self) -> bool:
+        """Calls gathered since the last line: a stop must write their line first."""
+        return bool(self.acc.calls)
+
     def due(self, done_calls: int, force: bool = False) -> bool:
         return done_calls % self.cfg.log_every == 0 or force
 

@@ -30,13 +30,12 @@ def _type_checking(node: ast.AST) -> bool:
 
 
 def _nodes_that_run(tree: ast.AST):
-    """Every node of `tree` but those inside `if TYPE_CHECKING:` blocks."""
+    """Every node of `tree` but those inside `if TYPE_CHECKING:` blocks (their `else:` runs)."""
     todo = [tree]
     while todo:
         node = todo.pop()
         yield node
-        if not _type_checking(node):
-            todo += list(ast.iter_child_nodes(node))
+        todo += node.orelse if _type_checking(node) else list(ast.iter_child_nodes(node))
 
 
 def imported_modules(name: str, path: Path, known: set[str], top_level_only: bool = True) -> set[str]:
@@ -186,6 +185,9 @@ def test_the_trainer_import_check_sees_a_planted_import_and_passes_annotations(t
     (pkg / "loop.py").write_text('"""L."""\nfrom typing import TYPE_CHECKING\n\nif TYPE_CHECKING:\n'
                                  '    from .trainer import Trainer\n')
     assert trainer_imports(pkg) == []
+    (pkg / "loop.py").write_text('"""L."""\nfrom typing import TYPE_CHECKING\n\nif TYPE_CHECKING:\n'
+                                 '    pass\nelse:\n    from . import shift\n')
+    assert trainer_imports(pkg) == ["farc_jax.loop -> farc_jax.shift"]  # the else branch runs
     (pkg / "loop.py").write_text('"""L."""\n\n\ndef build(cfg):\n    from .trainer import Trainer\n')
     assert trainer_imports(pkg) == ["farc_jax.loop -> farc_jax.trainer"]
     (pkg / "sinks.py").write_text('"""S."""\nimport typing\n\nif typing.TYPE_CHECKING:\n    import farc_jax.shift\n'

@@ -146,8 +146,18 @@ def test_stops_end_the_loop_on_a_count_a_signal_or_a_non_finite_loss(tmp_path):
     with pytest.raises(loop.RunInterrupted, match="after call 3; the newest checkpoint is 3"):
         later.before_call(3)
     assert not later.before_call(4)
+    saves = []
+    real_save = ck.latest_ckpts.save
+    ck.latest_ckpts.save = lambda *a, **k: saves.append(a[0]) or real_save(*a, **k)
     ck.after_call(tree(State(3)), 3, 32, force=True)  # a call is saved once, however often forced
-    assert ck.saved == 3 and ck.latest() == 3
+    ck.after_call(tree(State(4)), 4, 32, force=True)
+    ck.after_call(tree(State(4)), 4, 32, force=True)
+    assert saves == [4] and ck.latest() == 4
+    # Metrics that wait for a line keep the run going to the end of this call, even where the
+    # last call's checkpoint is written (a periodic one between two lines).
+    assert not later.before_call(4, settled=False)
+    with pytest.raises(loop.RunInterrupted, match="after call 4; the newest checkpoint is 4"):
+        later.before_call(4)
     stops.close()
     later.close()
     ck.close()

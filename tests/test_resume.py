@@ -192,6 +192,17 @@ def test_a_phase_shift_run_cut_in_b_or_at_a_switch_resumes_as_the_uncut_run(k, t
     assert_same_state(final_state(uncut, cfg)[1], final_state(cut, cfg)[1])
 
 
+def test_a_stop_that_lands_during_a_phase_end_s_save_writes_one_line(tmp_path, monkeypatch):
+    """A phase's end (call 2 of A:2 B:2 A:2) forces its line and checkpoint though lines come every 3
+    calls; a stop that lands during that save stops there without a second line for the call."""
+    cfg = replace(shift_cfg("far", tmp_path), name="r", log_every=3)
+    with pytest.raises(run.RunInterrupted):
+        run.train(cfg, "test", progress=False, stop=request_during(monkeypatch, "checkpoint", 2))
+    d = run.run_path(cfg)
+    assert [r["iteration"] for r in lines(d)] == [2, 2]
+    assert "stopped by SIGUSR2 after call 2; the newest checkpoint is 2." in (d / "events.log").read_text()
+
+
 SAME_COMMAND = {
     "minigrid": ["--preset", "minigrid-test", "--method", "rnd", "--num-seeds", "2", "--env.num-levels", "16",
                  "--total-frames", str(3 * CALL_STEPS)],
