@@ -151,7 +151,7 @@ def test_a_stop_that_lands_after_the_loop_s_check_still_checkpoints_that_call(wh
 
 def test_a_stop_that_lands_during_a_save_writes_the_line_the_stop_needs(tmp_path, monkeypatch):
     """With lines every 2 calls, a stop that lands during call 3's save (no line was due) writes
-    call 3's line as well as its checkpoint, and saves the call once."""
+    call 3's line as well as its checkpoint (a periodic one there: checkpoint_every 3)."""
     cfg = replace(minigrid_cfg("rnd", run_dir=str(tmp_path)), name="r", log_every=2, checkpoint_every=3)
     with pytest.raises(run.RunInterrupted):
         run.train(cfg, "test", progress=False, stop=request_during(monkeypatch, "checkpoint", 3))
