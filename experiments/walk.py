@@ -23,7 +23,6 @@ checkout of another commit on `PYTHONPATH` gives that commit's walk:
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import json
 import subprocess
@@ -36,6 +35,9 @@ from pathlib import Path
 import farc_jax
 from farc_jax import config, run
 from farc_jax.config import preset, replace
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from test_layout import imported_modules, modules  # noqa: E402 - the layout rules' reading of the imports
 
 PACKAGE = Path(farc_jax.__file__).resolve().parent
 
@@ -91,45 +93,12 @@ def walk(cfg) -> list[tuple[str, str, str]]:
     return order
 
 
-def _type_checking(node: ast.AST) -> bool:
-    """`if TYPE_CHECKING:` or `if typing.TYPE_CHECKING:`: a block that never runs."""
-    test = getattr(node, "test", None)
-    return isinstance(node, ast.If) and ((isinstance(test, ast.Name) and test.id == "TYPE_CHECKING")
-                                         or (isinstance(test, ast.Attribute) and test.attr == "TYPE_CHECKING"))
-
-
-def _nodes_that_run(tree: ast.AST):
-    """Every node but those under `if TYPE_CHECKING:` (names for annotations, never imported;
-    its `else:` runs)."""
-    todo = [tree]
-    while todo:
-        node = todo.pop()
-        yield node
-        todo += node.orelse if _type_checking(node) else list(ast.iter_child_nodes(node))
-
-
 def imports() -> dict[str, set[str]]:
-    """Each package module's imports of other package modules (every import that runs, lazy ones
-    inside functions too)."""
-    out = {}
-    for path in PACKAGE.rglob("*.py"):
-        rel = path.relative_to(PACKAGE.parent).with_suffix("")
-        name = ".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)
-        pkg = name if rel.name == "__init__" else name.rpartition(".")[0]
-        found = set()
-        for node in _nodes_that_run(ast.parse(path.read_text())):
-            if isinstance(node, ast.ImportFrom):
-                base = node.module or ""
-                if node.level:
-                    up = pkg.split(".")[:len(pkg.split(".")) - node.level + 1]
-                    base = ".".join(up + ([base] if base else []))
-                if base.startswith("farc_jax"):
-                    found.add(base)
-                    found |= {f"{base}.{a.name}" for a in node.names}
-            elif isinstance(node, ast.Import):
-                found |= {a.name for a in node.names if a.name.startswith("farc_jax")}
-        out[name] = found
-    return {m: {i for i in found if i in out and i != m} for m, found in out.items()}
+    """Each package module's imports of other package modules: every import that runs, lazy ones
+    inside functions too, read as the layout rules read them (`tests/test_layout.py`)."""
+    mods = modules(PACKAGE)
+    known = set(mods)
+    return {name: imported_modules(name, path, known, top_level_only=False) for name, path in mods.items()}
 
 
 def below(graph: dict[str, set[str]]) -> dict[str, set[str]]:
