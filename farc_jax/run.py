@@ -122,7 +122,7 @@ def _train(cfg: TrainConfig, run_dir: Path, took_over: str | None, preset_name: 
             if not stopping and stops.stopping(done, trainer.num_calls):
                 # asked for while the line or the checkpoint was written: the stop's own ones now
                 stopping = True
-                if not lines.due(done, force):
+                if lines.pending:  # no line yet for this call
                     lines.write(state, done, trainers.row_fields(trainer, state, done))
                 ckpts.after_call(trainer.checkpoint_tree(state), done, steps_per_iter, True, trainers.env_resets())
             if stopping:
