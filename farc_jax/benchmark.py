@@ -225,8 +225,19 @@ def _worker(conn, cfg: BenchConfig, method: str) -> None:
 
     Requests: ("step", n) times n calls; ("phases", repeats) gives `phase_split`; ("close",) ends.
     Each method lives in its own process because several envpool pools open in one process have hung
-    here; an idle worker waits in `recv` and takes no CPU."""
-    from ..trainer import make_train
+    here; an idle worker waits in `recv` and takes no CPU. An exception in the worker is sent to
+    the parent as {"error": its traceback} before the worker exits, so the parent's error quotes it."""
+    try:
+        _serve(conn, cfg, method)
+    except BaseException:
+        import traceback
+
+        conn.send({"error": traceback.format_exc()})
+        raise
+
+
+def _serve(conn, cfg: BenchConfig, method: str) -> None:
+    from .trainer import make_train
 
     trainer = make_train(train_config(cfg, method))
     state = trainer.init()
@@ -256,13 +267,36 @@ def _worker(conn, cfg: BenchConfig, method: str) -> None:
 
 
 def _recv(proc, conn, method: str):
-    """The worker's next message; stops with a clear error if the worker died (e.g. killed when
-    the machine ran out of memory) instead of waiting for ever."""
+    """The worker's next message; stops with a clear error if the worker failed or died instead of
+    waiting for ever: the worker's own last error line where it sent one, else how it ended."""
     while not conn.poll(5.0):
         if not proc.is_alive():
-            raise RuntimeError(f"bench: the {method} worker died (exit code {proc.exitcode}; -9 is a kill, "
-                               "often the kernel's out-of-memory killer: try a smaller --capacity).")
-    return conn.recv()
+            if conn.poll(0):  # its error, sent just before it exited
+                break
+            raise RuntimeError(death_message(method, proc.exitcode))
+    msg = conn.recv()
+    if "error" in msg:
+        proc.join(timeout=10)
+        raise RuntimeError(error_message(method, msg["error"]))
+    return msg
+
+
+def error_message(method: str, tb: str) -> str:
+    """The sentence for a worker that raised: its traceback's last line, quoted."""
+    lines = [line for line in tb.strip().splitlines() if line.strip()]
+    last = lines[-1].strip() if lines else "(no traceback)"
+    return f"bench: the {method} worker failed: {last} (its traceback is printed above)."
+
+
+def death_message(method: str, exitcode: int | None) -> str:
+    """The sentence for a worker that ended without sending an error (a signal, a hard exit)."""
+    if exitcode is not None and exitcode < 0:
+        import signal
+
+        name = signal.Signals(-exitcode).name if -exitcode in signal.valid_signals() else f"signal {-exitcode}"
+        why = " (the kernel's out-of-memory killer sends SIGKILL: a smaller --capacity may fit)" if exitcode == -9 else ""
+        return f"bench: the {method} worker was killed by {name}{why}."
+    return f"bench: the {method} worker exited with code {exitcode} without an error message (its output is above)."
 
 
 def _round_ratio(rounds: list[dict], num: str, den: str) -> dict:

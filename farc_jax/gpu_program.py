@@ -31,7 +31,9 @@ HOST_CALLBACK = re.compile(r"callback", re.IGNORECASE)
 """Custom-call targets of JAX's host callbacks (xla_python_gpu_callback, xla_ffi_python_gpu_callback, ...)."""
 _CUSTOM_CALL = re.compile(r"stablehlo\.custom_call @([A-Za-z0-9_.$-]+)")
 _OP = re.compile(r"\b(stablehlo|chlo|mhlo)\.([a-z_]+)")
-_F64 = re.compile(r"\bf64\b")
+_F64 = re.compile(r"(?:\b|(?<=[0-9?]x))f64\b")
+"""A 64-bit float in a type: scalar `tensor<f64>`, shaped `tensor<4x20x20x32xf64>` (where the `x`
+before `f64` is a word character, so a word boundary alone misses it) or `complex<f64>`."""
 HOST_TRANSFER_OPS = ("send", "recv", "infeed", "outfeed")
 
 

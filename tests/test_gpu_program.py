@@ -5,6 +5,7 @@ keeps FAR's LTM one stacked array (the program does not grow with the slots) and
 one `while`. The checker itself is tested on planted faults: a host callback, a float64, the CPU
 step's targets."""
 
+import contextlib
 import re
 import warnings
 
@@ -159,6 +160,44 @@ def test_a_float64_is_a_problem():
         c = _cuda_census(lambda x: x * 2.0, np.ones(3, np.float64))
     assert c.float64 and any("64-bit" in p for p in gpu_program.problems(c))
     assert not _cuda_census(lambda x: x * 2.0, jnp.ones(3, jnp.float32)).float64
+
+
+def test_a_shaped_float64_is_seen_wherever_it_is_in_a_type():
+    """The census's float64 pattern on the spellings of StableHLO types: scalar, shaped (the `x`
+    before `f64` defeats a plain word boundary), dynamic, complex; not in names that hold "f64"."""
+    for t in ("tensor<f64>", "tensor<4x20x20x32xf64>", "tensor<?x3xf64>", "tensor<2xcomplex<f64>>"):
+        assert gpu_program.census(f"%0 = stablehlo.add %a, %b : {t}\n").float64, t
+    for t in ("tensor<4x20xf32>", "tensor<8xbf16>", "tensor<3xi64>"):
+        assert not gpu_program.census(f"%0 = stablehlo.add %a, %b : {t}\n").float64, t
+    assert not gpu_program.census('%0 = stablehlo.custom_call @maxf64_like(%a) : tensor<3xf32>\n').float64
+
+
+def test_a_shaped_float64_on_the_gpu_side_of_a_layer_is_a_problem(monkeypatch):
+    """A float64 planted in `PatchConv`'s GPU branch (a shaped cast, as a slip would write it) is
+    found by the census of the net lowered for CUDA with the GPU side traced; the CPU side and the
+    unplanted GPU side hold none."""
+    from farc_jax import nets
+
+    real_conv = jax.lax.conv_general_dilated
+
+    def conv_through_f64(*args, **kwargs):
+        y = real_conv(*args, **kwargs)
+        with jax.enable_x64(True):
+            return y.astype(jnp.float64).astype(jnp.float32)
+
+    layer = nets.PatchConv(features=8, kernel=4, stride=2)
+    x = jnp.ones((2, 12, 12, 3))
+    params = layer.init(jax.random.PRNGKey(0), x)
+
+    def census(gpu: bool):
+        with backend.seen_as("gpu") if gpu else contextlib.nullcontext():
+            return _cuda_census(lambda p, x: layer.apply(p, x), params, x)
+
+    assert not census(gpu=True).float64 and not census(gpu=False).float64
+    monkeypatch.setattr(jax.lax, "conv_general_dilated", conv_through_f64)
+    planted = census(gpu=True)
+    assert planted.convolutions == 1 and planted.float64
+    assert any("64-bit" in p for p in gpu_program.problems(planted))
 
 
 def test_the_scoped_while_is_found_only_inside_its_scope():
