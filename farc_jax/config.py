@@ -173,6 +173,19 @@ class PPOConfig:
     7x7x3 view an MLP (`grid`) or conv + LSTM (`grid-lstm`)."""
     hidden: int = 512
     """Width of the policy's dense layer and LSTM."""
+    lr_anneal_frames: int = 0
+    """Anneal the learning rate linearly to 0 over this many frames, as CleanRL's `anneal_lr` does over
+    its whole run: constant within an iteration, `lr * (1 - i / I)` in iteration i of I. A run cut
+    short anneals as the longer run would over its first part (`total_frames` below this value);
+    past it the rate stays 0. 0 keeps the rate constant (the default)."""
+    clip_vloss: bool = False
+    """Clip each value head's change from its rollout value to +-clip_eps and take the larger of the
+    clipped and unclipped squared errors (CleanRL's `clip_vloss`); False: the plain squared error
+    (the default, as RND's value loss)."""
+    minibatch: Literal["envs", "samples"] = "envs"
+    """What a minibatch is made of: whole envs (each env's rollout replayed from its stored initial
+    state: the only choice for a recurrent policy; the default), or samples drawn across time and
+    envs (CleanRL's; feed-forward policies `cnn` and `grid` only)."""
 
 
 @dataclass(frozen=True)
@@ -335,6 +348,11 @@ class TrainConfig:
             f"num_envs={self.env.num_envs} is not divisible by num_minibatches={self.ppo.num_minibatches}.",
         )
         _check(self.num_seeds > 0, f"num_seeds must be positive, got {self.num_seeds}.")
+        _check(self.ppo.minibatch in ("envs", "samples"),
+               f"ppo.minibatch must be 'envs' or 'samples', got {self.ppo.minibatch!r}.")
+        _check(self.ppo.minibatch == "envs" or self.ppo.policy in ("cnn", "grid"),
+               f"ppo.minibatch samples needs a feed-forward policy (cnn or grid): the {self.ppo.policy} policy "
+               "replays whole envs' rollouts.")
         if self.method == "far":
             _check(
                 self.far.capacity >= self.env.num_envs,
@@ -416,6 +434,7 @@ class TrainConfig:
             ("ppo.vf_coef", p.vf_coef, 0.0, inf, False, False),
             ("ppo.ent_coef", p.ent_coef, 0.0, inf, False, False),
             ("ppo.clip_eps", p.clip_eps, 0.0, inf, True, False),
+            ("ppo.lr_anneal_frames", p.lr_anneal_frames, 0, inf, False, False),
             ("rnd.obs_clip", r.obs_clip, 0.0, inf, True, False),
             ("rnd.init_norm_rollouts", r.init_norm_rollouts, 0, inf, False, False),
             ("rnd.lr", r.lr, 0.0, inf, True, False),
@@ -480,6 +499,28 @@ def _small() -> TrainConfig:
         far=FARConfig(capacity=32, rho=5.0),
         total_frames=200_000,
         iters_per_call=2,
+        checkpoint_every=10,
+    )
+
+
+def _cleanrl_ppo() -> TrainConfig:
+    """CleanRL's `ppo_atari_envpool.py` (its defaults; docs/learning.md): Breakout, 8 envs x 128 steps,
+    Nature CNN without an LSTM, lr 2.5e-4 annealed linearly over a 10M-step run (40M frames), 4 epochs
+    x 4 minibatches of samples drawn across time and envs, gamma 0.99, GAE 0.95, clip 0.1 on the ratio
+    and on the value, entropy 0.01, value coefficient 0.5, max grad norm 0.5; envpool's Atari wrappers
+    at CleanRL's settings (episodic life, clipped rewards, up to 30 no-ops, FIRE at reset, no sticky
+    actions, 27,000-step episodes); a time limit ends the episode as a terminal does. 500k agent steps
+    (2M frames) by default: the first twentieth of CleanRL's run, annealed as that run anneals."""
+    return TrainConfig(
+        method="ppo",
+        env=EnvConfig(game="Breakout", num_envs=8, max_episode_steps=27_000),
+        ppo=PPOConfig(policy="cnn", hidden=512, lr=2.5e-4, lr_anneal_frames=40_000_000, max_grad_norm=0.5,
+                      num_epochs=4, num_minibatches=4, gamma_ext=0.99, gae_lambda=0.95, clip_eps=0.1,
+                      ent_coef=0.01, vf_coef=0.5, clip_vloss=True, minibatch="samples", bootstrap_truncation=False),
+        rollout_len=128,
+        total_frames=2_000_000,
+        iters_per_call=2,
+        log_every=5,
         checkpoint_every=10,
     )
 
@@ -556,7 +597,8 @@ METHODS = ("ppo", "rnd", "far", "count")
 FLOOR_COLOURS = ("red", "green", "blue", "purple", "yellow", "grey")
 """MiniGrid's colours (COLOR_TO_IDX order), the values of `env.floor_colour`."""
 
-PRESETS = {"paper": _paper, "rnd": _rnd_paper, "small": _small, "test": _test, "minigrid": _minigrid,
+PRESETS = {"paper": _paper, "rnd": _rnd_paper, "small": _small, "cleanrl-ppo": _cleanrl_ppo, "test": _test,
+           "minigrid": _minigrid,
            "minigrid-paper": _minigrid_paper, "minigrid-test": _minigrid_test}
 
 

@@ -74,6 +74,8 @@ class Batch(NamedTuple):
     ret_int: jax.Array
     valid: jax.Array
     carry: Any
+    v_ext: Any = None  # [T, N] the rollout's values: the reference of `clip_vloss` (None without it)
+    v_int: Any = None
 
 
 class LossAux(NamedTuple):
@@ -101,6 +103,8 @@ def loss_terms(
     valid: jax.Array,
     cfg: PPOConfig,
     use_int: bool,
+    v_old_ext: jax.Array | None = None,
+    v_old_int: jax.Array | None = None,
 ) -> tuple[jax.Array, LossAux]:
     """Clipped PPO loss = policy + vf_coef * (ext + int value losses) - ent_coef * entropy.
 
@@ -110,7 +114,9 @@ def loss_terms(
     leaves them out too (a reset step's observation is the final one of an episode, whose value a
     time limit bootstraps from; its target would be the next episode's start), and so does the
     intrinsic one when `cfg.int_episodic`; otherwise the value losses average over all samples (the
-    behaviour before the option). Value losses are 0.5 * squared error, unclipped (as RND).
+    behaviour before the option). Value losses are 0.5 * squared error, unclipped (as RND), or with
+    `cfg.clip_vloss` 0.5 * the larger of the squared errors of the new value and of the old value
+    (`v_old_*`, the rollout's) moved by at most `clip_eps` toward it (CleanRL's).
     """
     w = valid.astype(jnp.float32)
     if cfg.norm_adv:
@@ -126,18 +132,66 @@ def loss_terms(
     entropy = _wmean(-jnp.sum(jnp.exp(logp_all) * logp_all, axis=-1), w)
     w_ext = w if cfg.bootstrap_truncation else jnp.ones_like(w)
     w_int = w_ext if cfg.int_episodic else jnp.ones_like(w)
-    v_loss_ext = 0.5 * _wmean(jnp.square(v_ext - ret_ext), w_ext)
-    v_loss_int = 0.5 * _wmean(jnp.square(v_int - ret_int), w_int) if use_int else jnp.zeros(())
+    v_loss_ext = 0.5 * _wmean(_value_error(v_ext, ret_ext, v_old_ext, cfg), w_ext)
+    v_loss_int = 0.5 * _wmean(_value_error(v_int, ret_int, v_old_int, cfg), w_int) if use_int else jnp.zeros(())
     loss = policy_loss + cfg.vf_coef * (v_loss_ext + v_loss_int) - cfg.ent_coef * entropy
     approx_kl = _wmean((ratio - 1.0) - log_ratio, w)
     clip_frac = _wmean((jnp.abs(ratio - 1.0) > cfg.clip_eps).astype(jnp.float32), w)
     return loss, LossAux(policy_loss, v_loss_ext, v_loss_int, entropy, approx_kl, clip_frac)
 
 
-def make_optimizer(lr: float, max_grad_norm: float) -> optax.GradientTransformation:
-    """Adam (eps 1e-5), after a global-norm clip when `max_grad_norm` > 0."""
+def _value_error(v: jax.Array, ret: jax.Array, v_old: jax.Array | None, cfg: PPOConfig) -> jax.Array:
+    """The squared error of a value head; with `cfg.clip_vloss`, the larger of the unclipped one and
+    that of the old value moved toward the new by at most `clip_eps`."""
+    err = jnp.square(v - ret)
+    if not cfg.clip_vloss:
+        return err
+    if v_old is None:
+        raise ValueError("clip_vloss needs the rollout's values (v_old_ext, v_old_int).")
+    clipped = v_old + jnp.clip(v - v_old, -cfg.clip_eps, cfg.clip_eps)
+    return jnp.maximum(err, jnp.square(clipped - ret))
+
+
+def lr_schedule(lr: float, updates_per_iteration: int, anneal_iterations: float) -> Callable[[jax.Array], jax.Array]:
+    """The learning rate at optimizer update `count`: `lr * (1 - i / anneal_iterations)` in iteration
+    i = count // updates_per_iteration (constant within an iteration, as CleanRL's `anneal_lr`), never
+    below 0."""
+
+    def schedule(count):
+        i = (count // updates_per_iteration).astype(jnp.float32)
+        return lr * jnp.maximum(0.0, 1.0 - i / anneal_iterations)
+
+    return schedule
+
+
+def make_optimizer(lr: float | Callable, max_grad_norm: float) -> optax.GradientTransformation:
+    """Adam (eps 1e-5) at a constant rate or a schedule (`lr_schedule`), after a global-norm clip
+    when `max_grad_norm` > 0."""
     adam = optax.adam(lr, eps=1e-5)
     return optax.chain(optax.clip_by_global_norm(max_grad_norm), adam) if max_grad_norm > 0 else adam
+
+
+def policy_optimizer(p: PPOConfig, frames_per_iteration: int) -> optax.GradientTransformation:
+    """The policy's optimizer of a run: constant rate, or annealed over `p.lr_anneal_frames` frames
+    (`frames_per_iteration`: one iteration's frames over all envs of a seed)."""
+    if p.lr_anneal_frames <= 0:
+        return make_optimizer(p.lr, p.max_grad_norm)
+    iterations = max(1, p.lr_anneal_frames // frames_per_iteration)  # CleanRL: total_timesteps // batch_size
+    schedule = lr_schedule(p.lr, p.num_epochs * p.num_minibatches, iterations)
+    return make_optimizer(schedule, p.max_grad_norm)
+
+
+def samples_batch(b: Batch) -> Batch:
+    """A [T, N] rollout as one step of T * N samples ([1, T * N]; sample t * N + n is env n's step t),
+    for minibatches drawn across time and envs (`ppo.minibatch` samples, feed-forward policies: the
+    carry is tiled, unused)."""
+    t, n = b.actions.shape[:2]
+
+    def flat(a):
+        return a.reshape((1, t * n) + a.shape[2:])
+
+    timed = {k: jax.tree.map(flat, v) for k, v in b._asdict().items() if k != "carry"}
+    return Batch(**timed, carry=jax.tree.map(lambda c: jnp.tile(c, (t,) + (1,) * (c.ndim - 1)), b.carry))
 
 
 def update(
@@ -150,18 +204,22 @@ def update(
     cfg: PPOConfig,
     use_int: bool,
 ) -> tuple[Any, Any, LossAux]:
-    """`cfg.num_epochs` epochs of `cfg.num_minibatches` minibatches of whole envs.
+    """`cfg.num_epochs` epochs of `cfg.num_minibatches` minibatches of whole envs, or of samples
+    drawn across time and envs (`cfg.minibatch` samples).
 
     `apply_fn(params, carry, obs [T, B, ...], first [T, B]) -> (carry, logits, v_ext, v_int)`.
     Returns the new params and optimizer state and the loss terms averaged over all minibatches.
     """
+    if cfg.minibatch == "samples":
+        batch = samples_batch(batch)
     num_envs = batch.actions.shape[1]
     mb = num_envs // cfg.num_minibatches
 
     def loss_fn(p, b: Batch):
         _, logits, v_ext, v_int = apply_fn(p, b.carry, b.obs, b.first)
         return loss_terms(
-            logits, v_ext, v_int, b.actions, b.logp, b.advantages, b.ret_ext, b.ret_int, b.valid, cfg, use_int
+            logits, v_ext, v_int, b.actions, b.logp, b.advantages, b.ret_ext, b.ret_int, b.valid, cfg, use_int,
+            b.v_ext, b.v_int,
         )
 
     grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
@@ -184,4 +242,5 @@ def update(
     return params, opt_state, jax.tree.map(jnp.mean, aux)
 
 
-__all__ = ["Batch", "LossAux", "advantages", "gae", "loss_terms", "make_optimizer", "update"]
+__all__ = ["Batch", "LossAux", "advantages", "gae", "loss_terms", "lr_schedule", "make_optimizer", "policy_optimizer",
+           "samples_batch", "update"]

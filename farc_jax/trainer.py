@@ -219,9 +219,9 @@ class Trainer:
         self.S, self.N, self.T = cfg.num_seeds, cfg.env.num_envs, cfg.rollout_len
         self.pool = envs.make_pool(cfg.env, self.S * self.N, cfg.seed)
         self.policy = nets.make_policy(cfg.ppo.policy, self.pool.num_actions, cfg.ppo.hidden)
-        self.policy_opt = ppo.make_optimizer(cfg.ppo.lr, cfg.ppo.max_grad_norm)
-        self.curiosity = curiosity.make(cfg, self.pool.obs_shape)
         self.frames_per_iter = self.T * self.N * cfg.env.frames_per_step
+        self.policy_opt = ppo.policy_optimizer(cfg.ppo, self.frames_per_iter)
+        self.curiosity = curiosity.make(cfg, self.pool.obs_shape)
         self.num_iterations = max(1, math.ceil(cfg.total_frames / self.frames_per_iter))
         self.num_calls = math.ceil(self.num_iterations / cfg.iters_per_call)
         self._init_norm = jax.jit(self._init_obs_norm)
@@ -394,7 +394,8 @@ class Trainer:
             adv, ret_ext, ret_int = ppo.advantages(p, traj, c["scored"].reward, last_v_ext[0], last_v_int[0], cur.intrinsic)
             batch = ppo.Batch(obs=nets.update_inputs(self.cfg.ppo.policy, traj.obs), first=traj.first,
                               actions=traj.action, logp=traj.logp, advantages=adv, ret_ext=ret_ext, ret_int=ret_int,
-                              valid=traj.valid, carry=c["start_carry"])
+                              valid=traj.valid, carry=c["start_carry"],
+                              **({"v_ext": traj.v_ext, "v_int": traj.v_int} if p.clip_vloss else {}))
             return {**c, "batch": batch}
 
         def ppo_epochs(c):

@@ -142,3 +142,80 @@ def test_update_on_first_layer_patches_equals_update_on_frames():
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
     # The update did move the params (the comparison is not between two untouched copies).
     assert max(float(jnp.abs(a - b).max()) for a, b in zip(jax.tree.leaves(outs[0]), jax.tree.leaves(params))) > 1e-4
+
+
+def test_annealed_rate_is_cleanrl_s_per_iteration_rule():
+    """`lr_anneal_frames`: the step Adam takes under a constant gradient is the rate itself, so the
+    steps of 5 iterations x 3 updates equal CleanRL's `frac * lr`, frac = 1 - (iteration - 1) / I,
+    with I = anneal frames // frames per iteration (here 40 // 10 = 4); past I the rate is 0."""
+    p = PPOConfig(lr=0.5, lr_anneal_frames=40, num_epochs=3, num_minibatches=1, max_grad_norm=0.0)
+    opt = ppo.policy_optimizer(p, frames_per_iteration=10)
+    x, state, steps = jnp.zeros(()), None, []
+    state = opt.init(x)
+    for _ in range(5 * 3):
+        upd, state = opt.update(jnp.ones(()), state, x)
+        steps.append(-float(upd))
+        x = optax.apply_updates(x, upd)
+    want = [0.5 * max(0.0, 1.0 - (it - 1) / 4) for it in range(1, 6) for _ in range(3)]
+    np.testing.assert_allclose(steps, want, rtol=1e-4, atol=1e-6)
+    # The default keeps the rate constant.
+    const = ppo.policy_optimizer(PPOConfig(lr=0.5, max_grad_norm=0.0), frames_per_iteration=10)
+    s = const.init(x)
+    for _ in range(12):
+        upd, s = const.update(jnp.ones(()), s, x)
+    assert -float(upd) == pytest.approx(0.5, rel=1e-4)
+
+
+def test_clipped_value_loss_is_cleanrl_s():
+    """`clip_vloss`: 0.5 * mean(max((v - R)^2, (v_old + clip(v - v_old, -eps, eps) - R)^2)), against a
+    NumPy transcription of CleanRL's; without the option the plain squared error."""
+    rng = np.random.default_rng(0)
+    n = 64
+    v, v_old, ret = (rng.normal(size=n).astype(np.float32) for _ in range(3))
+    eps = 0.1
+    ref = 0.5 * np.mean(np.maximum((v - ret) ** 2, (v_old + np.clip(v - v_old, -eps, eps) - ret) ** 2))
+    z, ones = jnp.zeros(n), jnp.ones(n, bool)
+    args = (jnp.zeros((n, 3)), jnp.asarray(v), jnp.asarray(v), jnp.zeros(n, jnp.int32), z, z, jnp.asarray(ret),
+            jnp.asarray(ret), ones)
+    _, clipped = ppo.loss_terms(*args, PPOConfig(clip_eps=eps, clip_vloss=True), True, jnp.asarray(v_old), jnp.asarray(v_old))
+    _, plain = ppo.loss_terms(*args, PPOConfig(clip_eps=eps), True)
+    assert float(clipped.value_loss_ext) == pytest.approx(ref, rel=1e-5)
+    assert float(clipped.value_loss_int) == pytest.approx(ref, rel=1e-5)
+    assert float(plain.value_loss_ext) == pytest.approx(0.5 * np.mean((v - ret) ** 2), rel=1e-5)
+    assert float(clipped.value_loss_ext) > float(plain.value_loss_ext)
+    with pytest.raises(ValueError, match="rollout's values"):
+        ppo.loss_terms(*args, PPOConfig(clip_vloss=True), True)
+
+
+def test_sample_minibatches_draw_across_time_and_envs():
+    """`minibatch` samples: the rollout becomes one step of T * N samples (sample t * N + n is env n's
+    step t, the carry tiled), and a minibatch then holds samples of many envs and steps, where an
+    envs minibatch holds whole envs."""
+    T, N = 6, 4
+    tn = jnp.arange(T * N).reshape(T, N)
+    b = ppo.Batch(obs=tn, first=tn, actions=tn, logp=tn, advantages=tn, ret_ext=tn, ret_int=tn, valid=tn,
+                  carry=jnp.arange(N)[:, None] * 10, v_ext=tn, v_int=None)
+    s = ppo.samples_batch(b)
+    assert s.obs.shape == (1, T * N) and np.array_equal(np.asarray(s.obs[0]), np.arange(T * N))
+    assert s.v_int is None and np.array_equal(np.asarray(s.carry[:, 0]), np.tile(np.arange(N) * 10, T))
+
+    seen = {}
+    for how in ("envs", "samples"):
+        cfg = PPOConfig(num_epochs=1, num_minibatches=2, minibatch=how, norm_adv=False)
+        got = []
+
+        def apply_fn(params, carry, obs, first):
+            got.append(obs)  # traced: the minibatch's shape, and its ids through a host callback below
+            jax.debug.callback(lambda o: seen.setdefault(how, []).append(np.asarray(o)), obs)
+            return carry, jnp.zeros(obs.shape + (2,)) + params["w"], jnp.zeros(obs.shape), jnp.zeros(obs.shape)
+
+        params = {"w": jnp.zeros(2)}
+        opt = optax.sgd(0.1)
+        ppo.update(params, opt.init(params), b._replace(v_ext=None), jax.random.PRNGKey(0), apply_fn, opt, cfg, True)
+        jax.effects_barrier()
+        assert got[0].shape == ((T, N // 2) if how == "envs" else (1, T * N // 2))
+    envs_ids = [np.unique(m % N) for m in seen["envs"]]
+    assert all(len(e) == N // 2 for e in envs_ids)  # whole envs: 2 envs, every step
+    sample_ids = np.concatenate([m.ravel() for m in seen["samples"]])
+    assert sorted(sample_ids.tolist()) == list(range(T * N))  # every sample once per epoch
+    assert all(len(np.unique(m % N)) == N and len(np.unique(m // N)) > 1 for m in seen["samples"])

@@ -1,0 +1,149 @@
+"""CleanRL's PyTorch PPO on an Atari game, seed by seed, for the learning comparison with farc
+(docs/learning.md).
+
+    git clone https://github.com/vwxyzjn/cleanrl /tmp/cleanrl
+    python3 -m venv /tmp/torch-venv
+    /tmp/torch-venv/bin/pip install torch==2.13.0 envpool==1.2.5 gymnasium==1.4.0 tyro tensorboard
+    python experiments/learning/cleanrl_learning.py --cleanrl /tmp/cleanrl/cleanrl/ppo_atari_envpool.py \\
+        --torch-python /tmp/torch-venv/bin/python --seeds 1 2 3 --steps 500000 --out results/learning/cleanrl_ppo
+
+CleanRL's script is read from the given path and adapted in memory to this repository's envpool and
+gymnasium (`ADAPTATIONS`: exact replacements, each with its reason; one that does not apply stops
+the run naming it); the adapted copy is written under `--out`, never into the repository. Each seed
+runs with CleanRL's defaults (Breakout-v5, 8 envs x 128 steps, lr 2.5e-4 annealed over its 10M-step
+run), on the CPU, and stops after `--steps` agent steps: the learning rate then falls as it does over
+the first `--steps` of the 10M-step run (farc's `cleanrl-ppo` preset anneals the same way). Per seed:
+
+* `returns_s<seed>.csv`: global_step, episodic_return (every finished game: all lives, unclipped,
+  CleanRL's `info["r"]` at `lives == 0`);
+* `iterations_s<seed>.csv`: per iteration global_step, SPS and the losses of the iteration's last
+  minibatch (CleanRL logs those): policy_loss, value_loss, entropy, approx_kl, clipfrac;
+* `log_s<seed>.txt`: its whole output.
+
+A seed whose `done_s<seed>.json` exists is skipped, so a cut session goes on where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import re
+import subprocess
+import time
+from pathlib import Path
+
+# (old text, new text, why): applied in order, each exactly once.
+ADAPTATIONS: list[tuple[str, str, str]] = [
+    ("import gym\n", "import gymnasium as gym\n",
+     "envpool 1.2.5 builds gymnasium pools only (env_type 'gym' is gone)"),
+    ('env_type="gym"', 'env_type="gymnasium"', "envpool 1.2.5's env_type for those pools is 'gymnasium'"),
+    ("observations = super().reset(**kwargs)", "observations, _ = super().reset(**kwargs)",
+     "gymnasium's reset returns (obs, info)"),
+    ("observations, rewards, dones, infos = super().step(action)",
+     "observations, rewards, terminated, truncated, infos = super().step(action)\n"
+     "        dones = terminated | truncated",
+     "gymnasium's step returns terminated and truncated apart (info['terminated'], which the "
+     "wrapper reads, is still there)"),
+    ("    envs.num_envs = args.num_envs\n    envs.single_action_space = envs.action_space\n"
+     "    envs.single_observation_space = envs.observation_space\n", "",
+     "envpool 1.2.5's pool has num_envs, single_action_space and single_observation_space as "
+     "read-only properties of its own"),
+    ('        self.num_envs = getattr(env, "num_envs", 1)\n',
+     '        self.num_envs = getattr(env, "num_envs", 1)\n'
+     "        self.single_action_space = env.single_action_space\n"
+     "        self.single_observation_space = env.single_observation_space\n",
+     "a gymnasium 1.x wrapper does not pass other attributes through, so the episode-statistics "
+     "wrapper copies the two spaces the script reads"),
+    ("    for iteration in range(1, args.num_iterations + 1):\n",
+     "    for iteration in range(1, args.num_iterations + 1):\n"
+     "        if global_step >= int(os.environ['FARC_STOP_STEPS']):\n"
+     "            break\n",
+     "the run stops after FARC_STOP_STEPS agent steps, its learning rate annealed as the full run's"),
+    ('        print("SPS:", int(global_step / (time.time() - start_time)))\n',
+     '        print("SPS:", int(global_step / (time.time() - start_time)))\n'
+     '        print(f"iteration_stats global_step={global_step} policy_loss={pg_loss.item()} '
+     'value_loss={v_loss.item()} entropy={entropy_loss.item()} approx_kl={approx_kl.item()} '
+     'clipfrac={np.mean(clipfracs)} lr={optimizer.param_groups[0][\'lr\']}", flush=True)\n',
+     "each iteration's losses printed as one line (CleanRL writes them to TensorBoard only)"),
+]
+
+RETURN = re.compile(r"^global_step=(\d+), episodic_return=\[?([-0-9.e]+)\]?", re.M)
+STATS = re.compile(r"^iteration_stats (.*)$", re.M)
+SPS = re.compile(r"^SPS: (\d+)", re.M)
+
+
+def adapt(source: str) -> str:
+    for old, new, why in ADAPTATIONS:
+        n = source.count(old)
+        if n != 1:
+            raise SystemExit(f"cleanrl_learning: the adaptation for '{why}' expects {old!r} once in CleanRL's "
+                             f"script, found it {n} times (another CleanRL version?).")
+        source = source.replace(old, new)
+    return source
+
+
+def parse(stdout: str) -> tuple[list[tuple[int, float]], list[dict]]:
+    """(returns as (global_step, return), per-iteration stats with the iteration's SPS)."""
+    returns = [(int(s), float(r)) for s, r in RETURN.findall(stdout)]
+    sps = [int(s) for s in SPS.findall(stdout)]
+    stats = []
+    for i, m in enumerate(STATS.findall(stdout)):
+        row = dict(kv.split("=", 1) for kv in m.split())
+        stats.append({"global_step": int(row.pop("global_step")), "sps": sps[i] if i < len(sps) else "",
+                      **{k: float(v) for k, v in row.items()}})
+    return returns, stats
+
+
+def run_seed(python: str, script: Path, seed: int, steps: int, out: Path, extra: list[str]) -> dict:
+    cmd = [python, str(script), "--seed", str(seed), "--no-cuda", *extra]
+    env = {**os.environ, "FARC_STOP_STEPS": str(steps)}
+    load0, t0 = os.getloadavg()[0], time.time()
+    with open(out / f"log_s{seed}.txt", "w") as log:
+        p = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=out)
+        log.write(p.stdout)
+    if p.returncode != 0:
+        raise SystemExit(f"cleanrl_learning: seed {seed} exited {p.returncode}; its output is in {out / f'log_s{seed}.txt'}.")
+    returns, stats = parse(p.stdout)
+    with open(out / f"returns_s{seed}.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["global_step", "episodic_return"])
+        w.writerows(returns)
+    with open(out / f"iterations_s{seed}.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(stats[0]) if stats else ["global_step"])
+        w.writeheader()
+        w.writerows(stats)
+    done = {"seed": seed, "steps": steps, "command": " ".join(cmd), "FARC_STOP_STEPS": steps,
+            "wall_s": time.time() - t0, "load_before": load0, "load_after": os.getloadavg()[0],
+            "episodes": len(returns), "iterations": len(stats)}
+    (out / f"done_s{seed}.json").write_text(json.dumps(done, indent=2) + "\n")
+    return done
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--cleanrl", type=Path, required=True, help="CleanRL's cleanrl/ppo_atari_envpool.py")
+    ap.add_argument("--torch-python", required=True, help="a Python with torch, envpool, gymnasium, tyro, tensorboard")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    ap.add_argument("--steps", type=int, default=500_000, help="agent steps per seed (of CleanRL's 10M-step run)")
+    ap.add_argument("--out", type=Path, default=Path("results/learning/cleanrl_ppo"))
+    ap.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more arguments for CleanRL's script")
+    a = ap.parse_args()
+    if not a.cleanrl.is_file():
+        raise SystemExit(f"cleanrl_learning: {a.cleanrl} is not a file (clone CleanRL and give its script).")
+    a.out.mkdir(parents=True, exist_ok=True)
+    script = a.out / f"{a.cleanrl.stem}_adapted.py"
+    script.write_text(adapt(a.cleanrl.read_text()))
+    (a.out / "adaptations.md").write_text("".join(f"- {why}\n" for _, _, why in ADAPTATIONS))
+    for seed in a.seeds:
+        if (a.out / f"done_s{seed}.json").exists():
+            print(f"seed {seed}: done already", flush=True)
+            continue
+        print(f"seed {seed}: running (load {os.getloadavg()[0]:.2f})", flush=True)
+        d = run_seed(a.torch_python, script.resolve(), seed, a.steps, a.out, a.extra)
+        print(f"seed {seed}: {d['episodes']} episodes, {d['iterations']} iterations in {d['wall_s']:.0f} s", flush=True)
+
+
+if __name__ == "__main__":
+    main()
