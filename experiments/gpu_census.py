@@ -21,7 +21,7 @@ from farc_jax import gpu_program
 from farc_jax.config import METHODS, ConfigError, ToyConfig, preset, replace
 from farc_jax.far import DECISION_SCOPE
 
-PRESETS = ("test", "small", "paper", "rnd", "minigrid", "minigrid-paper", "minigrid-test", "minigrid+envpool")
+PRESETS = ("test", "small", "paper", "rnd", "cleanrl-ppo", "minigrid", "minigrid-paper", "minigrid-test", "minigrid+envpool")
 """`minigrid+envpool`: the minigrid preset on envpool's MiniGrid (`env.minigrid_backend envpool`)."""
 
 

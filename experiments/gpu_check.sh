@@ -20,7 +20,12 @@
 #     bash experiments/gpu_check.sh [OUT_DIR]
 # FARC_GPU_CHECK_STEPS="devices bench_small" runs only those steps (the summary always runs);
 # FARC_GPU_CHECK_TESTS replaces the test step's pytest arguments; FARC_GPU_CHECK_FAIL="devices" makes
-# that step fail on purpose (exit 3), to see the check go on past a failed step. The CPU reference
+# that step fail on purpose (exit 3), to see the check go on past a failed step;
+# FARC_GPU_CHECK_SIZE=tiny runs every step at a test-only size (TINY below: each farc command's own
+# arguments, then these, the last of a repeated option winning), as tests/test_gpu_check.py does on
+# the CPU, so that a step that fails there fails the suite and not the first device;
+# FARC_GPU_CHECK_WHEELS (default .whl) and FARC_GPU_CHECK_SITE (default /tmp/farc_site) are where the
+# install step reads the wheels and puts what it installs. The CPU reference
 # (docs/gpu_check/cpu_reference/) is this script on the 2-core CPU box:
 #   FARC_GPU_CHECK_STEPS="devices bench_small multiroom" FARC_GPU_CHECK_LIMIT_FACTOR=8 \
 #   FARC_GPU_CHECK_BUDGET_S=3600 FARC_PYTHON=.venv/bin/python bash experiments/gpu_check.sh /tmp/cpu_reference
@@ -36,6 +41,21 @@ BUDGET_S="${FARC_GPU_CHECK_BUDGET_S:-510}"
 FACTOR="${FARC_GPU_CHECK_LIMIT_FACTOR:-1}"  # every step's limit times this (the CPU reference run: 8)
 STEPS="${FARC_GPU_CHECK_STEPS:-install devices train_paper bench_small bench_paper multiroom tests}"
 PY="${FARC_PYTHON:-python3}"
+WHEELS="${FARC_GPU_CHECK_WHEELS:-.whl}"
+SITE_DIR="${FARC_GPU_CHECK_SITE:-/tmp/farc_site}"
+declare -A TINY=()
+if [[ "${FARC_GPU_CHECK_SIZE:-full}" == tiny ]]; then
+    NETS="--env.num-envs 4 --rollout-len 8 --ppo.hidden 16 --ppo.num-minibatches 2 --ppo.num-epochs 1 --rnd.channels 4 8 8 --rnd.width 16 --rnd.init-norm-rollouts 1 --far.capacity 8"
+    BENCH="--num-envs 4 --rollout-len 8 --capacity 8 --rounds 1 --iterations 1 --env-steps 8 --ltm-capacities 8 --ltm-envs 4"
+    TINY[train_paper]="$NETS --total-frames 256"                           # 2 iterations of 4 envs x 8 steps
+    TINY[bench_small]="$BENCH --methods ppo far --phase-methods far"
+    TINY[bench_paper]="$BENCH --methods ppo --phase-methods --ltm-capacities"  # no phase split, no LTM sweep
+    TINY[multiroom]="$NETS --env.num-levels 16 --iters-per-call 1 --total-frames 128"  # 4 calls of 32 steps
+    : "${FARC_GPU_CHECK_TESTS:=tests/test_gpu_program.py -k seen_as}"
+elif [[ "${FARC_GPU_CHECK_SIZE:-full}" != full ]]; then
+    echo "gpu check: FARC_GPU_CHECK_SIZE must be full or tiny, got ${FARC_GPU_CHECK_SIZE}" >&2
+    exit 2
+fi
 mkdir -p "$OUT_DIR"
 : > "$OUT_DIR/steps.tsv"
 START=$(date +%s)
@@ -54,6 +74,10 @@ step() {  # step NAME LIMIT_S COMMAND...: run it (if chosen) under min(LIMIT_S, 
     fi
     echo "== $name (limit ${limit} s)"
     t0=$(date +%s)
+    if [[ -n "${TINY[$name]:-}" ]]; then
+        # shellcheck disable=SC2206
+        set -- "$@" ${TINY[$name]}
+    fi
     if [[ " ${FARC_GPU_CHECK_FAIL:-} " == *" $name "* ]]; then
         set -- sh -c 'echo "planted failure (FARC_GPU_CHECK_FAIL)"; exit 3'
     fi
@@ -64,10 +88,10 @@ step() {  # step NAME LIMIT_S COMMAND...: run it (if chosen) under min(LIMIT_S, 
     echo "== $name: exit $rc ($(( $(date +%s) - t0 )) s)"
 }
 
-if [[ -d .whl ]]; then
+if [[ -d "$WHEELS" ]]; then
     step install 90 "$PY" -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
-        --target /tmp/farc_site .whl/*.whl
-    export PYTHONPATH="/tmp/farc_site:$PWD${PYTHONPATH:+:$PYTHONPATH}"
+        --target "$SITE_DIR" "$WHEELS"/*.whl
+    export PYTHONPATH="$SITE_DIR:$PWD${PYTHONPATH:+:$PYTHONPATH}"
 else
     export PYTHONPATH="$PWD${PYTHONPATH:+:$PYTHONPATH}"
 fi

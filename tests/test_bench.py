@@ -45,3 +45,14 @@ def test_roofline_and_report(tmp_path):
     assert "| rnd/ppo | **1.250** | 1.200-1.300 |" in text
     assert "| rnd | 512.0 | 0.500 | 2.00 (1.90-2.50) |" in text and "| 100.0 | 50.0 | 25% |" in text
     assert "| rnd | ppo epochs | 1.500 | 75% | 90.00 | 60.0 |" in text
+
+
+def test_a_worker_s_death_is_told_by_its_own_error_or_its_signal():
+    """A worker that raised is quoted (its traceback's last line), one killed by a signal is named;
+    only SIGKILL, the out-of-memory killer's signal, mentions memory."""
+    tb = 'Traceback (most recent call last):\n  File "x.py", line 1\nImportError: attempted relative import\n'
+    assert bench.error_message("rnd", tb) == ("bench: the rnd worker failed: ImportError: attempted relative import "
+                                              "(its traceback is printed above).")
+    assert "SIGKILL" in bench.death_message("far", -9) and "out-of-memory" in bench.death_message("far", -9)
+    assert bench.death_message("far", -11) == "bench: the far worker was killed by SIGSEGV."
+    assert "memory" not in bench.death_message("ppo", 1) and "code 1" in bench.death_message("ppo", 1)

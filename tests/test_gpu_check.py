@@ -181,3 +181,51 @@ def test_the_check_goes_on_past_a_failed_step_and_writes_its_summary(tmp_path):
     assert s["device"] is None and s["tests"].startswith("1 passed")
     md = (tmp_path / "check" / "summary.md").read_text()
     assert md.startswith("# GPU check: 1 of 2 steps ok") and "| devices | failed | 3 |" in md
+
+
+def _tiny_wheel(dest: Path) -> Path:
+    """A valid pure-Python wheel of one module (what the install step installs in the tiny check)."""
+    dist = "farc_check_probe-0.1.dist-info"
+    files = {"farc_check_probe.py": b"OK = True\n",
+             f"{dist}/METADATA": b"Metadata-Version: 2.1\nName: farc-check-probe\nVersion: 0.1\n",
+             f"{dist}/WHEEL": b"Wheel-Version: 1.0\nGenerator: farc tests\nRoot-Is-Purelib: true\nTag: py3-none-any\n"}
+    dest.mkdir(parents=True)
+    path = dest / "farc_check_probe-0.1-py3-none-any.whl"
+    with zipfile.ZipFile(path, "w") as z:
+        record = []
+        for n, d in files.items():
+            z.writestr(n, d)
+            digest = base64.urlsafe_b64encode(hashlib.sha256(d).digest()).rstrip(b"=").decode()
+            record.append(f"{n},sha256={digest},{len(d)}\n")
+        z.writestr(f"{dist}/RECORD", "".join(record) + f"{dist}/RECORD,,\n")
+    return path
+
+
+@pytest.mark.slow
+def test_every_step_of_the_check_runs_on_the_cpu_at_a_tiny_size(tmp_path):
+    """The whole GPU check, every step (install of a wheel, devices, train_paper, bench_small with
+    its ppo and far worker processes, bench_paper, multiroom, a test step, the summary), at the
+    script's test-only size (FARC_GPU_CHECK_SIZE=tiny) on this CPU: each exits 0 and the summary
+    says so and holds each step's figures. A step that breaks here (a bench worker that cannot import
+    the trainer, say) fails the suite, not the first lent device."""
+    env = {**os.environ, "FARC_PYTHON": sys.executable, "FARC_GPU_CHECK_SIZE": "tiny",
+           "FARC_GPU_CHECK_WHEELS": str(tmp_path / "wheels"), "FARC_GPU_CHECK_SITE": str(tmp_path / "site"),
+           "FARC_GPU_CHECK_LIMIT_FACTOR": "4", "FARC_GPU_CHECK_BUDGET_S": "2400"}
+    _tiny_wheel(tmp_path / "wheels")
+    out = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "check")], cwd=ROOT, env=env, capture_output=True,
+                         text=True, timeout=1500)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-2000:]
+    s = json.loads((tmp_path / "check" / "summary.json").read_text())
+    logs = {r["step"]: (tmp_path / "check" / f"{r['step']}.log") for r in s["steps"]}
+    bad = {r["step"]: logs[r["step"]].read_text()[-1500:] for r in s["steps"] if r["status"] != "ok"}
+    assert not bad, bad
+    assert [r["step"] for r in s["steps"]] == ["install", "devices", "train_paper", "bench_small", "bench_paper",
+                                                "multiroom", "tests"]
+    assert (tmp_path / "site" / "farc_check_probe.py").exists()
+    for name, methods in (("bench_small", {"ppo", "far"}), ("bench_paper", {"ppo"})):
+        res = json.loads((tmp_path / "check" / name / "bench.json").read_text())
+        assert set(res["trainer"]["methods"]) == methods and res["config"]["num_envs"] == 4
+        assert all(m["steps_per_s"] > 0 for m in res["trainer"]["methods"].values())
+    for run in ("paper_far", "minigrid_rnd"):
+        assert (tmp_path / "check" / "train" / run / "done.json").exists(), run
+    assert (tmp_path / "check" / "summary.md").read_text().startswith("# GPU check: 7 of 7 steps ok")

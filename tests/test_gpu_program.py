@@ -28,7 +28,16 @@ CASES = {
     "test": {}, "small": {}, "paper": {}, "rnd": {},
     "minigrid": {"num_levels": 16}, "minigrid-paper": {"num_levels": 16}, "minigrid-test": {"num_levels": 16},
     "minigrid-envpool": {"minigrid_backend": "envpool"},
+    "cleanrl-ppo": {},
 }
+CASE_METHODS = {"cleanrl-ppo": ("ppo",)}
+"""A preset made for one method lowers with that one (its PPO options are what it adds)."""
+
+
+def test_every_preset_is_a_case():
+    from farc_jax.config import PRESETS
+
+    assert set(PRESETS) <= set(CASES)
 
 
 def case_config(name: str, method: str):
@@ -71,7 +80,7 @@ def lowered_census(cfg):
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_every_preset_s_train_call_lowers_to_a_gpu_program(name):
-    for method in METHODS:
+    for method in CASE_METHODS.get(name, METHODS):
         cfg = case_config(name, method)
         c, kind = lowered_census(cfg)
         where = f"{name} {method}"

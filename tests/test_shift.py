@@ -187,6 +187,114 @@ def test_the_summary_carries_the_frontier_and_its_regain(shift_out, tmp_path):
     assert (tmp_path / "shift.png").stat().st_size > 10_000
 
 
+def _two_seed_runs():
+    """Hand-made `collect` output: an rnd and a far run of two packed seeds (A1 B1 A2, 4 lines of 10
+    steps each), their metric lines interleaved by step as a packed run logs them, every field
+    different between the seeds. Forgetting, reward on return and regain are set by hand."""
+    phases = [shift.Phase(n, lb, 4 * i, 4 * i + 4, 10, 1) for i, (n, lb) in enumerate([("A", "A1"), ("B", "B1"), ("A", "A2")])]
+    hand = {0: {"ret": [1, 2, 3, 4, 0.5, 1, 1, 1, 1, 3, 5, 6], "err": (2.0, 3.0), "rew": (1.0, 2.0)},
+            1: {"ret": [1, 2, 3, 5, 1.5, 1, 1, 2, 5, 6, 6, 7], "err": (1.0, 4.0), "rew": (2.0, 1.0)}}
+    runs = {}
+    for j, method in enumerate(("rnd", "far")):
+        rngs = {sd: np.random.default_rng(100 * j + sd) for sd in (0, 1)}
+        metrics = []
+        for i in range(12):
+            st = 10 * (i + 1)
+            for sd in (0, 1):
+                g, h = rngs[sd], hand[sd]
+                r = {"seed": sd, "step": st, "phase": phases[i // 4].label, "episodic_return": h["ret"][i],
+                     "intrinsic_reward": float(g.uniform(0.5, 2)), "rooms_reached": float(g.uniform(1, 4)),
+                     "cells_visited": 1.0 if (sd, i) == (0, 8) else float(g.uniform(4, 20))}
+                if st >= 40:
+                    r |= {"probe_A1_error": {40: h["err"][0], 80: h["err"][1]}.get(st, float(g.uniform(1, 5))),
+                          "probe_A1_reward": {40: h["rew"][0], 80: h["rew"][1]}.get(st, float(g.uniform(1, 5)))}
+                if method == "far":
+                    r |= {k: int(g.integers(0, 5)) + 10 * sd for k in ("fragmentations", "recalls", "joins",
+                                                                     "frag_tested", "frag_fired", "frag_cos_blocked")}
+                    r |= {"n_modules": int(g.integers(1, 5)) + 5 * sd, "frag_stat_max": float(g.uniform(0, 10)),
+                          "probe_route_purity": float(g.uniform()), "probe_route_nmi": float(g.uniform())}
+                    for lb in ("A1", "B1") if st >= 80 else ("A1",) if st >= 40 else ():
+                        r |= {f"probe_{lb}_{k}": float(g.uniform(0.1, 1)) for k in (
+                            "error_saved", "active_saved", "route_saved", "route_key", "key_drift")}
+                        r[f"probe_{lb}_routes"] = shift.route_shares(g.integers(0, 4, size=8))
+                metrics.append(r)
+        runs[method] = {"run_dir": f"/runs/{method}", "method": method, "rho": 10.0 if method == "far" else None,
+                        "finished": True, "wall_s": 12.0, "phases": phases, "metrics": metrics}
+    return runs, phases
+
+
+def test_a_packed_runs_summary_gives_each_seed_its_own_numbers(tmp_path):
+    """Two packed seeds with different curves: every per-seed number of `summarize` (its per-seed rows
+    and each configuration's `_per_seed` lists), of summary.csv and of summary.md's per-seed columns
+    is the one of that seed's own lines, never another seed's."""
+    runs, phases = _two_seed_runs()
+    rows, per_seed = shift_bench.summarize(runs, window=20, reps=100)
+    want = {(m, sd): {"label": m, "method": m, "rho": runs[m]["rho"], "seed": sd, **shift_bench.seed_summary(
+        [r for r in runs[m]["metrics"] if r["seed"] == sd], phases, m, 20)} for m in runs for sd in (0, 1)}
+    # By hand: forgetting err(80) / err(40), reward on return rew(80) / rew(40), regain (3-line mean
+    # of A2 reaching A1's last line 4 / 5: steps 120 / 90, i.e. 40 / 10 into A2).
+    for m in runs:
+        assert [(want[m, sd]["forgetting"], want[m, sd]["reward_on_return"], want[m, sd]["regain_steps"],
+                 want[m, sd]["return_A1"]) for sd in (0, 1)] == [(1.5, 2.0, 40.0, 2.5), (4.0, 0.5, 10.0, 2.75)]
+    assert len(want["far", 0]) == 69  # every per-seed column; each differs between the seeds:
+    same = lambda a, b: a == b or (isinstance(a, float) and isinstance(b, float) and np.isnan(a) and np.isnan(b))  # noqa: E731
+    for m in runs:
+        assert [k for k in want[m, 0] if k not in ("label", "method", "rho", "seed")
+                and same(want[m, 0][k], want[m, 1][k])] == []
+
+    def check(got, exp, where):
+        assert same(got, exp), f"{where}: {got!r}, but that seed's own lines give {exp!r}"
+
+    assert {(s["method"], s["seed"]) for s in per_seed} == set(want) and len(per_seed) == 4
+    for s in per_seed:
+        assert s.keys() == want[s["method"], s["seed"]].keys()
+        for k, v in s.items():
+            check(v, want[s["method"], s["seed"]][k], f"per-seed row {s['method']} seed {s['seed']}, {k}")
+    per_seed_lists = 0
+    for row in rows:
+        assert row["seed_ids"] == [0, 1] and row["seeds"] == 2
+        for k in (k for k in row if k.endswith("_per_seed")):
+            per_seed_lists += 1
+            for sd, v in zip(row["seed_ids"], row[k], strict=True):
+                check(v, want[row["method"], sd].get(k[:-len("_per_seed")]), f"{row['label']} {k}[seed {sd}]")
+    assert per_seed_lists == 89  # rnd: 24 (the IQM stats), far: 65 (those and FAR's, its routing's)
+    assert rows[0]["forgetting"] == pytest.approx(2.75) and rows[0]["regain_steps"] == pytest.approx(25.0)  # 2 seeds: the mean
+    md = shift_bench.write_summary(tmp_path, rows, per_seed, "t").read_text().splitlines()
+    with open(tmp_path / "summary.csv") as f:
+        table = list(csv.DictReader(f))
+    assert len(table) == 4
+    for r in table:
+        exp = want[r["method"], int(r["seed"])]
+        for k, v in r.items():
+            check(v, "" if exp.get(k) is None else str(exp[k]), f"summary.csv {r['method']} seed {r['seed']}, {k}")
+    # summary.md's per-seed columns, each cell the two seeds' own values in seed order.
+    S = lambda m, k, d=3: shift_bench._seeds([want[m, sd].get(k) for sd in (0, 1)], d)  # noqa: E731
+    for m in runs:
+        main = next(ln for ln in md if ln.startswith(f"| {m} | 2 | "))
+        for cell in (f" | {S(m, 'forgetting', 2)} | ", f" | {S(m, 'reward_on_return', 2)} | ",
+                     f" | {S(m, 'regain_steps', 0)} | ", *(f" ({S(m, 'return_' + p.label)}) | " for p in phases),
+                     f" ({S(m, 'final_return_A1')}) | "):
+            assert cell in main, f"summary.md, {m}'s row lacks the per-seed cell {cell!r}: {main}"
+        frontier = [ln for ln in md[md.index(next(h for h in md if h.startswith("| run | rooms "))):]
+                    if ln.startswith(f"| {m} | ")]
+        assert len(frontier) == 1 and all(f" | {S(m, k + '_regain_steps', 0)} |" in frontier[0]
+                                          for k in shift_bench.FRONTIER), frontier
+    trio = lambda k, d=2: " / ".join(S("far", f"{k}_{w}", d) for w in ("end_between", "early", "end"))  # noqa: E731
+    lines = ["| far | " + " | ".join(S("far", f"frags_after_{lb}", 0) for lb in ("B1", "A2"))
+             + f" | {S('far', 'recalls_early', 0)} | {S('far', 'recalls_return', 0)} | {S('far', 'forgetting_saved', 2)} | "
+             + " / ".join(S("far", k, 2) for k in ("active_saved_end_between", "active_saved_early", "active_saved_end"))
+             + f" | {S('far', 'modules_end', 0)} |",
+             *(f"| far | {lb} | {S('far', f'tested_after_{lb}', 0)} | {S('far', f'fired_after_{lb}', 0)} | "
+               f"{S('far', f'cos_blocked_after_{lb}', 0)} | {S('far', f'stat_max_after_{lb}', 1)} | "
+               f"{S('far', f'frags_after_{lb}', 0)} |" for lb in ("B1", "A2")),
+             f"| far | {trio('route_acc')} | {trio('route_key')} | {trio('purity')} | {trio('nmi')} | "
+             f"{trio('key_drift', 3)} | {S('far', 'joins_after_B1', 0)} | {S('far', 'joins_after_A2', 0)} | "
+             f"{S('far', 'joins', 0)} |",
+             *(f"| far | {sd} | {want['far', sd]['routes_A1_early']} | {want['far', sd]['routes_B1_early']} |" for sd in (0, 1))]
+    for ln in lines:
+        assert ln in md, f"summary.md lacks the per-seed line {ln!r}"
+
+
 def test_frontier_regain_by_hand():
     phase = shift.Phase("A", "A2", start_call=10, end_call=20, steps_per_call=10, frames_per_step=1)  # steps 100-200
     rows = [{"step": 100, "rooms_reached": 9.0}] + [{"step": 100 + 10 * i, "rooms_reached": v}

@@ -643,13 +643,17 @@ def _run_calls(cfg, calls):
     return tr, state, out
 
 
-def test_init_resets_the_pool_only_after_the_warmup_steps_have_run():
+def test_init_resets_the_pool_only_after_the_warmup_steps_have_run(monkeypatch):
     """`init` steps envpool's envs for the observation statistics in a jitted program that JAX
     dispatches without waiting, then resets the pool on the host. The reset must wait for that
     program: a reset in the middle of its steps changes the statistics and the first observations.
-    Two inits of one config, the second of programs the compilation cache already holds (so nothing
-    is left to compile between dispatch and reset), give the state of an init whose reset waits for
-    the warm-up's program. It failed on both of two runs before `init` waited."""
+    Whether an unwaited reset lands in the middle depends on timing (with warm caches it did 2 runs
+    in 3, a check of the resulting state alone caught it no more often), so the order is checked
+    directly: recorders on the warm-up program, `trainer.wait_for_envs` and the pool's reset must
+    see the warm-up dispatched, then a wait on the handle it returned, then the reset, with that
+    handle ready when the reset runs. (A host callback cannot hold the program back instead: XLA's
+    CPU client runs a program with host callbacks inline, not asynchronously.) The init's state
+    must also equal that of an init composed from its pieces with an explicit wait."""
     cfg = replace(_cfg("rnd"), num_seeds=2)
     ref = trainer.make_train(cfg)
     handle, env = ref.pool.reset()
@@ -659,13 +663,40 @@ def test_init_resets_the_pool_only_after_the_warmup_steps_have_run():
     _, env0 = ref.pool.reset()
     want = (np.asarray(rms.mean), np.asarray(rms.var), np.asarray(env0.obs))
     ref.close()
-    for _ in range(2):
-        tr = trainer.make_train(cfg)
+
+    tr = trainer.make_train(cfg)
+    events, warm = [], []
+    init_norm, real_wait, real_reset = tr._init_norm, trainer.wait_for_envs, tr.pool.reset
+
+    def record_warmup(*args):
+        out = init_norm(*args)
+        warm.append(out[0])
+        events.append("warm-up dispatched")
+        return out
+
+    def record_wait(h):
+        events.append("wait on the warm-up's handle" if warm and h is warm[-1] else "wait on another handle")
+        real_wait(h)
+
+    def record_reset():
+        if warm:
+            events.append("reset, warm-up done" if all(x.is_ready() for x in jax.tree.leaves(warm[-1]))
+                          else "reset, warm-up still running")
+        else:
+            events.append("reset")
+        return real_reset()
+
+    monkeypatch.setattr(tr, "_init_norm", record_warmup)
+    monkeypatch.setattr(tr.pool, "reset", record_reset)
+    monkeypatch.setattr(trainer, "wait_for_envs", record_wait)
+    try:
         state = tr.init()
         got = (np.asarray(state.agent.obs_rms.mean), np.asarray(state.agent.obs_rms.var), np.asarray(state.env.obs))
+    finally:
         tr.close()
-        for a, b in zip(got, want):
-            np.testing.assert_array_equal(a, b)
+    assert events == ["reset", "warm-up dispatched", "wait on the warm-up's handle", "reset, warm-up done"], events
+    for a, b in zip(got, want):
+        np.testing.assert_array_equal(a, b)
 
 
 def test_packed_seeds_equal_separate_single_seed_runs():
