@@ -18,7 +18,8 @@ from pathlib import Path
 import jax
 
 from farc_jax import gpu_program
-from farc_jax.config import METHODS, ConfigError, ToyConfig, preset, replace
+from farc_jax.config import METHODS, ConfigError, ToyConfig, replace
+from farc_jax.presets import preset
 from farc_jax.far import DECISION_SCOPE
 
 PRESETS = ("test", "small", "paper", "rnd", "cleanrl-ppo", "minigrid", "minigrid-paper", "minigrid-test", "minigrid+envpool")

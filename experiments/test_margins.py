@@ -16,7 +16,8 @@ import argparse
 import numpy as np
 
 from farc_jax import trainer
-from farc_jax.config import preset, replace
+from farc_jax.config import replace
+from farc_jax.presets import preset
 
 
 def collected(method: str, steps: int, seed: int, seeds: int = 5) -> list[tuple[int, np.ndarray]]:

@@ -34,7 +34,8 @@ from pathlib import Path
 
 import farc_jax
 from farc_jax import config, run
-from farc_jax.config import preset, replace
+from farc_jax.config import replace
+from farc_jax.presets import preset
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from test_layout import imported_modules, modules  # noqa: E402 - the layout rules' reading of the imports

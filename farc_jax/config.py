@@ -1,8 +1,8 @@
 """Every knob of farc_jax, as frozen dataclasses.
 
-Each field has a one-line docstring under it, so `farc ... --help` documents the run. Named presets
-(`PRESETS`) give whole configurations; `validate()` rejects impossible values with one clear sentence
-before anything is compiled.
+Each field has a one-line docstring under it, so `farc ... --help` documents the run; the named
+whole configurations are in `presets.py`. `validate()` rejects impossible values with one clear
+sentence before anything is compiled.
 """
 
 from __future__ import annotations
@@ -86,11 +86,13 @@ class ToyConfig:
 
 @dataclass(frozen=True)
 class EnvConfig:
-    suite: Literal["atari", "minigrid"] = "atari"
-    """Env suite: Atari (envpool `<game>-v5`) or MiniGrid (envpool id in `game`, e.g. MiniGrid-MultiRoom-N6-v0)."""
+    suite: Literal["atari", "minigrid", "minatar"] = "atari"
+    """Env suite: Atari (envpool `<game>-v5`), MiniGrid (envpool id in `game`, e.g. MiniGrid-MultiRoom-N6-v0)
+    or MinAtar (gymnax's JAX games, id in `game`, e.g. Breakout-MinAtar; envs/minatar.py)."""
     game: str = "Riverraid"
-    """Atari game name as in shared/reference/atari_scores.csv (envpool id `<game>-v5`), or the MiniGrid
-    envpool id when suite is minigrid."""
+    """Atari game name as in shared/reference/atari_scores.csv (envpool id `<game>-v5`), the MiniGrid
+    envpool id when suite is minigrid, or the gymnax id (Asterix-MinAtar, Breakout-MinAtar,
+    Freeway-MinAtar, SpaceInvaders-MinAtar) when suite is minatar."""
     num_envs: int = 8
     """Parallel environments per seed."""
     minigrid_backend: Literal["jax", "envpool"] = "jax"
@@ -110,7 +112,12 @@ class EnvConfig:
     levels and dynamics are MultiRoom's, every floor cell of the view looks different (`farc shift`)."""
     full_action_space: bool = False
     """Atari: all 18 actions in every game (envpool's full_action_space), so that games can share one
-    policy head (`farc shift` alternates games)."""
+    policy head (`farc shift` alternates games); MinAtar: all 6 of MinAtar's actions (gymnax's
+    use_minimal_action_set False)."""
+    minatar_channels: int = 0
+    """MinAtar: channels of the observation [10, 10, C]; 0 = the game's own (Asterix 4, Breakout 4,
+    Freeway 7, SpaceInvaders 6); more pads the game's channels with zero channels, so that two games
+    share one observation shape; fewer than the game's is refused."""
     episodic_life: bool = True
     """End an episode for the agent at every life loss (the score keeps counting)."""
     reward_clip: bool = True
@@ -121,17 +128,19 @@ class EnvConfig:
     fire_reset: bool = True
     """Atari: press FIRE after the no-ops at reset in games that have it (envpool's default)."""
     sticky_actions: float = 0.0
-    """Probability of repeating the previous action (0.25 in the RND paper)."""
+    """Probability of repeating the previous action (0.25 in the RND paper); Atari only (gymnax's
+    MinAtar has none)."""
     max_episode_steps: int = 4500
-    """Agent steps (after frame skip) before an episode is truncated."""
+    """Agent steps (after frame skip) before an episode is truncated (Atari; MinAtar keeps gymnax's
+    max_steps_in_episode: 1000, Freeway 2500)."""
     frame_skip: int = 4
-    """Emulator frames per agent step (Atari; MiniGrid has none: one frame per step)."""
+    """Emulator frames per agent step (Atari; MiniGrid and MinAtar have none: one frame per step)."""
     stack: int = 4
     """Number of stacked 84x84 gray frames the policy sees."""
 
     @property
     def frames_per_step(self) -> int:
-        """Frames one agent step counts for `total_frames` (MiniGrid: 1)."""
+        """Frames one agent step counts for `total_frames` (MiniGrid and MinAtar: 1)."""
         return self.frame_skip if self.suite == "atari" else 1
 
 
@@ -168,11 +177,12 @@ class PPOConfig:
     """PPO ratio clip."""
     norm_adv: bool = True
     """Normalize the combined advantage over each minibatch."""
-    policy: Literal["cnn", "lstm", "grid", "grid-lstm"] = "lstm"
+    policy: Literal["cnn", "lstm", "grid", "grid-lstm", "minatar", "minatar-mlp"] = "lstm"
     """Policy network: Nature CNN or the paper's conv + LSTM policy (Atari); on MiniGrid's one-hot
-    7x7x3 view an MLP (`grid`) or conv + LSTM (`grid-lstm`)."""
+    7x7x3 view an MLP (`grid`) or conv + LSTM (`grid-lstm`); on MinAtar's 10x10xC view the MinAtar
+    paper's conv 16 3x3 + dense (`minatar`) or PureJaxRL's actor-critic MLP (`minatar-mlp`)."""
     hidden: int = 512
-    """Width of the policy's dense layer and LSTM."""
+    """Width of the policy's dense layer and LSTM (`minatar-mlp`: of each of its hidden layers)."""
     lr_anneal_frames: int = 0
     """Anneal the learning rate linearly to 0 over this many frames, as CleanRL's `anneal_lr` does over
     its whole run: constant within an iteration, `lr * (1 - i / I)` in iteration i of I. A run cut
@@ -185,7 +195,7 @@ class PPOConfig:
     minibatch: Literal["envs", "samples"] = "envs"
     """What a minibatch is made of: whole envs (each env's rollout replayed from its stored initial
     state: the only choice for a recurrent policy; the default), or samples drawn across time and
-    envs (CleanRL's; feed-forward policies `cnn` and `grid` only)."""
+    envs (CleanRL's; feed-forward policies `cnn`, `grid`, `minatar` and `minatar-mlp` only)."""
 
 
 @dataclass(frozen=True)
@@ -198,7 +208,7 @@ class RNDConfig:
     """Rollouts of random actions (each `rollout_len` steps per env) whose frames initialize the
     observation statistics before training: RND's 50 (50 x 128 steps per env); 0 = none."""
     channels: tuple[int, int, int] = (32, 64, 64)
-    """Conv channels of target and predictor."""
+    """Conv channels of target and predictor (MinAtar: one 3x3 conv of channels[0]; the others unused)."""
     width: int = 512
     """Feature width of target and predictor (and the predictor's hidden layers)."""
     lr: float = 1e-4
@@ -350,9 +360,9 @@ class TrainConfig:
         _check(self.num_seeds > 0, f"num_seeds must be positive, got {self.num_seeds}.")
         _check(self.ppo.minibatch in ("envs", "samples"),
                f"ppo.minibatch must be 'envs' or 'samples', got {self.ppo.minibatch!r}.")
-        _check(self.ppo.minibatch == "envs" or self.ppo.policy in ("cnn", "grid"),
-               f"ppo.minibatch samples needs a feed-forward policy (cnn or grid): the {self.ppo.policy} policy "
-               "replays whole envs' rollouts.")
+        _check(self.ppo.minibatch == "envs" or self.ppo.policy in ("cnn", "grid") + MINATAR_POLICIES,
+               f"ppo.minibatch samples needs a feed-forward policy (cnn or grid), or on MinAtar minatar or "
+               f"minatar-mlp: the {self.ppo.policy} policy replays whole envs' rollouts.")
         if self.method == "far":
             _check(
                 self.far.capacity >= self.env.num_envs,
@@ -374,7 +384,20 @@ class TrainConfig:
                "far.gate_features observation needs far.query_window > 1 (with one frame the query is the "
                "observation, so the gate would be the paper's).")
         _check(self.method in METHODS, f"method must be one of {', '.join(METHODS)}, got {self.method!r}.")
-        _check(self.env.suite in ("atari", "minigrid"), f"env.suite must be atari or minigrid, got {self.env.suite!r}.")
+        _check(self.env.suite in ("atari", "minigrid", "minatar"),
+               f"env.suite must be atari, minigrid or minatar, got {self.env.suite!r}.")
+        if self.env.suite == "minatar":
+            _check(self.ppo.policy in MINATAR_POLICIES,
+                   f"MinAtar needs ppo.policy minatar or minatar-mlp, got {self.ppo.policy!r}.")
+            _check(self.env.minatar_channels >= 0,
+                   f"env.minatar_channels must be at least 0 (0: the game's own), got {self.env.minatar_channels}.")
+            _check(self.env.sticky_actions == 0.0,
+                   f"env.sticky_actions is for Atari: gymnax's MinAtar has no sticky actions, got "
+                   f"{self.env.sticky_actions}.")
+        else:
+            _check(self.ppo.policy not in MINATAR_POLICIES,
+                   f"ppo.policy {self.ppo.policy} is for MinAtar (env.suite minatar).")
+            _check(self.env.minatar_channels == 0, "env.minatar_channels is for MinAtar (env.suite minatar).")
         if self.env.suite == "minigrid":
             _check(self.ppo.policy in ("grid", "grid-lstm"),
                    f"MiniGrid needs ppo.policy grid or grid-lstm, got {self.ppo.policy!r}.")
@@ -470,144 +493,11 @@ def check_range(name: str, value, lo, hi=None, lo_open: bool = False, hi_open: b
         raise ConfigError(f"{name} must be {want}, got {value}.")
 
 
-def _paper() -> TrainConfig:
-    """The FARCuriosity paper and its released code (ALGORITHM.md section 3)."""
-    return TrainConfig(env=EnvConfig(num_envs=32), total_frames=100_000_000, iters_per_call=1)
-
-
-def _rnd_paper() -> TrainConfig:
-    """The RND paper's settings."""
-    return TrainConfig(
-        method="rnd",
-        # RND's Atari wrappers: sticky actions, 18,000-frame episodes, no episodic life, no no-op
-        # starts and no FIRE at reset. envpool runs at least one no-op frame per reset: noop_max=1.
-        env=EnvConfig(num_envs=128, sticky_actions=0.25, max_episode_steps=18000 // 4, episodic_life=False,
-                      noop_max=1, fire_reset=False),
-        ppo=PPOConfig(gamma_ext=0.999, ext_adv_coef=2.0, int_episodic=False, max_grad_norm=0.0, policy="cnn"),
-        total_frames=100_000_000,
-    )
-
-
-def _small() -> TrainConfig:
-    """A CPU-sized default that finishes on a 2-core laptop in about ten minutes (docs/atari.md)."""
-    return TrainConfig(
-        env=EnvConfig(num_envs=8),
-        ppo=PPOConfig(policy="lstm", hidden=256, lr=2.5e-4),
-        # One rollout of warm-up (8 x 128 random steps) instead of RND's 50: the warm-up of a
-        # 200k-frame run would otherwise be a quarter of it.
-        rnd=RNDConfig(channels=(16, 32, 32), width=256, init_norm_rollouts=1),
-        far=FARConfig(capacity=32, rho=5.0),
-        total_frames=200_000,
-        iters_per_call=2,
-        checkpoint_every=10,
-    )
-
-
-def _cleanrl_ppo() -> TrainConfig:
-    """CleanRL's `ppo_atari_envpool.py` (its defaults; docs/learning.md): Breakout, 8 envs x 128 steps,
-    Nature CNN without an LSTM, lr 2.5e-4 annealed linearly over a 10M-step run (40M frames), 4 epochs
-    x 4 minibatches of samples drawn across time and envs, gamma 0.99, GAE 0.95, clip 0.1 on the ratio
-    and on the value, entropy 0.01, value coefficient 0.5, max grad norm 0.5; envpool's Atari wrappers
-    at CleanRL's settings (episodic life, clipped rewards, up to 30 no-ops, FIRE at reset, no sticky
-    actions, 27,000-step episodes); a time limit ends the episode as a terminal does. 500k agent steps
-    (2M frames) by default: the first twentieth of CleanRL's run, annealed as that run anneals."""
-    return TrainConfig(
-        method="ppo",
-        env=EnvConfig(game="Breakout", num_envs=8, max_episode_steps=27_000),
-        ppo=PPOConfig(policy="cnn", hidden=512, lr=2.5e-4, lr_anneal_frames=40_000_000, max_grad_norm=0.5,
-                      num_epochs=4, num_minibatches=4, gamma_ext=0.99, gae_lambda=0.95, clip_eps=0.1,
-                      ent_coef=0.01, vf_coef=0.5, clip_vloss=True, minibatch="samples", bootstrap_truncation=False),
-        rollout_len=128,
-        total_frames=2_000_000,
-        iters_per_call=2,
-        log_every=5,
-        checkpoint_every=10,
-    )
-
-
-def _test() -> TrainConfig:
-    """Tiny nets and few envs for unit tests."""
-    return TrainConfig(
-        env=EnvConfig(num_envs=4, max_episode_steps=200),
-        ppo=PPOConfig(policy="cnn", hidden=32, num_minibatches=2, num_epochs=1),
-        rnd=RNDConfig(channels=(4, 8, 8), width=16, init_norm_rollouts=1),
-        far=FARConfig(capacity=8),
-        rollout_len=8,
-        total_frames=4 * 8 * 4 * 2,
-        iters_per_call=1,
-    )
-
-
-def _minigrid() -> TrainConfig:
-    """Paper Sec. 3.4 (Fig. 3): PPO with decaying visit counts on MiniGrid MultiRoom-N6 (docs/minigrid.md)."""
-    return TrainConfig(
-        method="count",
-        env=EnvConfig(suite="minigrid", game="MiniGrid-MultiRoom-N6-v0", num_envs=16),
-        ppo=PPOConfig(
-            policy="grid", hidden=64, lr=1e-3, max_grad_norm=0.5, clip_eps=0.2, ent_coef=0.01,
-            vf_coef=0.5, gamma_ext=0.99, gamma_int=0.99, int_episodic=False, ext_adv_coef=2.0, int_adv_coef=0.2,
-        ),
-        count=CountConfig(gamma=1.0, table_size=1 << 21),
-        # RND and FAR on the one-hot view (dense nets, docs/minigrid.md). An LTM of 32 slots: runs
-        # of 1M steps on N4-S5 made 4-9 modules per seed; 128 slots (610 MB for 5 seeds) cost FAR 18%
-        # more time per iteration (docs/perf.md, section 8).
-        rnd=RNDConfig(width=64),
-        far=FARConfig(capacity=32),
-        total_frames=10_000_000,
-        iters_per_call=8,
-        log_every=2,
-        checkpoint_every=100,
-        name="",
-    )
-
-
-def _minigrid_paper() -> TrainConfig:
-    """Fig. 3 with the main experiments' settings, as the paper's MiniGrid appendix states ("other
-    hyperparameters are the same as the main experiments"): 32 envs x 128 steps, PPO's lr 1e-4, clip
-    0.1, entropy 0.001, value coefficient 1, 4 epochs x 4 minibatches, a recurrent policy (conv + LSTM
-    on the view, `grid-lstm`). docs/minigrid.md says what is chosen where the paper is silent."""
-    cfg = _minigrid()
-    return replace(
-        cfg,
-        env=replace(cfg.env, num_envs=32),
-        ppo=PPOConfig(policy="grid-lstm", hidden=64),
-        iters_per_call=4,
-        log_every=2,
-    )
-
-
-def _minigrid_test() -> TrainConfig:
-    """Tiny MiniGrid config for unit tests."""
-    cfg = _minigrid()
-    return replace(
-        cfg,
-        env=replace(cfg.env, game="MiniGrid-MultiRoom-N2-S4-v0", num_envs=4, num_levels=64),
-        ppo=replace(cfg.ppo, hidden=16, num_minibatches=2, num_epochs=1),
-        count=CountConfig(table_size=1 << 12),
-        rnd=RNDConfig(width=16, init_norm_rollouts=1),
-        far=FARConfig(capacity=8),
-        rollout_len=8,
-        total_frames=4 * 8 * 2,
-        iters_per_call=1,
-        log_every=1,
-    )
-
-
 METHODS = ("ppo", "rnd", "far", "count")
+MINATAR_POLICIES = ("minatar", "minatar-mlp")
+"""Policies on MinAtar's view (`nets.MINATAR_POLICIES`; the suite needs one, and they need the suite)."""
 FLOOR_COLOURS = ("red", "green", "blue", "purple", "yellow", "grey")
 """MiniGrid's colours (COLOR_TO_IDX order), the values of `env.floor_colour`."""
-
-PRESETS = {"paper": _paper, "rnd": _rnd_paper, "small": _small, "cleanrl-ppo": _cleanrl_ppo, "test": _test,
-           "minigrid": _minigrid,
-           "minigrid-paper": _minigrid_paper, "minigrid-test": _minigrid_test}
-
-
-def preset(name: str) -> TrainConfig:
-    """Return the named preset; unknown names stop with the list of known ones."""
-    if name not in PRESETS:
-        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(sorted(PRESETS))}.")
-    return PRESETS[name]()
-
 
 def to_dict(cfg: Any) -> dict:
     """Config dataclass -> plain JSON-able dict (tuples become lists)."""
@@ -636,7 +526,6 @@ __all__ = [
     "EnvConfig",
     "FARConfig",
     "PPOConfig",
-    "PRESETS",
     "RNDConfig",
     "ShiftConfig",
     "ToyConfig",
@@ -644,7 +533,6 @@ __all__ = [
     "check_range",
     "from_dict",
     "override",
-    "preset",
     "replace",
     "to_dict",
 ]

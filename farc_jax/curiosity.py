@@ -144,14 +144,33 @@ class NoCuriosity:
         return None
 
 
-def predictor_spec(cfg: TrainConfig) -> ltm_lib.ModuleSpec:
+def predictor_spec(cfg: TrainConfig, obs_shape: tuple[int, ...] | None = None) -> ltm_lib.ModuleSpec:
     """RND's predictor as an LTM module, Adam with lr `rnd.lr` after the policy's gradient-norm clip:
     on Atari the conv predictor (`ltm.atari_spec`: `nets.AtariPredictor` on [B, 84, 84, 1]), on
-    MiniGrid the dense one (`ltm.grid_spec`: `nets.GridPredictor` on the [B, 980] one-hot view). RND
-    uses one such module, FAR an LTM of them."""
+    MiniGrid the dense one (`ltm.grid_spec`: `nets.GridPredictor` on the [B, 980] one-hot view), on
+    MinAtar `nets.MinAtarPredictor` on the [B, 10, 10, C] view (`obs_shape`, the pool's; C may be
+    padded: `EnvConfig.minatar_channels`). RND uses one such module, FAR an LTM of them."""
+    if cfg.env.suite == "minatar":
+        return minatar_spec(cfg, obs_shape)
     if cfg.env.suite == "minigrid":
         return ltm_lib.grid_spec(cfg.rnd.width, cfg.rnd.lr, cfg.ppo.max_grad_norm, storage_dtype=cfg.far.storage_dtype)
     return ltm_lib.atari_spec(cfg.rnd.channels, cfg.rnd.width, cfg.rnd.lr, cfg.ppo.max_grad_norm,
+                              storage_dtype=cfg.far.storage_dtype)
+
+
+def minatar_spec(cfg: TrainConfig, obs_shape: tuple[int, ...] | None) -> ltm_lib.ModuleSpec:
+    """`nets.MinAtarPredictor` (one 3x3 conv of `rnd.channels[0]`, three dense layers of `rnd.width`)
+    on [B, *obs_shape] MinAtar views, Adam with lr `rnd.lr` after the policy's gradient-norm clip."""
+    if obs_shape is None:
+        from .envs import minatar
+
+        obs_shape = (10, 10, minatar.obs_channels(cfg.env))
+    model = nets.MinAtarPredictor(channels=cfg.rnd.channels[0], width=cfg.rnd.width)
+    dummy = jnp.zeros((1,) + tuple(obs_shape), jnp.float32)
+    opt = optax.adam(cfg.rnd.lr)
+    if cfg.ppo.max_grad_norm > 0:
+        opt = optax.chain(optax.clip_by_global_norm(cfg.ppo.max_grad_norm), opt)
+    return ltm_lib.ModuleSpec(init=lambda k: model.init(k, dummy), apply=model.apply, optimizer=opt,
                               storage_dtype=cfg.far.storage_dtype)
 
 
@@ -183,8 +202,10 @@ class _TargetCuriosity(NoCuriosity):
     The input and the nets follow the suite. Atari: the last frame [84, 84, 1] and RND's conv nets.
     MiniGrid: the one-hot view [980] (`nets.grid_one_hot`) and dense nets (`nets.GridTarget`,
     `nets.GridPredictor`); the one-hot code is the exact content and position of every cell, which
-    is what makes a view new, and a 7x7 view is too small for RND's strided convolutions. Either
-    way the input is normalized per dimension by the running statistics and clipped (RND's rule)."""
+    is what makes a view new, and a 7x7 view is too small for RND's strided convolutions. MinAtar:
+    the 0/1 view [10, 10, C] as float (`nets.minatar_input`) and one 3x3 conv + dense layers
+    (`nets.MinAtarTarget`, `nets.MinAtarPredictor`). Either way the input is normalized per
+    dimension by the running statistics and clipped (RND's rule)."""
 
     intrinsic = True
     loss_keys = POLICY_LOSSES + ("value_loss_int", "intrinsic_reward", "predictor_loss")
@@ -192,14 +213,20 @@ class _TargetCuriosity(NoCuriosity):
     def __init__(self, cfg: TrainConfig, obs_shape: tuple[int, ...]):
         super().__init__(cfg, obs_shape)
         self.grid = cfg.env.suite == "minigrid"
+        self.minatar = cfg.env.suite == "minatar"
         if self.grid:
             self.target = nets.GridTarget(cfg.rnd.width)
             self.input_shape = (nets.GRID_INPUT,)
+        elif self.minatar:
+            self.target = nets.MinAtarTarget(cfg.rnd.channels[0], cfg.rnd.width)
+            self.input_shape = tuple(obs_shape)
         else:
             self.target = nets.AtariTarget(tuple(cfg.rnd.channels), cfg.rnd.width)
         self.obs_norm_steps = cfg.rnd.init_norm_rollouts * cfg.rollout_len
 
     def encode(self, obs):
+        if self.minatar:
+            return nets.minatar_input(obs)
         return nets.grid_one_hot(obs) if self.grid else nets.rnd_input(obs)
 
     def init_target(self, key):
@@ -229,7 +256,7 @@ class RNDCuriosity(_TargetCuriosity):
 
     def __init__(self, cfg: TrainConfig, obs_shape: tuple[int, ...]):
         super().__init__(cfg, obs_shape)
-        self.spec = dataclasses.replace(predictor_spec(cfg), storage_dtype="float32")
+        self.spec = dataclasses.replace(predictor_spec(cfg, obs_shape), storage_dtype="float32")
 
     def init(self, key, target, obs_rms, obs0):
         params = self.spec.init(key)
@@ -300,7 +327,7 @@ class FARCuriosity(_TargetCuriosity):
 
     def __init__(self, cfg: TrainConfig, obs_shape: tuple[int, ...]):
         super().__init__(cfg, obs_shape)
-        self.spec = predictor_spec(cfg)
+        self.spec = predictor_spec(cfg, obs_shape)
 
     def _first_key(self, target, obs_rms, obs0):
         return self.features(target, obs_rms, obs0[None, :1])[1][0, 0]

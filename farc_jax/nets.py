@@ -1,4 +1,4 @@
-"""Networks: RND target/predictor (MLP for vectors, conv for Atari).
+"""Networks: RND target/predictor (MLP for vectors, conv for Atari and MinAtar).
 
 Policies live beside them (added by the trainer). One shared fixed target serves every curiosity
 module; its features are also the keys used by FARCuriosity's recall.
@@ -432,15 +432,134 @@ GRID_POLICIES = ("grid", "grid-lstm")
 """Policies on MiniGrid's view (the others take Atari frames)."""
 
 
+# --------------------------------------------------------------------------------------------
+# MinAtar: observations [..., 10, 10, C] uint8 of 0/1 (envs/minatar.py).
+# --------------------------------------------------------------------------------------------
+
+
+def minatar_input(obs: jnp.ndarray) -> jnp.ndarray:
+    """MinAtar views [..., 10, 10, C] uint8 (0/1) -> float32 (the policies' and RND's input)."""
+    return obs.astype(jnp.float32)
+
+
+MINATAR_CONV = (16, 3, 1)
+"""The MinAtar paper's one convolution: 16 channels, 3x3, stride 1, VALID (10x10 -> 8x8x16)."""
+
+
+class MinAtarPolicy(nn.Module):
+    """The MinAtar paper's network (Young & Tian 2019, its DQN / actor-critic torso): one 3x3
+    convolution of 16 channels, stride 1, VALID (10x10 -> 8x8x16), ReLU, flatten, a dense layer of
+    `hidden` (the paper's 128), ReLU, then the heads (actor and two value heads, `_Heads`).
+
+    Feed-forward like `NatureCNNPolicy` (the carry is an unused [B, 1] array); obs [T, B, 10, 10, C].
+    Departures: the init is this project's QR-free orthogonal-scale Gaussian (`scaled_normal`, gain
+    sqrt(2); heads 0.01 and 1.0) where the paper used PyTorch's defaults, and a second value head
+    serves the intrinsic stream."""
+
+    num_actions: int
+    hidden: int = 128
+
+    def initial_carry(self, batch: int):
+        return jnp.zeros((batch, 1), jnp.float32)
+
+    @nn.compact
+    def __call__(self, carry, obs, first):
+        x = nn.relu(_conv(*MINATAR_CONV)(minatar_input(obs)))
+        x = x.reshape(x.shape[:-3] + (-1,))
+        x = nn.relu(_dense(self.hidden)(x))
+        return (carry,) + _Heads(self.num_actions)(x)
+
+
+class MinAtarMLPPolicy(nn.Module):
+    """PureJaxRL's `ActorCritic` (purejaxrl/ppo.py; its MinAtar config, examples/brax_minatar.ipynb,
+    sets ReLU): the flattened view, a separate actor (two dense layers of `hidden` (64), ReLU, then
+    the logits) and critic (two dense layers of `hidden`, ReLU, then the value). Init: gain sqrt(2),
+    the logits 0.01, the value 1.0, biases 0, as PureJaxRL's orthogonal init, drawn from this
+    project's QR-free Gaussian of the same scale (`scaled_normal`). The intrinsic value head (which
+    PureJaxRL has not) is a second linear output on the critic's last layer.
+
+    Feed-forward (the carry is an unused [B, 1] array); obs [T, B, 10, 10, C]."""
+
+    num_actions: int
+    hidden: int = 64
+
+    def initial_carry(self, batch: int):
+        return jnp.zeros((batch, 1), jnp.float32)
+
+    @nn.compact
+    def __call__(self, carry, obs, first):
+        x = minatar_input(obs)
+        x = x.reshape(x.shape[:-3] + (-1,))
+        a = x
+        for _ in range(2):
+            a = nn.relu(_dense(self.hidden)(a))
+        logits = _dense(self.num_actions, 0.01)(a)
+        c = x
+        for _ in range(2):
+            c = nn.relu(_dense(self.hidden)(c))
+        v_ext = _dense(1, 1.0)(c)[..., 0]
+        v_int = _dense(1, 1.0)(c)[..., 0]
+        return carry, logits, v_ext, v_int
+
+
+class MinAtarTorso(nn.Module):
+    """RND's conv stack at MinAtar's size: one 3x3 convolution of `channels`, stride 1, VALID, leaky
+    ReLU (RND's activation), flattened: [..., 10, 10, C] -> [..., 8 * 8 * channels]."""
+
+    channels: int = 16
+
+    @nn.compact
+    def __call__(self, x):
+        _, k, s = MINATAR_CONV
+        x = nn.leaky_relu(PatchConv(self.channels, k, s)(x))
+        return x.reshape(x.shape[:-3] + (-1,))
+
+
+class MinAtarTarget(nn.Module):
+    """RND's fixed random target on MinAtar: `MinAtarTorso` + one linear layer to `width` features
+    (the Atari target's shape: conv stack + linear layer)."""
+
+    channels: int = 16
+    width: int = 128
+
+    @nn.compact
+    def __call__(self, x):
+        return _dense(self.width)(MinAtarTorso(self.channels)(x))
+
+
+class MinAtarPredictor(nn.Module):
+    """RND's trained predictor on MinAtar: the target's torso + three linear layers of `width` (ReLU
+    between), as `AtariPredictor` adds them to its conv stack."""
+
+    channels: int = 16
+    width: int = 128
+
+    @nn.compact
+    def __call__(self, x):
+        x = MinAtarTorso(self.channels)(x)
+        x = nn.relu(_dense(self.width)(x))
+        x = nn.relu(_dense(self.width)(x))
+        return _dense(self.width)(x)
+
+
+MINATAR_POLICIES = ("minatar", "minatar-mlp")
+"""Policies on MinAtar's view."""
+
+
 def update_inputs(kind: str, obs: jnp.ndarray):
     """What the PPO update gives a `kind` policy (PPOConfig.policy) for a rollout's observations
     [T, N, ...]: the first layer's patches for the Atari policies (`frame_patches`, CPU only), the
     observations themselves otherwise. Same outputs and gradients either way."""
-    return obs if kind in GRID_POLICIES else frame_patches(obs)
+    return obs if kind in GRID_POLICIES + MINATAR_POLICIES else frame_patches(obs)
 
 
 def make_policy(kind: str, num_actions: int, hidden: int) -> nn.Module:
-    """`cnn` or `lstm` (Atari) or `grid` / `grid-lstm` (MiniGrid): PPOConfig.policy."""
+    """`cnn` or `lstm` (Atari), `grid` / `grid-lstm` (MiniGrid) or `minatar` / `minatar-mlp`
+    (MinAtar): PPOConfig.policy."""
+    if kind == "minatar":
+        return MinAtarPolicy(num_actions, hidden)
+    if kind == "minatar-mlp":
+        return MinAtarMLPPolicy(num_actions, hidden)
     if kind == "cnn":
         return NatureCNNPolicy(num_actions, hidden)
     if kind == "lstm":
@@ -449,4 +568,4 @@ def make_policy(kind: str, num_actions: int, hidden: int) -> nn.Module:
         return GridPolicy(num_actions, hidden)
     if kind == "grid-lstm":
         return GridLSTMPolicy(num_actions, hidden)
-    raise ValueError(f"unknown policy {kind!r}; choose cnn, lstm, grid or grid-lstm.")
+    raise ValueError(f"unknown policy {kind!r}; choose cnn, lstm, grid, grid-lstm, minatar or minatar-mlp.")

@@ -19,7 +19,8 @@ from typing import Literal
 import numpy as np
 
 from . import experiment, shift
-from .config import TrainConfig, from_dict, override, preset, replace
+from .config import TrainConfig, from_dict, override, replace
+from .presets import preset
 from .experiment import configurations, label, ordered  # the same runs as farc minigrid-far: ppo, rnd, far, far_rho<r>
 from .log import read_jsonl, save_config
 from .report.stats import aggregates, probability_of_improvement

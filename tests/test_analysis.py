@@ -14,7 +14,8 @@ from farc_jax.commands import heterogeneity as het_cmd
 from farc_jax.commands import probe as probe_cmd
 from farc_jax.analysis import far_modules, probe_ratios, ratios
 from farc_jax.report.tables import read_heterogeneity_csv
-from farc_jax.config import preset, replace, to_dict
+from farc_jax.config import replace, to_dict
+from farc_jax.presets import preset
 
 pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
 

@@ -55,6 +55,13 @@ BAD_INPUTS = [
     (["train", "--ppo.minibatch", "samples"], "ppo.minibatch samples needs a feed-forward policy (cnn or grid)"),
     (["train", "--ppo.lr-anneal-frames", "-1"], "ppo.lr_anneal_frames must be at least 0, got -1"),
     (["shift", "--set", "far.held_fire=always"], "far.held_fire must be 'skip' or 'join', got 'always'"),
+    (["train", "--env.suite", "minatar", "--env.game", "Breakout-MinAtar"],
+     "MinAtar needs ppo.policy minatar or minatar-mlp, got 'lstm'."),
+    (["train", "--preset", "minatar-test", "--env.game", "Pong-MinAtar"],
+     "unknown MinAtar game 'Pong-MinAtar'; choose one of Asterix-MinAtar, Breakout-MinAtar, Freeway-MinAtar, "
+     "SpaceInvaders-MinAtar."),
+    (["train", "--preset", "minatar-test", "--env.minatar-channels", "2"],
+     "env.minatar_channels 2 is fewer than Breakout-MinAtar's 4 channels"),
 ]
 
 

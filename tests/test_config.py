@@ -2,7 +2,8 @@ import dataclasses
 
 import pytest
 
-from farc_jax.config import ConfigError, PRESETS, ToyConfig, TrainConfig, from_dict, preset, replace, to_dict
+from farc_jax.config import ConfigError, ToyConfig, TrainConfig, from_dict, replace, to_dict
+from farc_jax.presets import PRESETS, preset
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))

@@ -142,7 +142,8 @@ def test_command_line_report_on_a_runs_policy(tmp_path, capsys):
 
     from farc_jax import run
     from farc_jax.commands import count_collisions
-    from farc_jax.config import preset, replace
+    from farc_jax.config import replace
+    from farc_jax.presets import preset
 
     cfg = replace(preset("minigrid-test"), run_dir=str(tmp_path), name="mg")
     run.train(cfg, "test", log=lambda *a: None)

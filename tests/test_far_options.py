@@ -14,7 +14,8 @@ from hypothesis import strategies as st
 import far_reference as ref
 from farc_jax import curiosity, far
 from farc_jax import ltm as L
-from farc_jax.config import FARConfig, preset, replace
+from farc_jax.config import FARConfig, replace
+from farc_jax.presets import preset
 from farc_jax.stats import RunningMeanStd
 from test_far import CONFIGS, K, SPEC, _decide, make_stream, run_and_compare
 

@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 
 from farc_jax import faults, run
-from farc_jax.config import preset, replace
+from farc_jax.config import replace
+from farc_jax.presets import preset
 from farc_jax.log import read_jsonl
 
 pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from farc_jax import backend, gpu_program
-from farc_jax.config import METHODS, ToyConfig, preset, replace
+from farc_jax.config import METHODS, ToyConfig, replace
+from farc_jax.presets import preset
 from farc_jax.envs import atari, envpool_xla
 from farc_jax.far import DECISION_SCOPE
 
@@ -29,13 +30,14 @@ CASES = {
     "minigrid": {"num_levels": 16}, "minigrid-paper": {"num_levels": 16}, "minigrid-test": {"num_levels": 16},
     "minigrid-envpool": {"minigrid_backend": "envpool"},
     "cleanrl-ppo": {},
+    "minatar": {}, "minatar-test": {},
 }
 CASE_METHODS = {"cleanrl-ppo": ("ppo",)}
 """A preset made for one method lowers with that one (its PPO options are what it adds)."""
 
 
 def test_every_preset_is_a_case():
-    from farc_jax.config import PRESETS
+    from farc_jax.presets import PRESETS
 
     assert set(PRESETS) <= set(CASES)
 

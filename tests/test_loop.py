@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from farc_jax import loop, shift, trainers as run_trainers
-from farc_jax.config import ConfigError, preset, replace
+from farc_jax.config import ConfigError, replace
+from farc_jax.presets import preset
 from farc_jax.log import read_jsonl
 
 

@@ -11,7 +11,8 @@ import pytest
 
 from farc_jax import curiosity, trainer
 from farc_jax.commands import minigrid
-from farc_jax.config import ConfigError, preset, replace
+from farc_jax.config import ConfigError, replace
+from farc_jax.presets import preset
 
 # Trainers, commands or subprocesses: not in `make test-fast`. The one that trains to a learning
 # threshold, long enough that the program's speed matters, compiles optimized (tests/conftest.py);

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from farc_jax import analysis, shift, trainer
-from farc_jax.config import preset, replace
+from farc_jax.config import replace
+from farc_jax.presets import preset
 from farc_jax.stats import RunningMeanStd
 
 pytestmark = pytest.mark.slow  # builds a trainer: not in `make test-fast`

@@ -5,7 +5,8 @@ import optax
 import pytest
 
 from farc_jax import curiosity, nets, rnd
-from farc_jax.config import preset, replace
+from farc_jax.config import replace
+from farc_jax.presets import preset
 
 
 def test_mlp_shapes():

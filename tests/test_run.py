@@ -9,7 +9,8 @@ import pytest
 from farc_jax import run, trainer, trainers as run_trainers
 from farc_jax.envs import envpool_xla
 from farc_jax.commands import train as train_cmd
-from farc_jax.config import ConfigError, preset, replace, to_dict
+from farc_jax.config import ConfigError, replace, to_dict
+from farc_jax.presets import preset
 from farc_jax.log import read_jsonl
 
 pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`

@@ -16,7 +16,8 @@ from farc_jax import cli, run, shift
 from farc_jax.analysis import RunCheckpoints
 from farc_jax import shift_bench
 from farc_jax.commands import shift as shift_cmd
-from farc_jax.config import ConfigError, preset, replace
+from farc_jax.config import ConfigError, replace
+from farc_jax.presets import preset
 from farc_jax.log import read_jsonl
 
 pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`

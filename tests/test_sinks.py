@@ -7,7 +7,8 @@ are held to the trainer's metrics in test_run.py and test_trainer_wiring.py."""
 import pytest
 
 from farc_jax import sinks
-from farc_jax.config import preset, replace
+from farc_jax.config import replace
+from farc_jax.presets import preset
 from farc_jax.log import read_jsonl
 
 

@@ -8,7 +8,8 @@ import pytest
 from flax import struct
 
 from farc_jax import curiosity, trainer
-from farc_jax.config import preset, replace
+from farc_jax.config import replace
+from farc_jax.presets import preset
 from farc_jax.stats import RunningMeanStd
 from trainer_runs import run_calls
 

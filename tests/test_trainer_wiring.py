@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from farc_jax import far, ltm, nets, ppo, rnd, trainer
-from farc_jax.config import PPOConfig, preset, replace
+from farc_jax.config import PPOConfig, replace
+from farc_jax.presets import preset
 import far_reference
 from np_reference import forward_filter as _np_forward_filter
 from np_reference import gae_loop

@@ -9,7 +9,8 @@ import pytest
 
 from farc_jax import analysis, run, video
 from farc_jax.commands import video as video_cmd
-from farc_jax.config import preset, replace
+from farc_jax.config import replace
+from farc_jax.presets import preset
 
 pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
 

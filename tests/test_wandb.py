@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 from farc_jax import run
-from farc_jax.config import ConfigError, preset, replace
+from farc_jax.config import ConfigError, replace
+from farc_jax.presets import preset
 from farc_jax.log import read_jsonl
 
 

@@ -26,7 +26,8 @@ import numpy as np
 
 def _config(method: str, full: bool, preset_name: str, game: str):
     from farc_jax import benchmark as bench
-    from farc_jax.config import preset, replace
+    from farc_jax.config import replace
+    from farc_jax.presets import preset
 
     if not preset_name:
         return bench.train_config(bench.BenchConfig(full_nets=full), method)

@@ -13,7 +13,8 @@ import time
 import numpy as np
 
 from farc_jax import trainer
-from farc_jax.config import preset, replace
+from farc_jax.config import replace
+from farc_jax.presets import preset
 
 
 def main():

@@ -9,7 +9,8 @@ import resource
 import jax
 
 from farc_jax import trainer
-from farc_jax.config import preset, replace
+from farc_jax.config import replace
+from farc_jax.presets import preset
 
 p = argparse.ArgumentParser()
 p.add_argument("--preset", default="small")

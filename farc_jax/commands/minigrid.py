@@ -29,7 +29,8 @@ from typing import Literal
 import numpy as np
 import tyro
 
-from ..config import ConfigError, TrainConfig, override, preset, replace, to_dict
+from ..config import ConfigError, TrainConfig, override, replace, to_dict
+from ..presets import preset
 from ..experiment import parse_set, series, tail_returns, train_or_reuse, write_curves
 from ..log import read_jsonl, save_config
 

@@ -40,7 +40,8 @@ from pathlib import Path
 import numpy as np
 import tyro
 
-from ..config import ConfigError, TrainConfig, override, preset, replace
+from ..config import ConfigError, TrainConfig, override, replace
+from ..presets import preset
 from ..log import read_jsonl, save_config
 from .. import experiment
 from ..experiment import COMPARED, configurations, label, ordered

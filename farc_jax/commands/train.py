@@ -8,7 +8,8 @@ import sys
 from pathlib import Path
 
 from .. import run
-from ..config import ConfigError, TrainConfig, preset
+from ..config import ConfigError, TrainConfig
+from ..presets import preset
 
 
 def parse_args(argv: list[str]) -> tuple[TrainConfig, str, Path | None]:

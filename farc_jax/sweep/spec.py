@@ -190,7 +190,8 @@ def _as_list(value: Any, what: str) -> list:
 def _check_run(run: Run) -> None:
     """The run's `farc train` config must exist and validate: a misspelt override or an impossible
     value stops the expansion (and so `--dry-run`), naming the run, not when the run starts."""
-    from ..config import ConfigError, TrainConfig, override, preset, replace
+    from ..config import ConfigError, TrainConfig, override, replace
+    from ..presets import preset
 
     try:
         base: TrainConfig = preset(run.preset)
