@@ -28,9 +28,11 @@ $(STAMP): pyproject.toml constraints.txt
 # Test processes: each test runs single-threaded XLA (farc_jax/__init__.py), so the default JOBS=2
 # pytest-xdist workers use both cores of a 2-core box. Whole files go to one worker (--dist
 # loadfile): a module's fixtures are built once; the workers share one compilation cache
-# (tests/conftest.py). JOBS=0 runs the tests in this process.
+# (tests/conftest.py). The files go out longest first (tests/file_seconds.json, kept by
+# experiments/test_durations.py), not in xdist's order of most tests first. JOBS=0 runs the tests in
+# this process.
 JOBS   ?= 2
-XDIST  := $(if $(filter 0,$(JOBS)),,-n $(JOBS) --dist loadfile)
+XDIST  := $(if $(filter 0,$(JOBS)),,-n $(JOBS) --dist loadfile --no-loadscope-reorder)
 
 test: $(STAMP)
 	@start=$$(date +%s); $(PY) -m pytest tests -m "not slurm" $(XDIST) $(ARGS); rc=$$?; \

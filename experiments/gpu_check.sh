@@ -48,7 +48,7 @@ if [[ "${FARC_GPU_CHECK_SIZE:-full}" == tiny ]]; then
     NETS="--env.num-envs 4 --rollout-len 8 --ppo.hidden 16 --ppo.num-minibatches 2 --ppo.num-epochs 1 --rnd.channels 4 8 8 --rnd.width 16 --rnd.init-norm-rollouts 1 --far.capacity 8"
     BENCH="--num-envs 4 --rollout-len 8 --capacity 8 --rounds 1 --iterations 1 --env-steps 8 --ltm-capacities 8 --ltm-envs 4"
     TINY[train_paper]="$NETS --total-frames 256"                           # 2 iterations of 4 envs x 8 steps
-    TINY[bench_small]="$BENCH --methods ppo far --phase-methods far"
+    TINY[bench_small]="$BENCH --methods ppo far --phase-methods ppo"
     TINY[bench_paper]="$BENCH --methods ppo --phase-methods --ltm-capacities"  # no phase split, no LTM sweep
     TINY[multiroom]="$NETS --env.num-levels 16 --iters-per-call 1 --total-frames 128"  # 4 calls of 32 steps
     : "${FARC_GPU_CHECK_TESTS:=tests/test_gpu_program.py -k seen_as}"

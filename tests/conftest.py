@@ -1,8 +1,10 @@
 import atexit
 import importlib
+import json
 import os
 import shutil
 import tempfile
+from pathlib import Path
 
 # Many tests build the same small trainers; a compilation cache shared by the whole session (and by
 # the CLI subprocesses it starts, which inherit the environment) lets XLA compile each program once.
@@ -43,3 +45,20 @@ compile_quick(not OPTIMIZE_ALL)  # what is compiled before the first test (colle
 def pytest_runtest_setup(item):
     """Before the test's fixtures (a module's fixtures are built at its first test's setup)."""
     compile_quick(not OPTIMIZE_ALL and item.get_closest_marker("optimized") is None)
+
+
+# Whole files go to a worker (`--dist loadfile`), handed out in collection order (the Makefile turns
+# xdist's own order, most tests first, off with `--no-loadscope-reorder`): the longest files first,
+# so that no long file starts last and runs on alone while the other worker idles. The seconds are a
+# file's share of a `make test ARGS=--durations=0` run (tests/file_seconds.json, docs/tests.md); a file
+# missing from it counts as `NEW_FILE_S`. Within a file the order stays the file's own.
+FILE_SECONDS = Path(__file__).with_name("file_seconds.json")
+NEW_FILE_S = 20.0
+
+
+def pytest_collection_modifyitems(config, items):
+    try:
+        seconds = json.loads(FILE_SECONDS.read_text())
+    except (OSError, ValueError):
+        return
+    items.sort(key=lambda item: -seconds.get(item.path.name, NEW_FILE_S))

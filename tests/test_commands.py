@@ -69,7 +69,7 @@ def test_toy_writes_its_csv_figure_and_config_and_times_itself(tmp_path):
 
 def test_shift_on_the_atari_suite(tmp_path):
     out = tmp_path / "shift"
-    farc("shift", "--suite", "atari", "--phases", "A:256", "B:256", "A:256", "--methods", "rnd", "far", "--seeds", "1",
+    farc("shift", "--suite", "atari", "--phases", "A:128", "B:128", "A:128", "--methods", "rnd", "far", "--seeds", "1",
          "--probe-size", "16", "--window", "128", "--out", out, "--set", "env.num_envs=4", "rollout_len=8",
          "iters_per_call=1", "log_every=1", "checkpoint_every=1", "ppo.hidden=16", "ppo.num_minibatches=2",
          "ppo.num_epochs=1", "rnd.width=16", "rnd.channels=[4,8,8]", "far.capacity=8")
