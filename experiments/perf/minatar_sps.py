@@ -32,10 +32,10 @@ import time
 from pathlib import Path
 
 CONFIGS = {
-    "ppo-mlp": ["--method", "ppo", "--ppo.policy", "minatar-mlp", "--ppo.hidden", "64"],
-    "ppo": ["--method", "ppo"],
-    "rnd": ["--method", "rnd"],
-    "far": ["--method", "far"],
+    "ppo-mlp": {"method": "ppo", "ppo.policy": "minatar-mlp", "ppo.hidden": 64},
+    "ppo": {"method": "ppo"},
+    "rnd": {"method": "rnd"},
+    "far": {"method": "far"},
 }
 
 
@@ -44,9 +44,12 @@ def one(name: str, game: str, calls: int) -> dict:
     import jax
 
     from farc_jax import trainer
-    from farc_jax.commands import train as train_cmd
+    from farc_jax.config import override
+    from farc_jax.presets import preset
 
-    cfg, _, _ = train_cmd.parse_args(["--preset", "minatar", "--env.game", game, *CONFIGS[name]])
+    cfg = override(preset("minatar"), "env.game", game)
+    for key, value in CONFIGS[name].items():
+        cfg = override(cfg, key, value)
     cfg = cfg.validate()
     tr = trainer.make_train(cfg)
     try:
