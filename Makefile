@@ -15,7 +15,7 @@ GAMMA  ?= 0.9995
 RUN    ?=
 SUITE  ?= minigrid atari
 
-.PHONY: install install-cuda gpu-check test test-fast slurm-test gpu-wheels video toy toy-bench rooms bench bench-ltm sweep report atari minigrid minigrid-fig3 minigrid-far shift heterogeneity probe clean
+.PHONY: install install-cuda gpu-check test test-fast slurm-test gpu-wheels video toy toy-bench rooms bench bench-ltm sweep report atari learning minigrid minigrid-fig3 minigrid-far shift heterogeneity probe clean
 
 install: $(STAMP)
 
@@ -93,6 +93,14 @@ report: $(STAMP)
 
 atari: $(STAMP)
 	$(PY) -m farc_jax.cli train --preset $(PRESET) --env.game $(GAME) --method $(METHOD) $(ARGS)
+
+# farc's side of the Breakout comparison with CleanRL (docs/learning.md) at about 10 minutes of a
+# 2-core box: one seed of the cleanrl-ppo preset for 250k agent steps (annealed as the 10M-step run),
+# then its returns every 50k steps beside the docs' three seeds (results/learning/check.md).
+learning: $(STAMP)
+	$(PY) -m farc_jax.cli train --preset cleanrl-ppo --total-frames 1000000 --run-dir runs/learning --name breakout_ppo_check $(ARGS)
+	$(PY) experiments/learning/compare.py --farc runs/learning/breakout_ppo_check --cleanrl docs/learning/none \
+		--reference docs/learning/breakout_ppo_returns.csv --name check --out results/learning --steps 250000 --every 50000
 
 minigrid: $(STAMP)
 	$(PY) -m farc_jax.cli minigrid --gamma $(GAMMA) $(ARGS)
