@@ -31,31 +31,16 @@ import json
 import os
 import re
 import subprocess
+import sys
 import time
 from pathlib import Path
 
-# (old text, new text, why): applied in order, each exactly once.
-ADAPTATIONS: list[tuple[str, str, str]] = [
-    ("import gym\n", "import gymnasium as gym\n",
-     "envpool 1.2.5 builds gymnasium pools only (env_type 'gym' is gone)"),
-    ('env_type="gym"', 'env_type="gymnasium"', "envpool 1.2.5's env_type for those pools is 'gymnasium'"),
-    ("observations = super().reset(**kwargs)", "observations, _ = super().reset(**kwargs)",
-     "gymnasium's reset returns (obs, info)"),
-    ("observations, rewards, dones, infos = super().step(action)",
-     "observations, rewards, terminated, truncated, infos = super().step(action)\n"
-     "        dones = terminated | truncated",
-     "gymnasium's step returns terminated and truncated apart (info['terminated'], which the "
-     "wrapper reads, is still there)"),
-    ("    envs.num_envs = args.num_envs\n    envs.single_action_space = envs.action_space\n"
-     "    envs.single_observation_space = envs.observation_space\n", "",
-     "envpool 1.2.5's pool has num_envs, single_action_space and single_observation_space as "
-     "read-only properties of its own"),
-    ('        self.num_envs = getattr(env, "num_envs", 1)\n',
-     '        self.num_envs = getattr(env, "num_envs", 1)\n'
-     "        self.single_action_space = env.single_action_space\n"
-     "        self.single_observation_space = env.single_observation_space\n",
-     "a gymnasium 1.x wrapper does not pass other attributes through, so the episode-statistics "
-     "wrapper copies the two spaces the script reads"),
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "perf"))
+import cleanrl_ab  # noqa: E402  (experiments/perf/: the adaptations every CleanRL envpool script needs)
+
+# The envpool and gymnasium adaptations every CleanRL envpool script needs
+# (experiments/perf/cleanrl_ab.py), then this script's own: (old text, new text, why), each once.
+ADAPTATIONS: list[tuple[str, str, str]] = cleanrl_ab.ENVPOOL_ADAPTATIONS + [
     ("    for iteration in range(1, args.num_iterations + 1):\n",
      "    for iteration in range(1, args.num_iterations + 1):\n"
      "        if global_step >= int(os.environ['FARC_STOP_STEPS']):\n"
@@ -75,13 +60,7 @@ SPS = re.compile(r"^SPS: (\d+)", re.M)
 
 
 def adapt(source: str) -> str:
-    for old, new, why in ADAPTATIONS:
-        n = source.count(old)
-        if n != 1:
-            raise SystemExit(f"cleanrl_learning: the adaptation for '{why}' expects {old!r} once in CleanRL's "
-                             f"script, found it {n} times (another CleanRL version?).")
-        source = source.replace(old, new)
-    return source
+    return cleanrl_ab.adapt(source, ADAPTATIONS, "cleanrl_learning")
 
 
 def parse(stdout: str) -> tuple[list[tuple[int, float]], list[dict]]:

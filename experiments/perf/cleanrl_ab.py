@@ -33,12 +33,10 @@ import sys
 import time
 from pathlib import Path
 
-# (old text, new text, why): applied in order, each exactly once.
-ADAPTATIONS: list[tuple[str, str, str]] = [
+# (old text, new text, why): each applied exactly once (no two overlap, so their order is free).
+ENVPOOL_ADAPTATIONS: list[tuple[str, str, str]] = [
     ("import gym\n", "import gymnasium as gym\n",
      "envpool 1.2.5 builds gymnasium pools only (env_type 'gym' is gone)"),
-    ("from gym.wrappers.normalize import RunningMeanStd", "from gymnasium.wrappers.utils import RunningMeanStd",
-     "gymnasium 1.x keeps RunningMeanStd in wrappers.utils"),
     ('env_type="gym"', 'env_type="gymnasium"', "envpool 1.2.5's env_type for those pools is 'gymnasium'"),
     ("observations = super().reset(**kwargs)", "observations, _ = super().reset(**kwargs)",
      "gymnasium's reset returns (obs, info)"),
@@ -57,9 +55,17 @@ ADAPTATIONS: list[tuple[str, str, str]] = [
      "        self.single_observation_space = env.single_observation_space\n",
      "a gymnasium 1.x wrapper does not pass other attributes through, so the episode-statistics "
      "wrapper copies the two spaces the script reads"),
+]
+"""What every CleanRL envpool script needs on this repository's envpool 1.2.5 and gymnasium 1.x
+(`ppo_rnd_envpool.py` here, `ppo_atari_envpool.py` in experiments/learning/cleanrl_learning.py)."""
+
+ADAPTATIONS: list[tuple[str, str, str]] = ENVPOOL_ADAPTATIONS + [
+    ("from gym.wrappers.normalize import RunningMeanStd", "from gymnasium.wrappers.utils import RunningMeanStd",
+     "gymnasium 1.x keeps RunningMeanStd in wrappers.utils"),
     ('print("End to initialize...")', 'print("End to initialize...")\n    start_time = time.time()',
      "steps/s counts training only: the clock starts after the observation-normalization warm-up"),
 ]
+"""The RND script's: the envpool ones, then its own two."""
 
 SPS = re.compile(r"^SPS: (\d+)", re.M)
 
@@ -105,11 +111,13 @@ def hand_count_gflop(envs: int = 8, steps: int = 128, epochs: int = 4, sample_sh
     return {k: v / 1e9 for k, v in g.items()}
 
 
-def adapt(source: str) -> str:
-    for old, new, why in ADAPTATIONS:
+def adapt(source: str, adaptations: list[tuple[str, str, str]] = ADAPTATIONS, who: str = "cleanrl_ab") -> str:
+    """CleanRL's script with each adaptation applied; one that does not match exactly once stops
+    the run naming it (`who`: the script that asked)."""
+    for old, new, why in adaptations:
         n = source.count(old)
         if n != 1:
-            raise SystemExit(f"cleanrl_ab: the adaptation for '{why}' expects {old!r} once in CleanRL's "
+            raise SystemExit(f"{who}: the adaptation for '{why}' expects {old!r} once in CleanRL's "
                              f"script, found it {n} times (another CleanRL version?).")
         source = source.replace(old, new)
     return source
