@@ -165,13 +165,8 @@ def minatar_spec(cfg: TrainConfig, obs_shape: tuple[int, ...] | None) -> ltm_lib
         from .envs import minatar
 
         obs_shape = (10, 10, minatar.obs_channels(cfg.env))
-    model = nets.MinAtarPredictor(channels=cfg.rnd.channels[0], width=cfg.rnd.width)
-    dummy = jnp.zeros((1,) + tuple(obs_shape), jnp.float32)
-    opt = optax.adam(cfg.rnd.lr)
-    if cfg.ppo.max_grad_norm > 0:
-        opt = optax.chain(optax.clip_by_global_norm(cfg.ppo.max_grad_norm), opt)
-    return ltm_lib.ModuleSpec(init=lambda k: model.init(k, dummy), apply=model.apply, optimizer=opt,
-                              storage_dtype=cfg.far.storage_dtype)
+    return ltm_lib.minatar_spec(obs_shape, cfg.rnd.channels[0], cfg.rnd.width, cfg.rnd.lr, cfg.ppo.max_grad_norm,
+                                storage_dtype=cfg.far.storage_dtype)
 
 
 def minibatch_envs(key, num_envs: int, cfg: TrainConfig) -> jax.Array:

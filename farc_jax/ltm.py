@@ -100,6 +100,14 @@ def grid_spec(width: int = 64, lr: float = 1e-4, max_grad_norm: float = 0.0, sto
     return _predictor_spec(nets.GridPredictor(width=width), (nets.GRID_INPUT,), lr, max_grad_norm, storage_dtype)
 
 
+def minatar_spec(obs_shape: tuple[int, ...], channels: int = 16, width: int = 128, lr: float = 1e-4,
+                 max_grad_norm: float = 0.0, storage_dtype: str = "float32") -> ModuleSpec:
+    """RND's predictor on MinAtar (nets.MinAtarPredictor: one 3x3 conv of `channels`, three dense
+    layers of `width`) on [B, *obs_shape] views, Adam with optional clipping."""
+    model = nets.MinAtarPredictor(channels=channels, width=width)
+    return _predictor_spec(model, tuple(obs_shape), lr, max_grad_norm, storage_dtype)
+
+
 @struct.dataclass
 class LTM:
     params: Params
@@ -406,6 +414,7 @@ __all__ = [
     "grid_spec",
     "init",
     "merge_centroids",
+    "minatar_spec",
     "mlp_spec",
     "n_live",
     "nbytes",

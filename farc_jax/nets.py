@@ -258,7 +258,15 @@ class _Heads(nn.Module):
         return logits, v_ext, v_int
 
 
-class NatureCNNPolicy(nn.Module):
+class _FeedForward:
+    """A feed-forward policy's carry: an unused [B, 1] array, kept only for the policies' common
+    signature (the recurrent ones carry their LSTM state)."""
+
+    def initial_carry(self, batch: int):
+        return jnp.zeros((batch, 1), jnp.float32)
+
+
+class NatureCNNPolicy(_FeedForward, nn.Module):
     """Nature DQN torso (32/8s4, 64/4s2, 64/3s1, fc `hidden`, ReLU) with actor and two value heads.
 
     Feed-forward: the carry is an unused [B, 1] array kept only for a common signature.
@@ -266,9 +274,6 @@ class NatureCNNPolicy(nn.Module):
 
     num_actions: int
     hidden: int = 512
-
-    def initial_carry(self, batch: int):
-        return jnp.zeros((batch, 1), jnp.float32)
 
     @nn.compact
     def __call__(self, carry, obs, first):
@@ -376,7 +381,7 @@ class GridPredictor(nn.Module):
         return _dense(self.width)(x)
 
 
-class GridPolicy(nn.Module):
+class GridPolicy(_FeedForward, nn.Module):
     """MiniGrid's policy: the one-hot 7x7x3 view, two ReLU layers of `hidden`, then the heads.
 
     Feed-forward like `NatureCNNPolicy` (the carry is an unused [B, 1] array); obs [T, B, 7, 7, 3].
@@ -384,9 +389,6 @@ class GridPolicy(nn.Module):
 
     num_actions: int
     hidden: int = 64
-
-    def initial_carry(self, batch: int):
-        return jnp.zeros((batch, 1), jnp.float32)
 
     @nn.compact
     def __call__(self, carry, obs, first):
@@ -446,7 +448,7 @@ MINATAR_CONV = (16, 3, 1)
 """The MinAtar paper's one convolution: 16 channels, 3x3, stride 1, VALID (10x10 -> 8x8x16)."""
 
 
-class MinAtarPolicy(nn.Module):
+class MinAtarPolicy(_FeedForward, nn.Module):
     """The MinAtar paper's network (Young & Tian 2019, its DQN / actor-critic torso): one 3x3
     convolution of 16 channels, stride 1, VALID (10x10 -> 8x8x16), ReLU, flatten, a dense layer of
     `hidden` (the paper's 128), ReLU, then the heads (actor and two value heads, `_Heads`).
@@ -459,9 +461,6 @@ class MinAtarPolicy(nn.Module):
     num_actions: int
     hidden: int = 128
 
-    def initial_carry(self, batch: int):
-        return jnp.zeros((batch, 1), jnp.float32)
-
     @nn.compact
     def __call__(self, carry, obs, first):
         x = nn.relu(_conv(*MINATAR_CONV)(minatar_input(obs)))
@@ -470,7 +469,7 @@ class MinAtarPolicy(nn.Module):
         return (carry,) + _Heads(self.num_actions)(x)
 
 
-class MinAtarMLPPolicy(nn.Module):
+class MinAtarMLPPolicy(_FeedForward, nn.Module):
     """PureJaxRL's `ActorCritic` (purejaxrl/ppo.py; its MinAtar config, examples/brax_minatar.ipynb,
     sets ReLU): the flattened view, a separate actor (two dense layers of `hidden` (64), ReLU, then
     the logits) and critic (two dense layers of `hidden`, ReLU, then the value). Init: gain sqrt(2),
@@ -482,9 +481,6 @@ class MinAtarMLPPolicy(nn.Module):
 
     num_actions: int
     hidden: int = 64
-
-    def initial_carry(self, batch: int):
-        return jnp.zeros((batch, 1), jnp.float32)
 
     @nn.compact
     def __call__(self, carry, obs, first):
