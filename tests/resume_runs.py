@@ -108,3 +108,18 @@ def request_during(monkeypatch, where: str, k: int) -> run.StopRequest:
 
     monkeypatch.setattr(owner, name, wrapped)
     return request
+
+
+def assert_cut_run_is_the_uncut_run(cfg, monkeypatch, calls: int = 5):
+    """`cfg` run uncut and cut by a stop signal after call 2, then resumed (on a suite whose envs a
+    checkpoint holds): the same lines, `calls` of them per seed, the same final checkpoint (number
+    `calls`) leaf for leaf, and the events log saying the envs were restored. Returns the final state."""
+    uncut = run.train(replace(cfg, name="uncut"), "test", progress=False)
+    cut = cut_and_resume(cfg, "cut", monkeypatch, k=2)
+    assert lines(cut) == lines(uncut)
+    assert len(lines(uncut)) == calls * cfg.num_seeds
+    (ca, a, meta_a), (cb, b, meta_b) = final_state(uncut, cfg), final_state(cut, cfg)
+    assert ca == cb == calls and meta_a == meta_b
+    assert_same_state(a, b)
+    assert "envs and every RNG restored from the checkpoint (exact)" in (cut / "events.log").read_text()
+    return a

@@ -10,7 +10,7 @@ from farc_jax import curiosity, envs, nets, run, trainer
 from farc_jax.config import ConfigError, EnvConfig, replace
 from farc_jax.presets import preset
 from farc_jax.envs import minatar
-from resume_runs import assert_same_state, cut_and_resume, final_state, lines
+from resume_runs import assert_cut_run_is_the_uncut_run
 from trainer_runs import run_calls
 
 pytestmark = pytest.mark.slow  # trainers, commands or subprocesses: not in `make test-fast`
@@ -264,14 +264,6 @@ def test_the_minatar_preset_is_purejaxrl_s_ppo():
 
 def test_a_cut_minatar_run_resumed_is_the_uncut_run_bit_for_bit(tmp_path, monkeypatch):
     """FAR (the most state: the LTM, the envs' gymnax states and keys, the policy) with 2 packed
-    seeds, cut after call 2 by a stop signal and resumed (tests/test_resume.py's helpers)."""
-    cfg = minatar_cfg("far", 5, run_dir=str(tmp_path))
-    uncut = run.train(replace(cfg, name="uncut"), "test", progress=False)
-    cut = cut_and_resume(cfg, "cut", monkeypatch, k=2)
-    assert lines(cut) == lines(uncut)
-    assert len(lines(uncut)) == 5 * cfg.num_seeds
-    (ca, a, meta_a), (cb, b, meta_b) = final_state(uncut, cfg), final_state(cut, cfg)
-    assert ca == cb == 5 and meta_a == meta_b
+    seeds, cut after call 2 by a stop signal and resumed (tests/resume_runs.py's check)."""
+    a = assert_cut_run_is_the_uncut_run(minatar_cfg("far", 5, run_dir=str(tmp_path)), monkeypatch)
     assert "handle" in a
-    assert_same_state(a, b)
-    assert "envs and every RNG restored from the checkpoint (exact)" in (cut / "events.log").read_text()

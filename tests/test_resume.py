@@ -10,22 +10,15 @@ import pytest
 
 from farc_jax import run
 from farc_jax.config import METHODS, replace
-from resume_runs import assert_same_state, cut_and_resume, final_state, lines, minigrid_cfg, request_during
+from resume_runs import (assert_cut_run_is_the_uncut_run, assert_same_state, cut_and_resume, final_state, lines,
+                         minigrid_cfg, request_during)
 
 pytestmark = pytest.mark.slow  # trainers and runs: not in `make test-fast`
 
 
 @pytest.mark.parametrize("method", METHODS)
 def test_a_cut_minigrid_run_resumed_is_the_uncut_run_bit_for_bit(method, tmp_path, monkeypatch):
-    cfg = minigrid_cfg(method, run_dir=str(tmp_path))
-    uncut = run.train(replace(cfg, name="uncut"), "test", progress=False)
-    cut = cut_and_resume(cfg, "cut", monkeypatch, k=2)
-    assert lines(cut) == lines(uncut)
-    assert len(lines(uncut)) == 5 * cfg.num_seeds
-    (ca, a, meta_a), (cb, b, meta_b) = final_state(uncut, cfg), final_state(cut, cfg)
-    assert ca == cb == 5 and meta_a == meta_b
-    assert_same_state(a, b)
-    assert "envs and every RNG restored from the checkpoint (exact)" in (cut / "events.log").read_text()
+    assert_cut_run_is_the_uncut_run(minigrid_cfg(method, run_dir=str(tmp_path)), monkeypatch)
 
 
 @pytest.mark.parametrize("where", ["line", "checkpoint"])
