@@ -97,9 +97,10 @@ atari: $(STAMP)
 # farc's side of the Breakout comparison with CleanRL (docs/learning.md) at about 10 minutes of a
 # 2-core box: one seed of the cleanrl-ppo preset for 250k agent steps (annealed as the 10M-step run),
 # then its returns every 50k steps beside the docs' three seeds (results/learning/check.md).
+LEARNING_DIR ?= runs/learning
 learning: $(STAMP)
-	$(PY) -m farc_jax.cli train --preset cleanrl-ppo --total-frames 1000000 --run-dir runs/learning --name breakout_ppo_check $(ARGS)
-	$(PY) experiments/learning/compare.py --farc runs/learning/breakout_ppo_check --cleanrl docs/learning/none \
+	$(PY) -m farc_jax.cli train --preset cleanrl-ppo --total-frames 1000000 --run-dir $(LEARNING_DIR) --name breakout_ppo_check $(ARGS)
+	$(PY) experiments/learning/compare.py --farc $(LEARNING_DIR)/breakout_ppo_check --cleanrl docs/learning/none \
 		--reference docs/learning/breakout_ppo_returns.csv --name check --out results/learning --steps 250000 --every 50000
 
 minigrid: $(STAMP)
