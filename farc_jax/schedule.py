@@ -130,10 +130,20 @@ def schedule_frames(cfg: TrainConfig) -> int:
     return phases[-1].end_call * steps_per_call(cfg) * cfg.env.frames_per_step
 
 
+MINATAR_CHANNELS = {"Asterix-MinAtar": 4, "Breakout-MinAtar": 4, "Freeway-MinAtar": 7, "SpaceInvaders-MinAtar": 6}
+"""Channels of each MinAtar game's own observation in gymnax (what `envs.minatar.game_channels` reads
+off the game; tests/test_minatar_shift.py holds the two equal), known here without importing gymnax."""
+
+
 def obs_spec(env: EnvConfig) -> tuple[tuple[int, ...], str]:
     """(observation shape, what fixes the action count) of an env config, without building it."""
     if env.suite == "minigrid":
         return (7, 7, 3), "MiniGrid's 7 actions"
+    if env.suite == "minatar":
+        if env.game not in MINATAR_CHANNELS:
+            raise ConfigError(f"unknown MinAtar game {env.game!r}; choose one of {', '.join(MINATAR_CHANNELS)}.")
+        channels = env.minatar_channels or MINATAR_CHANNELS[env.game]
+        return (10, 10, channels), "MinAtar's 6 actions" if env.full_action_space else f"{env.game}'s minimal action set"
     return (env.stack, 84, 84), "18 actions" if env.full_action_space else f"{env.game}'s minimal action set"
 
 
@@ -149,11 +159,14 @@ def check_schedule(cfg: TrainConfig) -> None:
             raise ConfigError(f"phase {name} may not change num_envs ({a.num_envs} in A, {b.num_envs} in {name}).")
         (shape_a, act_a), (shape_b, act_b) = obs_spec(a), obs_spec(b)
         if shape_a != shape_b or a.suite != b.suite:
+            pad = (" (set env.minatar_channels to the larger game's channel count: zero channels pad the other)"
+                   if a.suite == b.suite == "minatar" else "")
             raise ConfigError(f"phase {name}'s observations are {shape_b} ({b.suite}) but A's are {shape_a} ({a.suite}); "
-                              "every phase must give the policy the same observations.")
-        if a.suite == "atari" and b.game != a.game and not (a.full_action_space and b.full_action_space):
+                              f"every phase must give the policy the same observations{pad}.")
+        if a.suite in ("atari", "minatar") and b.game != a.game and not (a.full_action_space and b.full_action_space):
+            every = "18" if a.suite == "atari" else "6"
             raise ConfigError(f"phases A ({a.game}) and {name} ({b.game}) play different games: set "
-                              "env.full_action_space true so that both have the same 18 actions.")
+                              f"env.full_action_space true so that both have the same {every} actions.")
         replace(cfg, env=b, shift=replace(cfg.shift, phases=())).validate()  # B's own settings
     want = schedule_frames(cfg)
     if cfg.total_frames != want:
@@ -169,5 +182,5 @@ def phase_at(phases: list[Phase], call: int) -> int:
     return len(phases) - 1
 
 
-__all__ = ["PHASE_NAMES", "Phase", "check_schedule", "obs_spec", "parse_length", "parse_phases", "phase_at",
+__all__ = ["MINATAR_CHANNELS", "PHASE_NAMES", "Phase", "check_schedule", "obs_spec", "parse_length", "parse_phases", "phase_at",
            "phase_config", "phase_env", "schedule", "schedule_frames", "steps_per_call"]

@@ -30,6 +30,9 @@ SUITE_DEFAULTS = {
                  "methods": ("ppo", "rnd", "far"), "rhos": (5.0,), "seeds": 5, "probe_size": 2048, "probe_every": 1, "window": 100_000},
     "atari": {"game": "Riverraid", "phases": ("A:150k", "B:150k", "A:150k"), "b": ("game=Jamesbond",),
               "methods": ("rnd", "far"), "rhos": (), "seeds": 1, "probe_size": 1024, "probe_every": 8, "window": 8_192},
+    "minatar": {"game": "Breakout-MinAtar", "phases": ("A:1M", "B:1M", "A:1M"), "b": ("game=SpaceInvaders-MinAtar",),
+                "methods": ("rnd", "far"), "rhos": (5.0,), "seeds": 5, "probe_size": 2048, "probe_every": 1,
+                "window": 100_000},
 }
 """What an empty argument means, per suite (docs/shift.md says why)."""
 TAIL = 0.1
@@ -38,32 +41,35 @@ TAIL = 0.1
 
 @dataclass(frozen=True)
 class ShiftArgs:
-    suite: Literal["minigrid", "atari"] = "minigrid"
-    """MiniGrid MultiRoom (the main result) or Atari (two games alternating)."""
+    suite: Literal["minigrid", "atari", "minatar"] = "minigrid"
+    """MiniGrid MultiRoom (the main result), Atari (two games alternating) or MinAtar (two games
+    alternating, where the policy learns on a CPU)."""
     phases: tuple[str, ...] = ()
-    """Schedule, NAME:LENGTH in frames per seed (MiniGrid: steps); empty: A:1M B:500k A:500k (MiniGrid),
-    A:150k B:150k A:150k (Atari)."""
+    """Schedule, NAME:LENGTH in frames per seed (MiniGrid, MinAtar: steps); empty: A:1M B:500k A:500k
+    (MiniGrid), A:150k B:150k A:150k (Atari), A:1M B:1M A:1M (MinAtar)."""
     b: tuple[str, ...] = ()
-    """Phase B as env changes FIELD=VALUE; empty: floor_colour=blue (MiniGrid), game=Jamesbond (Atari)."""
+    """Phase B as env changes FIELD=VALUE; empty: floor_colour=blue (MiniGrid), game=Jamesbond (Atari),
+    game=SpaceInvaders-MinAtar (MinAtar)."""
     game: str = ""
-    """Phase A's env: empty: MiniGrid-MultiRoom-N4-S5-v0 (MiniGrid), Riverraid (Atari)."""
+    """Phase A's env: empty: MiniGrid-MultiRoom-N4-S5-v0 (MiniGrid), Riverraid (Atari), Breakout-MinAtar
+    (MinAtar)."""
     methods: tuple[str, ...] = ()
-    """ppo, rnd, far (FAR at the preset's rho 10); empty: ppo rnd far (MiniGrid), rnd far (Atari)."""
+    """ppo, rnd, far (FAR at the preset's rho 10); empty: ppo rnd far (MiniGrid), rnd far (Atari, MinAtar)."""
     rhos: tuple[float, ...] = (-1.0,)
-    """More FAR runs at these thresholds; the default -1 means the suite's (MiniGrid: 5; Atari: none)."""
+    """More FAR runs at these thresholds; the default -1 means the suite's (MiniGrid, MinAtar: 5; Atari: none)."""
     seeds: int = 0
-    """Seeds packed in one process; 0: 5 (MiniGrid), 1 (Atari)."""
+    """Seeds packed in one process; 0: 5 (MiniGrid, MinAtar), 1 (Atari)."""
     seed: int = 0
     """Base seed."""
     probe_size: int = 0
-    """Observations per probe set and seed; 0: 2048 (MiniGrid), 1024 (Atari)."""
+    """Observations per probe set and seed; 0: 2048 (MiniGrid, MinAtar), 1024 (Atari)."""
     probe_every: int = 0
-    """Metric lines between probe evaluations (a phase's last line always has one); 0: 1 (MiniGrid),
-    8 (Atari, whose conv predictors make an evaluation cost about an iteration)."""
+    """Metric lines between probe evaluations (a phase's last line always has one); 0: 1 (MiniGrid,
+    MinAtar), 8 (Atari, whose conv predictors make an evaluation cost about an iteration)."""
     window: int = 0
     """Steps after a switch in which FAR's fragmentations and recalls are counted (and the rollouts'
-    intrinsic reward compared); 0: 100k (MiniGrid), 8,192 (Atari: 4 metric lines; its phases are
-    37,500 steps)."""
+    intrinsic reward compared); 0: 100k (MiniGrid, MinAtar), 8,192 (Atari: 4 metric lines; its phases
+    are 37,500 steps)."""
     levels: int = 20_000
     """MiniGrid: levels in the JAX MultiRoom's bank."""
     set: tuple[str, ...] = ()
@@ -89,12 +95,32 @@ def resolved(args: ShiftArgs) -> ShiftArgs:
         window=args.window or d["window"])
 
 
+def minatar_config(args: ShiftArgs) -> TrainConfig:
+    """The MinAtar suite's base config: the `minatar` preset on phase A's game with all 6 of MinAtar's
+    actions (two games' minimal sets differ), every game of the schedule padded with zero channels
+    to the largest one's channel count (Breakout 4 and SpaceInvaders 6: 6, Breakout's last two
+    channels zero; `env.minatar_channels`), and a constant learning rate: the preset anneals it to 0
+    over its run, which would give A2 a smaller step than A1 had and confound what forgetting costs
+    with the schedule (docs/minatar.md)."""
+    from .envs.minatar import check_game, game_channels
+
+    games = [args.game] + [v for k, _, v in (item.partition("=") for item in args.b) if k.removeprefix("env.") == "game"]
+    for g in games:
+        check_game(g)
+    cfg = preset("minatar")
+    channels = max(game_channels(g) for g in games) if len(set(games)) > 1 else 0
+    return replace(cfg, env=replace(cfg.env, game=args.game, full_action_space=True, minatar_channels=channels),
+                   ppo=replace(cfg.ppo, lr_anneal_frames=0))
+
+
 def run_config(args: ShiftArgs, method: str, rho: float | None) -> TrainConfig:
     """The trainer config of one configuration (args resolved)."""
     if args.suite == "minigrid":
         cfg = preset("minigrid")
         cfg = replace(cfg, env=replace(cfg.env, game=args.game, minigrid_backend="jax", num_levels=args.levels),
                       ppo=replace(cfg.ppo, int_adv_coef=1.0))
+    elif args.suite == "minatar":
+        cfg = minatar_config(args)
     else:
         cfg = preset("small")
         cfg = replace(cfg, env=replace(cfg.env, game=args.game, full_action_space=True), checkpoint_every=25)

@@ -7,7 +7,9 @@ packed in one process and `shift.phases` set (`shift.py`). MiniGrid (`--suite mi
 default): MultiRoom-N4-S5 on 20,000 levels of MiniGrid's generator, B = the same levels with every
 floor painted (`env.floor_colour`), the `minigrid` preset with intrinsic advantage weight 1, 5
 seeds. Atari (`--suite atari`): Riverraid -> Jamesbond -> Riverraid with 18 actions in both
-(`env.full_action_space`), the `small` preset, 1 seed. Runs live in `<out>/runs/<label>/`; a
+(`env.full_action_space`), the `small` preset, 1 seed. MinAtar (`--suite minatar`): Breakout ->
+SpaceInvaders -> Breakout with all 6 of MinAtar's actions, both games padded to 6 channels, the
+`minatar` preset at a constant learning rate, 5 seeds (`shift_bench.minatar_config`). Runs live in `<out>/runs/<label>/`; a
 finished run is reused, an interrupted one resumes. After every command the results of all runs
 found are gathered into
 
@@ -59,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
             for name, cfg in cfgs:
                 experiment.train_or_reuse(cfg, name, args.restart, args.progress,
                                         f"{args.seeds} seed(s), {' '.join(args.phases)}, B = {', '.join(args.b)}",
-                                        preset_name="minigrid" if args.suite == "minigrid" else "small")
+                                        preset_name={"minigrid": "minigrid", "minatar": "minatar"}.get(args.suite, "small"))
         gather(args)
     except ConfigError as e:
         print(f"farc shift: {e}", file=sys.stderr)
