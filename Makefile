@@ -15,7 +15,7 @@ GAMMA  ?= 0.9995
 RUN    ?=
 SUITE  ?= minigrid atari
 
-.PHONY: install install-cuda gpu-check test test-fast slurm-test gpu-wheels video toy toy-bench rooms bench bench-ltm sweep report atari learning minigrid minigrid-fig3 minigrid-far shift heterogeneity probe clean
+.PHONY: install install-cuda gpu-check test test-fast slurm-test gpu-wheels video toy toy-bench rooms bench bench-ltm sweep report atari learning minatar minigrid minigrid-fig3 minigrid-far shift heterogeneity probe clean
 
 install: $(STAMP)
 
@@ -111,6 +111,10 @@ minigrid-fig3: $(STAMP)
 
 minigrid-far: $(STAMP)
 	$(PY) -m farc_jax.cli minigrid-far $(ARGS)
+
+# PPO vs RND vs FAR on MinAtar (docs/minatar.md): 5 seeds x 3M steps on Breakout and SpaceInvaders.
+minatar: $(STAMP)
+	$(PY) -m farc_jax.cli minatar $(ARGS)
 
 shift: $(STAMP)
 	for s in $(SUITE); do $(PY) -m farc_jax.cli shift --suite $$s $(ARGS) || exit 1; done

@@ -16,6 +16,7 @@ COMMANDS = {
     "rooms": ("farc_jax.commands.rooms", "heterogeneous rooms toy: RND vs FARCuriosity forgetting and fragment quality"),
     "minigrid": ("farc_jax.commands.minigrid", "decaying visit counts on MiniGrid MultiRoom (paper Fig. 3)"),
     "minigrid-far": ("farc_jax.commands.minigrid_far", "PPO vs RND vs FARCuriosity on MiniGrid MultiRoom"),
+    "minatar": ("farc_jax.commands.minatar", "PPO vs RND vs FARCuriosity on MinAtar's games (gymnax), 5 seeds each"),
     "shift": ("farc_jax.commands.shift", "phase-shift benchmark: does the curiosity forget A during B, does FAR recall it?"),
     "sweep": ("farc_jax.commands.sweep", "expand a sweep spec into runs and launch them locally or on SLURM"),
     "report": ("farc_jax.commands.report", "tables and figures of the paper from run directories"),
