@@ -177,12 +177,15 @@ class PPOConfig:
     """PPO ratio clip."""
     norm_adv: bool = True
     """Normalize the combined advantage over each minibatch."""
-    policy: Literal["cnn", "lstm", "grid", "grid-lstm", "minatar", "minatar-mlp"] = "lstm"
-    """Policy network: Nature CNN or the paper's conv + LSTM policy (Atari); on MiniGrid's one-hot
+    policy: Literal["cnn", "lstm", "cleanrl-rnd", "grid", "grid-lstm", "minatar", "minatar-mlp"] = "lstm"
+    """Policy network: Nature CNN, the paper's conv + LSTM policy or CleanRL's RND agent (`cleanrl-rnd`:
+    Nature convs -> 256 -> `hidden`, an actor layer of `hidden`, an extra layer of `hidden` added to
+    the torso's output for the value heads; `nets.CleanRLRNDPolicy`) (Atari); on MiniGrid's one-hot
     7x7x3 view an MLP (`grid`) or conv + LSTM (`grid-lstm`); on MinAtar's 10x10xC view the MinAtar
     paper's conv 16 3x3 + dense (`minatar`) or PureJaxRL's actor-critic MLP (`minatar-mlp`)."""
     hidden: int = 512
-    """Width of the policy's dense layer and LSTM (`minatar-mlp`: of each of its hidden layers)."""
+    """Width of the policy's dense layer and LSTM (`minatar-mlp`: of each of its hidden layers;
+    `cleanrl-rnd`: of its 448 layers, CleanRL's value)."""
     lr_anneal_frames: int = 0
     """Anneal the learning rate linearly to 0 over this many frames, as CleanRL's `anneal_lr` does over
     its whole run: constant within an iteration, `lr * (1 - i / I)` in iteration i of I. A run cut
@@ -192,6 +195,9 @@ class PPOConfig:
     """Clip each value head's change from its rollout value to +-clip_eps and take the larger of the
     clipped and unclipped squared errors (CleanRL's `clip_vloss`); False: the plain squared error
     (the default, as RND's value loss)."""
+    clip_vloss_int: bool = True
+    """With `clip_vloss`: clip the intrinsic value head too (the default); False clips the extrinsic
+    head alone and keeps the intrinsic head's plain squared error (CleanRL's `ppo_rnd_envpool.py`)."""
     minibatch: Literal["envs", "samples"] = "envs"
     """What a minibatch is made of: whole envs (each env's rollout replayed from its stored initial
     state: the only choice for a recurrent policy; the default), or samples drawn across time and
@@ -213,6 +219,14 @@ class RNDConfig:
     """Feature width of target and predictor (and the predictor's hidden layers)."""
     lr: float = 1e-4
     """Adam learning rate of the predictor(s)."""
+    joint_optimizer: bool = False
+    """Method rnd: train the predictor inside the PPO update, with the policy's optimizer (CleanRL's
+    `ppo_rnd_envpool.py`): every PPO minibatch's loss is the PPO loss plus the predictor loss on that
+    minibatch's samples, each sample counted with probability `sample_share` (a Bernoulli mask, the
+    mean over the masked samples), and ONE Adam step (the policy's rate and anneal, eps 1e-5) after
+    ONE global gradient-norm clip over the policy's and the predictor's gradients. `lr` is then
+    unused. False (the default): the predictor has its own Adam and clip and trains after PPO on
+    whole-env minibatches of a fixed count of samples (`curiosity.RNDCuriosity.learn`)."""
 
 
 @dataclass(frozen=True)
@@ -360,8 +374,8 @@ class TrainConfig:
         _check(self.num_seeds > 0, f"num_seeds must be positive, got {self.num_seeds}.")
         _check(self.ppo.minibatch in ("envs", "samples"),
                f"ppo.minibatch must be 'envs' or 'samples', got {self.ppo.minibatch!r}.")
-        _check(self.ppo.minibatch == "envs" or self.ppo.policy in ("cnn", "grid") + MINATAR_POLICIES,
-               f"ppo.minibatch samples needs a feed-forward policy (cnn or grid), or on MinAtar minatar or "
+        _check(self.ppo.minibatch == "envs" or self.ppo.policy in ("cnn", "cleanrl-rnd", "grid") + MINATAR_POLICIES,
+               f"ppo.minibatch samples needs a feed-forward policy (cnn, cleanrl-rnd or grid), or on MinAtar minatar or "
                f"minatar-mlp: the {self.ppo.policy} policy replays whole envs' rollouts.")
         if self.method == "far":
             _check(
@@ -369,6 +383,8 @@ class TrainConfig:
                 f"LTM capacity {self.far.capacity} is smaller than num_envs={self.env.num_envs}.",
             )
         _check(0.0 < self.rnd.sample_share <= 1.0, f"sample_share must be in (0, 1], got {self.rnd.sample_share}.")
+        _check(not self.rnd.joint_optimizer or self.method == "rnd",
+               f"rnd.joint_optimizer is for method rnd (one predictor beside the policy), got method {self.method}.")
         _check(self.env.noop_max >= 1,
                f"env.noop_max must be at least 1 (envpool runs 1 to noop_max no-ops), got {self.env.noop_max}.")
         _check(0.0 <= self.env.sticky_actions < 1.0, f"sticky_actions must be in [0, 1), got {self.env.sticky_actions}.")

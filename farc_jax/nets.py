@@ -285,6 +285,42 @@ class NatureCNNPolicy(_FeedForward, nn.Module):
         return (carry,) + _Heads(self.num_actions)(x)
 
 
+class CleanRLRNDPolicy(_FeedForward, nn.Module):
+    """CleanRL's RND agent (`ppo_rnd_envpool.py`, its `Agent`): the Nature conv torso (32/8s4,
+    64/4s2, 64/3s1, ReLU), a dense layer of 256 and one of `hidden` (CleanRL's 448), ReLU; the actor
+    is a dense layer of `hidden` (ReLU) then the logits; an extra dense layer of `hidden` (ReLU) whose
+    output is ADDED to the torso's for the two value heads (extrinsic, intrinsic), each one linear
+    output. Init gains as CleanRL's `layer_init`: sqrt(2) for the torso, 0.1 for the extra layer,
+    0.01 for the actor's two layers and for both value heads; biases 0. The kernels are this
+    project's QR-free Gaussians of the orthogonal scale (`scaled_normal`: variance gain**2 / fan_in)
+    where CleanRL draws orthogonal matrices.
+
+    Feed-forward (the carry is an unused [B, 1] array); obs [T, B, stack, 84, 84] uint8 (or their
+    first-layer patches, `update_inputs`)."""
+
+    num_actions: int
+    hidden: int = 448
+
+    @nn.compact
+    def __call__(self, carry, obs, first):
+        x = _frames_or_patches(obs)
+        for c, k, s in ((32, 8, 4), (64, 4, 2), (64, 3, 1)):
+            x = nn.relu(_conv(c, k, s)(x))
+        x = x.reshape(x.shape[:-3] + (-1,))
+        x = nn.relu(_dense(CLEANRL_RND_TORSO)(x))
+        hidden = nn.relu(_dense(self.hidden)(x))
+        a = nn.relu(_dense(self.hidden, 0.01)(hidden))
+        logits = _dense(self.num_actions, 0.01)(a)
+        features = nn.relu(_dense(self.hidden, 0.1)(hidden)) + hidden
+        v_ext = _dense(1, 0.01)(features)[..., 0]
+        v_int = _dense(1, 0.01)(features)[..., 0]
+        return carry, logits, v_ext, v_int
+
+
+CLEANRL_RND_TORSO = 256
+"""Width of the dense layer after the convolutions in CleanRL's RND agent (before the 448 one)."""
+
+
 class _ResetLSTM(nn.Module):
     """An LSTM scanned over time whose state is zeroed where `first` is set."""
 
@@ -550,7 +586,7 @@ def update_inputs(kind: str, obs: jnp.ndarray):
 
 
 def make_policy(kind: str, num_actions: int, hidden: int) -> nn.Module:
-    """`cnn` or `lstm` (Atari), `grid` / `grid-lstm` (MiniGrid) or `minatar` / `minatar-mlp`
+    """`cnn`, `lstm` or `cleanrl-rnd` (Atari), `grid` / `grid-lstm` (MiniGrid) or `minatar` / `minatar-mlp`
     (MinAtar): PPOConfig.policy."""
     if kind == "minatar":
         return MinAtarPolicy(num_actions, hidden)
@@ -560,8 +596,11 @@ def make_policy(kind: str, num_actions: int, hidden: int) -> nn.Module:
         return NatureCNNPolicy(num_actions, hidden)
     if kind == "lstm":
         return LSTMPolicy(num_actions, hidden)
+    if kind == "cleanrl-rnd":
+        return CleanRLRNDPolicy(num_actions, hidden)
     if kind == "grid":
         return GridPolicy(num_actions, hidden)
     if kind == "grid-lstm":
         return GridLSTMPolicy(num_actions, hidden)
-    raise ValueError(f"unknown policy {kind!r}; choose cnn, lstm, grid, grid-lstm, minatar or minatar-mlp.")
+    raise ValueError(f"unknown policy {kind!r}; choose cnn, lstm, cleanrl-rnd, grid, grid-lstm, minatar or "
+                     "minatar-mlp.")

@@ -5,6 +5,7 @@ rollout from its stored initial state)."""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Callable, NamedTuple
 
 import jax
@@ -76,6 +77,7 @@ class Batch(NamedTuple):
     carry: Any
     v_ext: Any = None  # [T, N] the rollout's values: the reference of `clip_vloss` (None without it)
     v_int: Any = None
+    extra: Any = None  # a pytree of [T, N, ...] leaves that `joint_update`'s extra loss reads (None: none)
 
 
 class LossAux(NamedTuple):
@@ -116,7 +118,8 @@ def loss_terms(
     intrinsic one when `cfg.int_episodic`; otherwise the value losses average over all samples (the
     behaviour before the option). Value losses are 0.5 * squared error, unclipped (as RND), or with
     `cfg.clip_vloss` 0.5 * the larger of the squared errors of the new value and of the old value
-    (`v_old_*`, the rollout's) moved by at most `clip_eps` toward it (CleanRL's).
+    (`v_old_*`, the rollout's) moved by at most `clip_eps` toward it (CleanRL's); the intrinsic head
+    is clipped so only when `cfg.clip_vloss_int` too (CleanRL's RND clips the extrinsic head alone).
     """
     w = valid.astype(jnp.float32)
     if cfg.norm_adv:
@@ -133,7 +136,8 @@ def loss_terms(
     w_ext = w if cfg.bootstrap_truncation else jnp.ones_like(w)
     w_int = w_ext if cfg.int_episodic else jnp.ones_like(w)
     v_loss_ext = 0.5 * _wmean(_value_error(v_ext, ret_ext, v_old_ext, cfg), w_ext)
-    v_loss_int = 0.5 * _wmean(_value_error(v_int, ret_int, v_old_int, cfg), w_int) if use_int else jnp.zeros(())
+    int_cfg = cfg if cfg.clip_vloss_int else dataclasses.replace(cfg, clip_vloss=False)
+    v_loss_int = 0.5 * _wmean(_value_error(v_int, ret_int, v_old_int, int_cfg), w_int) if use_int else jnp.zeros(())
     loss = policy_loss + cfg.vf_coef * (v_loss_ext + v_loss_int) - cfg.ent_coef * entropy
     approx_kl = _wmean((ratio - 1.0) - log_ratio, w)
     clip_frac = _wmean((jnp.abs(ratio - 1.0) > cfg.clip_eps).astype(jnp.float32), w)
@@ -210,37 +214,81 @@ def update(
     `apply_fn(params, carry, obs [T, B, ...], first [T, B]) -> (carry, logits, v_ext, v_int)`.
     Returns the new params and optimizer state and the loss terms averaged over all minibatches.
     """
+    params, opt_state, aux, _ = _update(params, opt_state, batch, key, apply_fn, optimizer, cfg, use_int, None)
+    return params, opt_state, aux
+
+
+def joint_update(
+    params: dict,
+    opt_state: Any,
+    batch: Batch,
+    key: jax.Array,
+    apply_fn: Callable,
+    optimizer: optax.GradientTransformation,
+    cfg: PPOConfig,
+    use_int: bool,
+    extra_loss: Callable[[Any, Any, jax.Array], jax.Array],
+) -> tuple[dict, Any, LossAux, jax.Array]:
+    """`update` with a second loss in every minibatch, minimized by the same optimizer steps (CleanRL's
+    RND: `loss = ppo loss + forward loss`, one Adam, one gradient clip over both nets).
+
+    `params` is {"policy": the policy's, "extra": the extra loss's}; `opt_state` is `optimizer`'s state
+    of that dict (so a global-norm clip in `optimizer` clips both nets' gradients together).
+    `extra_loss(extra params, the minibatch's rows of batch.extra, key) -> scalar`: `batch.extra`'s
+    leaves are [T, N, ...] and arrive laid out as the minibatch's other fields ([T, B, ...] for whole
+    envs, [1, B, ...] for samples); each minibatch has a key of its own. The minibatches and their
+    order are `update`'s for the same `key`. Returns (params, optimizer state, the PPO loss terms
+    averaged over all minibatches, the extra loss averaged over them)."""
+    return _update(params, opt_state, batch, key, apply_fn, optimizer, cfg, use_int, extra_loss)
+
+
+def _update(params, opt_state, batch: Batch, key, apply_fn, optimizer, cfg: PPOConfig, use_int: bool, extra_loss):
     if cfg.minibatch == "samples":
         batch = samples_batch(batch)
     num_envs = batch.actions.shape[1]
     mb = num_envs // cfg.num_minibatches
 
-    def loss_fn(p, b: Batch):
+    def ppo_loss(p, b: Batch):
         _, logits, v_ext, v_int = apply_fn(p, b.carry, b.obs, b.first)
         return loss_terms(
             logits, v_ext, v_int, b.actions, b.logp, b.advantages, b.ret_ext, b.ret_int, b.valid, cfg, use_int,
             b.v_ext, b.v_int,
         )
 
-    grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+    def joint_loss(p, b: Batch, k):
+        loss, aux = ppo_loss(p["policy"], b)
+        extra = extra_loss(p["extra"], b.extra, k)
+        return loss + extra, (aux, extra)
+
+    grad_fn = jax.value_and_grad(ppo_loss if extra_loss is None else joint_loss, has_aux=True)
 
     def take(b: Batch, idx: jax.Array) -> Batch:
         timed = {k: jax.tree.map(lambda a: jnp.take(a, idx, axis=1), v) for k, v in b._asdict().items() if k != "carry"}
         return Batch(**timed, carry=jax.tree.map(lambda c: jnp.take(c, idx, axis=0), b.carry))
 
-    def minibatch(carry, idx):
+    def minibatch(carry, inp):
         p, o = carry
-        (_, aux), grads = grad_fn(p, take(batch, idx))
+        if extra_loss is None:
+            (_, aux), grads = grad_fn(p, take(batch, inp))
+        else:
+            idx, k = inp
+            (_, aux), grads = grad_fn(p, take(batch, idx), k)
         updates, o = optimizer.update(grads, o, p)
         return (optax.apply_updates(p, updates), o), aux
 
     def epoch(carry, k):
         perm = jax.random.permutation(k, num_envs).reshape(cfg.num_minibatches, mb)
-        return jax.lax.scan(minibatch, carry, perm)
+        if extra_loss is None:
+            return jax.lax.scan(minibatch, carry, perm)
+        # The extra loss's keys come from a fold of the epoch's key: the permutation is `update`'s.
+        return jax.lax.scan(minibatch, carry, (perm, jax.random.split(jax.random.fold_in(k, 1), cfg.num_minibatches)))
 
     (params, opt_state), aux = jax.lax.scan(epoch, (params, opt_state), jax.random.split(key, cfg.num_epochs))
-    return params, opt_state, jax.tree.map(jnp.mean, aux)
+    if extra_loss is None:
+        return params, opt_state, jax.tree.map(jnp.mean, aux), None
+    aux, extra = aux
+    return params, opt_state, jax.tree.map(jnp.mean, aux), jnp.mean(extra)
 
 
-__all__ = ["Batch", "LossAux", "advantages", "gae", "loss_terms", "lr_schedule", "make_optimizer", "policy_optimizer",
-           "samples_batch", "update"]
+__all__ = ["Batch", "LossAux", "advantages", "gae", "joint_update", "loss_terms", "lr_schedule", "make_optimizer",
+           "policy_optimizer", "samples_batch", "update"]

@@ -1,5 +1,5 @@
 """The named whole configurations (`farc train --preset NAME`): the papers' settings, a CPU-sized
-default, CleanRL's PPO, the MiniGrid and MinAtar suites' presets, and tiny ones for the tests
+default, CleanRL's PPO and RND, the MiniGrid and MinAtar suites' presets, and tiny ones for the tests
 (docs/atari.md, "Presets"; docs/minigrid.md; docs/minatar.md)."""
 
 from __future__ import annotations
@@ -59,6 +59,54 @@ def _cleanrl_ppo() -> TrainConfig:
         iters_per_call=2,
         log_every=5,
         checkpoint_every=10,
+    )
+
+
+CLEANRL_RND_STEPS = 2_000_000_000
+"""CleanRL `ppo_rnd_envpool.py`'s default `total_timesteps` (agent steps): its learning rate anneals
+to 0 over these."""
+
+
+def _cleanrl_rnd() -> TrainConfig:
+    """CleanRL's `ppo_rnd_envpool.py` (its defaults; docs/learning.md, "RND: farc's cleanrl-rnd
+    preset against CleanRL's settings"): MontezumaRevenge-v5 through envpool with sticky actions
+    0.25, episodic life, clipped rewards, up to 30 no-ops, FIRE at reset and envpool's 27,000-step
+    episodes (a time limit ends the episode as a terminal does); 128 envs x 128 steps; CleanRL's
+    RND agent (`cleanrl-rnd`: Nature convs -> 256 -> 448, a 448 actor layer, an extra 448 layer added
+    to the torso's output for the two value heads); gamma 0.999 extrinsic, 0.99 intrinsic and
+    non-episodic, GAE 0.95, advantage 2 x extrinsic + 1 x intrinsic normalized per minibatch; lr 1e-4
+    annealed linearly as CleanRL's 2B-step run anneals it; 4 epochs x 4 minibatches of samples drawn
+    across time and envs; clip 0.1 on the ratio and on the extrinsic value alone; entropy 0.001,
+    value coefficient 0.5 on the sum of both heads' losses; RND's target (conv + 512) and predictor
+    (conv + 512, 512, 512) on the last frame normalized per pixel and clipped to 5, statistics
+    initialized from 50 rollouts of random actions; the intrinsic reward is half the summed squared
+    error over the std of a discounted (0.99) forward filter of it; the predictor trains inside the
+    PPO update with ONE Adam (eps 1e-5) and ONE gradient clip (0.5) over the policy and the
+    predictor, on a Bernoulli 25% of each minibatch's samples (`rnd.joint_optimizer`). 10M agent
+    steps (40M frames) by default, a line per iteration.
+
+    Where farc differs (docs/learning.md has the whole table): the forward filter runs over time per
+    env (CleanRL's loop runs it across envs, a transposition); the predictor trains on the rollout's
+    next observations normalized under the statistics before this rollout's update (CleanRL: the
+    current observations, after it); envpool's reset steps are left out of the policy loss; the
+    warm-up's envs are reset before training; kernels are Gaussians of the orthogonal scale, not
+    orthogonal; the minibatch advantage std is the population one."""
+    return TrainConfig(
+        method="rnd",
+        env=EnvConfig(game="MontezumaRevenge", num_envs=128, sticky_actions=0.25, episodic_life=True,
+                      reward_clip=True, noop_max=30, fire_reset=True, max_episode_steps=27_000),
+        ppo=PPOConfig(policy="cleanrl-rnd", hidden=448, lr=1e-4, lr_anneal_frames=CLEANRL_RND_STEPS * 4,
+                      max_grad_norm=0.5, num_epochs=4, num_minibatches=4, gamma_ext=0.999, gamma_int=0.99,
+                      gae_lambda=0.95, ext_adv_coef=2.0, int_adv_coef=1.0, int_episodic=False,
+                      bootstrap_truncation=False, vf_coef=0.5, ent_coef=0.001, clip_eps=0.1, norm_adv=True,
+                      clip_vloss=True, clip_vloss_int=False, minibatch="samples"),
+        rnd=RNDConfig(sample_share=0.25, obs_clip=5.0, init_norm_rollouts=50, channels=(32, 64, 64), width=512,
+                      joint_optimizer=True),
+        rollout_len=128,
+        total_frames=40_000_000,
+        iters_per_call=1,
+        log_every=1,
+        checkpoint_every=20,
     )
 
 
@@ -175,7 +223,8 @@ def _minatar_test() -> TrainConfig:
     )
 
 
-PRESETS = {"paper": _paper, "rnd": _rnd_paper, "small": _small, "cleanrl-ppo": _cleanrl_ppo, "test": _test,
+PRESETS = {"paper": _paper, "rnd": _rnd_paper, "small": _small, "cleanrl-ppo": _cleanrl_ppo,
+           "cleanrl-rnd": _cleanrl_rnd, "test": _test,
            "minigrid": _minigrid,
            "minigrid-paper": _minigrid_paper, "minigrid-test": _minigrid_test, "minatar": _minatar,
            "minatar-test": _minatar_test}

@@ -47,3 +47,10 @@ def predictor_loss(target_features: jax.Array, predicted: jax.Array, mask: jax.A
         return jnp.mean(per_sample)
     mask = mask.astype(per_sample.dtype)
     return jnp.sum(per_sample * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def masked_loss(target_features: jax.Array, predicted: jax.Array, key: jax.Array, share: float) -> jax.Array:
+    """CleanRL's forward loss (`ppo_rnd_envpool.py`, `update_proportion`) on [B, F] features: each
+    sample counts with probability `share` (`sample_mask`), and the loss is the mean over the counted
+    samples of the per-sample mean squared error (0 when none counts)."""
+    return predictor_loss(target_features, predicted, sample_mask(key, predicted.shape[:1], share))

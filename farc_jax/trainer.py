@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from . import curiosity, envs, nets, ppo
+from . import curiosity, envs, nets, ppo, rnd
 from .config import TrainConfig
 from .curiosity import Context
 from .envs.common import EnvCarry
@@ -222,6 +222,9 @@ class Trainer:
         self.frames_per_iter = self.T * self.N * cfg.env.frames_per_step
         self.policy_opt = ppo.policy_optimizer(cfg.ppo, self.frames_per_iter)
         self.curiosity = curiosity.make(cfg, self.pool.obs_shape)
+        self.joint = cfg.method == "rnd" and cfg.rnd.joint_optimizer
+        """The predictor trains inside the PPO update with the policy's optimizer (`rnd.joint_optimizer`):
+        `Agent.policy_opt` is then that optimizer's state of {"policy", "extra": the predictor}."""
         self.num_iterations = max(1, math.ceil(cfg.total_frames / self.frames_per_iter))
         self.num_calls = math.ceil(self.num_iterations / cfg.iters_per_call)
         self._init_norm = jax.jit(self._init_obs_norm)
@@ -281,11 +284,12 @@ class Trainer:
         params = self.policy.init(k_pol, carry, obs0[None], first)
         rms = RunningMeanStd.create(self.curiosity.input_shape)
         target = self.curiosity.init_target(k_tgt)
+        cstate = self.curiosity.init(k_cur, target, rms, obs0)
         return Agent(
             policy=params,
-            policy_opt=self.policy_opt.init(params),
+            policy_opt=self.policy_opt.init({"policy": params, "extra": cstate.params} if self.joint else params),
             target=target,
-            curiosity=self.curiosity.init(k_cur, target, rms, obs0),
+            curiosity=cstate,
             obs_rms=rms,
             rew_filter=jnp.zeros(self.N, jnp.float32),
             carry=carry,
@@ -395,18 +399,29 @@ class Trainer:
             batch = ppo.Batch(obs=nets.update_inputs(self.cfg.ppo.policy, traj.obs), first=traj.first,
                               actions=traj.action, logp=traj.logp, advantages=adv, ret_ext=ret_ext, ret_int=ret_int,
                               valid=traj.valid, carry=c["start_carry"],
-                              **({"v_ext": traj.v_ext, "v_int": traj.v_int} if p.clip_vloss else {}))
+                              **({"v_ext": traj.v_ext, "v_int": traj.v_int} if p.clip_vloss else {}),
+                              **({"extra": (c["x"], c["phi"])} if self.joint else {}))
             return {**c, "batch": batch}
 
         def ppo_epochs(c):
             agent = c["agent"]
+            if self.joint:
+                both = {"policy": agent.policy, "extra": c["cstate"].params}
+                both, opt, aux, fwd = ppo.joint_update(both, agent.policy_opt, c["batch"], c["keys"][2],
+                                                       self.policy.apply, self.policy_opt, p, cur.intrinsic,
+                                                       self._joint_predictor_loss)
+                return {**c, "policy": both["policy"], "policy_opt": opt, "ppo_aux": aux,
+                        "cstate": c["cstate"].replace(params=both["extra"]), "joint_loss": fwd}
             params, opt, aux = ppo.update(agent.policy, agent.policy_opt, c["batch"], c["keys"][2], self.policy.apply,
                                           self.policy_opt, p, cur.intrinsic)
             return {**c, "policy": params, "policy_opt": opt, "ppo_aux": aux}
 
         def curiosity_update(c):
             scored, aux = c["scored"], c["ppo_aux"]
-            cstate, cmetrics = cur.learn(c["cstate"], c["x"], c["phi"], scored, c["keys"][3])
+            if self.joint:  # the predictor has trained in the PPO epochs
+                cstate, cmetrics = c["cstate"], {"predictor_loss": c["joint_loss"]}
+            else:
+                cstate, cmetrics = cur.learn(c["cstate"], c["x"], c["phi"], scored, c["keys"][3])
             obs_rms = cur.update_obs_stats(c["agent"].obs_rms, c["next_obs"])
             metrics = Metrics.make(
                 **episode_metrics(c["traj"], scored, cur.intrinsic),
@@ -425,6 +440,12 @@ class Trainer:
 
         return (("target features", target_features), ("score", score), ("advantages", gae),
                 ("ppo epochs", ppo_epochs), ("curiosity update", curiosity_update))
+
+    def _joint_predictor_loss(self, params, extra, key):
+        """`rnd.joint_optimizer`'s predictor loss on one PPO minibatch's samples (`extra` = their RND
+        inputs x and target features phi, leaves [T', B, ...]): `rnd.masked_loss`, CleanRL's."""
+        x, phi = (a.reshape((-1,) + a.shape[2:]) for a in extra)
+        return rnd.masked_loss(phi, self.curiosity.spec.apply(params, x), key, self.cfg.rnd.sample_share)
 
     def _iteration(self, state: TrainState) -> tuple[TrainState, Metrics]:
         agent, env, handle, traj, start_carry = self.rollout(state)

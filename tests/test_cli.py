@@ -52,7 +52,7 @@ BAD_INPUTS = [
     (["train", "--hang-floor-s", "0"], "hang_floor_s must be > 0.0, got 0.0"),
     (["train", "--checkpoint-keep-at", "0"], "checkpoint_keep_at[0] must be at least 1, got 0"),
     (["train", "--far.query-window", "0"], "far.query_window must be at least 1, got 0"),
-    (["train", "--ppo.minibatch", "samples"], "ppo.minibatch samples needs a feed-forward policy (cnn or grid)"),
+    (["train", "--ppo.minibatch", "samples"], "ppo.minibatch samples needs a feed-forward policy (cnn, cleanrl-rnd or grid)"),
     (["train", "--ppo.lr-anneal-frames", "-1"], "ppo.lr_anneal_frames must be at least 0, got -1"),
     (["shift", "--set", "far.held_fire=always"], "far.held_fire must be 'skip' or 'join', got 'always'"),
     (["train", "--env.suite", "minatar", "--env.game", "Breakout-MinAtar"],

@@ -30,9 +30,10 @@ CASES = {
     "minigrid": {"num_levels": 16}, "minigrid-paper": {"num_levels": 16}, "minigrid-test": {"num_levels": 16},
     "minigrid-envpool": {"minigrid_backend": "envpool"},
     "cleanrl-ppo": {},
+    "cleanrl-rnd": {},
     "minatar": {}, "minatar-test": {},
 }
-CASE_METHODS = {"cleanrl-ppo": ("ppo",)}
+CASE_METHODS = {"cleanrl-ppo": ("ppo",), "cleanrl-rnd": ("rnd",)}
 """A preset made for one method lowers with that one (its PPO options are what it adds)."""
 
 
