@@ -75,16 +75,34 @@ def parse(stdout: str) -> tuple[list[tuple[int, float]], list[dict]]:
     return returns, stats
 
 
+PROGRESS_EVERY = 50_000
+"""Agent steps between two progress lines of a seed."""
+ITERATION = re.compile(r"^iteration_stats global_step=(\d+)")
+
+
 def run_seed(python: str, script: Path, seed: int, steps: int, out: Path, extra: list[str]) -> dict:
     cmd = [python, str(script), "--seed", str(seed), "--no-cuda", *extra]
     env = {**os.environ, "FARC_STOP_STEPS": str(steps)}
     load0, t0 = os.getloadavg()[0], time.time()
+    progress_at, sps = 0, "?"
+    text = []
     with open(out / f"log_s{seed}.txt", "w") as log:
-        p = subprocess.run(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=out)
-        log.write(p.stdout)
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=out)
+        for line in p.stdout:  # the log as it comes, and a progress line every PROGRESS_EVERY steps
+            log.write(line)
+            log.flush()
+            text.append(line)
+            m = SPS.match(line)
+            sps = m.group(1) if m else sps
+            m = ITERATION.match(line)
+            if m and int(m.group(1)) // PROGRESS_EVERY > progress_at:
+                progress_at = int(m.group(1)) // PROGRESS_EVERY
+                print(f"seed {seed}: {int(m.group(1)):,} of {steps:,} steps, {sps} steps/s, {time.time() - t0:.0f} s",
+                      flush=True)
+        p.wait()
     if p.returncode != 0:
         raise SystemExit(f"cleanrl_learning: seed {seed} exited {p.returncode}; its output is in {out / f'log_s{seed}.txt'}.")
-    returns, stats = parse(p.stdout)
+    returns, stats = parse("".join(text))
     with open(out / f"returns_s{seed}.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["global_step", "episodic_return"])

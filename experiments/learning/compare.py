@@ -3,7 +3,7 @@
     python experiments/learning/compare.py --farc runs/learning/breakout_farc_ppo \\
         --cleanrl runs/learning/cleanrl_ppo --name breakout_ppo --out docs/learning
 
-Reads farc's run directory (`metrics.jsonl`: one line per seed every `log_every` calls, the mean
+Reads farc's run directory or its metrics file, plain or gzipped (`metrics.jsonl`: one line per seed every `log_every` calls, the mean
 return of the games finished since the line before and their count) and CleanRL's per-seed files
 (`experiments/learning/cleanrl_learning.py`: every finished game's return; each iteration's losses).
 A game's return is its whole score (all lives, unclipped) on both sides.
@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import gzip
 import json
 import math
 from pathlib import Path
@@ -41,9 +42,12 @@ CLEANRL_KEYS = {"entropy": "entropy", "approx_kl": "approx_kl", "clip_frac": "cl
 
 
 def farc_games(run: Path) -> tuple[dict[int, list[tuple[int, float, int]]], dict[int, list[dict]]]:
-    """Per seed: (step, mean return, games) of each line with games, and each line's dynamics."""
+    """Per seed: (step, mean return, games) of each line with games, and each line's dynamics. `run` is
+    a run directory or its metrics file (docs/learning keeps it gzipped: `*_metrics.jsonl.gz`)."""
     games, dyn = {}, {}
-    for line in (run / "metrics.jsonl").read_text().splitlines():
+    path = run / "metrics.jsonl" if run.is_dir() else run
+    text = gzip.decompress(path.read_bytes()).decode() if path.suffix == ".gz" else path.read_text()
+    for line in text.splitlines():
         if not line.strip():
             continue
         x = json.loads(line)
@@ -93,7 +97,7 @@ def fmt(e: stats.Estimate) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--farc", type=Path, required=True, help="farc's run directory (seeds packed)")
+    ap.add_argument("--farc", type=Path, required=True, help="farc's run directory (seeds packed), or its metrics.jsonl[.gz]")
     ap.add_argument("--cleanrl", type=Path, required=True, help="cleanrl_learning.py's --out")
     ap.add_argument("--name", default="breakout_ppo")
     ap.add_argument("--out", type=Path, default=Path("docs/learning"))

@@ -1,0 +1,76 @@
+"""The learning comparison's two scripts (docs/learning.md): `cleanrl_learning.run_seed` on a stand-in
+for CleanRL's adapted script (its output parsed into the per-seed CSVs, a progress line as it runs),
+and `compare.py` reading farc's metrics file as kept in docs/ (gzipped) beside those CSVs: the
+table's windowed returns against a hand computation, and every output written."""
+
+import csv
+import gzip
+import json
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "experiments" / "learning"))
+import cleanrl_learning  # noqa: E402
+import compare  # noqa: E402
+
+STAND_IN = '''
+import os, sys
+stop = int(os.environ["FARC_STOP_STEPS"])
+step = 0
+while step < stop:
+    step += 1024
+    print(f"global_step={step - 512}, episodic_return=[{step / 1024:.1f}]")
+    print("SPS:", 300)
+    print(f"iteration_stats global_step={step} policy_loss=-0.01 value_loss=0.5 entropy=1.3 approx_kl=0.002 "
+          f"clipfrac=0.1 lr=0.00025", flush=True)
+'''
+"""What the adapted script prints per 1,024-step iteration: one game (return = the iteration's
+number), its SPS and its losses."""
+
+
+def _cleanrl_side(tmp_path, capsys, seeds=(1, 2)):
+    script = tmp_path / "stand_in.py"
+    script.write_text(STAND_IN)
+    out = tmp_path / "cleanrl"
+    out.mkdir()
+    for seed in seeds:
+        done = cleanrl_learning.run_seed(sys.executable, script, seed, 102_400, out, [])
+        assert done["episodes"] == 100 and done["iterations"] == 100
+    # the first iteration past 50,000 steps (49 x 1,024)
+    assert "seed 1: 50,176 of 102,400 steps, 300 steps/s" in capsys.readouterr().out.splitlines()[0]
+    return out
+
+
+def test_a_seed_s_output_becomes_its_csvs(tmp_path, capsys):
+    out = _cleanrl_side(tmp_path, capsys, seeds=(1,))
+    with open(out / "returns_s1.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert (rows[0], rows[-1]) == ({"global_step": "512", "episodic_return": "1.0"},
+                                   {"global_step": "101888", "episodic_return": "100.0"})
+    with open(out / "iterations_s1.csv") as f:
+        it = list(csv.DictReader(f))
+    assert it[-1]["global_step"] == "102400" and float(it[-1]["approx_kl"]) == 0.002 and it[-1]["sps"] == "300"
+    assert (out / "log_s1.txt").read_text().count("iteration_stats") == 100
+
+
+def test_compare_reads_farc_s_gzipped_metrics_and_windows_both_sides(tmp_path, capsys):
+    cleanrl = _cleanrl_side(tmp_path, capsys)
+    metrics = tmp_path / "farc_metrics.jsonl.gz"
+    lines = [{"seed": s, "step": 10_240 * k, "episodic_return": float(k + s), "episodes": 2, "entropy": 1.0,
+              "approx_kl": 0.01, "clip_frac": 0.2, "value_loss_ext": 0.3, "policy_loss": 0.0}
+             for k in range(1, 11) for s in (0, 1, 2)]
+    metrics.write_bytes(gzip.compress("".join(json.dumps(x) + "\n" for x in lines).encode()))
+    out = tmp_path / "out"
+    assert compare.main(["--farc", str(metrics), "--cleanrl", str(cleanrl), "--name", "t", "--out", str(out),
+                         "--steps", "102400", "--every", "51200", "--window", "20480", "--bin", "10240"]) == 0
+    table = (out / "t.md").read_text()
+    # farc at 51,200: the lines at 40,960 and 51,200 (k = 4, 5) are in the window; seed s: 4.5 + s.
+    # The IQM of 3 values with rliable's 25% trim on each side is their middle: 5.5.
+    assert "| farc | 0, 1, 2 | 5.5" in table, table
+    # CleanRL at 51,200: games at 31,232-50,688 ending in (30,720, 51,200]: returns 31..50 -> 40.5 each seed.
+    assert "| CleanRL | 1, 2 | 40.5" in table, table
+    with open(out / "t_returns.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["side"] for r in rows} == {"farc", "CleanRL"} and len(rows) == 10 * 5
+    assert (out / "t_dynamics.csv").exists() and (out / "t.png").stat().st_size > 10_000
