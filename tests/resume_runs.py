@@ -110,11 +110,19 @@ def request_during(monkeypatch, where: str, k: int) -> run.StopRequest:
     return request
 
 
-def assert_cut_run_is_the_uncut_run(cfg, monkeypatch, calls: int = 5):
+def uncut_run(cfg):
+    """`cfg` run uncut, as `uncut`; returns its run directory."""
+    return run.train(replace(cfg, name="uncut"), "test", progress=False)
+
+
+def assert_cut_run_is_the_uncut_run(cfg, monkeypatch, calls: int = 5, uncut=None):
     """`cfg` run uncut and cut by a stop signal after call 2, then resumed (on a suite whose envs a
     checkpoint holds): the same lines, `calls` of them per seed, the same final checkpoint (number
-    `calls`) leaf for leaf, and the events log saying the envs were restored. Returns the final state."""
-    uncut = run.train(replace(cfg, name="uncut"), "test", progress=False)
+    `calls`) leaf for leaf, and the events log saying the envs were restored. Returns the final state.
+    `uncut`: the directory of the uncut run where the caller has run it already (`uncut_run` of
+    `cfg` in another run directory, shared by tests that hold their cuts to the same run)."""
+    if uncut is None:
+        uncut = uncut_run(cfg)
     cut = cut_and_resume(cfg, "cut", monkeypatch, k=2)
     assert lines(cut) == lines(uncut)
     assert len(lines(uncut)) == calls * cfg.num_seeds

@@ -84,16 +84,20 @@ def test_shift_on_the_atari_suite(tmp_path):
 def test_sweep_runs_real_training_children_and_the_report_reads_them(tmp_path):
     runs = tmp_path / "sweep"
     spec = tmp_path / "tiny.toml"
-    spec.write_text(f'name = "tiny"\nrun_dir = "{runs}"\npreset = "test"\ngames = ["Pong"]\nmethods = ["ppo", "far"]\n'
-                    'seeds = [0]\n\n[overrides]\ntotal_frames = 256\n\n[local]\njobs = 1\ntimeout_min = 5\n')
+    # Riverraid, the `test` preset's own game: the children's train calls are then the programs the
+    # other tests of that preset compile (test_analysis.py, test_video.py, test_faults.py, ...), and
+    # the session's compilation cache serves them.
+    spec.write_text(f'name = "tiny"\nrun_dir = "{runs}"\npreset = "test"\ngames = ["Riverraid"]\n'
+                    'methods = ["ppo", "far"]\nseeds = [0]\n\n[overrides]\ntotal_frames = 256\n\n[local]\njobs = 1\n'
+                    'timeout_min = 5\n')
     printed = farc("sweep", spec)
     assert "sweep tiny: 2 ok (2 runs)" in printed
-    for name in ("Pong_ppo_s0", "Pong_far_s0"):
+    for name in ("Riverraid_ppo_s0", "Riverraid_far_s0"):
         assert (runs / name / "done.json").exists(), name
     farc("report", runs, "--out", tmp_path / "report", "--bootstrap", "100")
     with open(tmp_path / "report" / "scores.csv") as f:
         rows = list(csv.DictReader(f))
-    assert {r["method"] for r in rows} == {"ppo", "far"} and {r["game"] for r in rows} == {"Pong"}
+    assert {r["method"] for r in rows} == {"ppo", "far"} and {r["game"] for r in rows} == {"Riverraid"}
 
 
 def test_bench_ltm_writes_its_tables(tmp_path):

@@ -11,23 +11,31 @@ import pytest
 from farc_jax import run
 from farc_jax.config import METHODS, replace
 from resume_runs import (assert_cut_run_is_the_uncut_run, assert_same_state, cut_and_resume, final_state, lines,
-                         minigrid_cfg, request_during)
+                         minigrid_cfg, request_during, uncut_run)
 
 pytestmark = pytest.mark.slow  # trainers and runs: not in `make test-fast`
 
 
+@pytest.fixture(scope="module")
+def uncut_rnd(tmp_path_factory):
+    """The uncut rnd run that three tests below hold their cut runs to: their configs are
+    `minigrid_cfg("rnd")` but for the run directory, so one uncut run serves them all."""
+    return uncut_run(minigrid_cfg("rnd", run_dir=str(tmp_path_factory.mktemp("uncut_rnd"))))
+
+
 @pytest.mark.parametrize("method", METHODS)
-def test_a_cut_minigrid_run_resumed_is_the_uncut_run_bit_for_bit(method, tmp_path, monkeypatch):
-    assert_cut_run_is_the_uncut_run(minigrid_cfg(method, run_dir=str(tmp_path)), monkeypatch)
+def test_a_cut_minigrid_run_resumed_is_the_uncut_run_bit_for_bit(method, tmp_path, monkeypatch, request):
+    uncut = request.getfixturevalue("uncut_rnd") if method == "rnd" else None
+    assert_cut_run_is_the_uncut_run(minigrid_cfg(method, run_dir=str(tmp_path)), monkeypatch, uncut=uncut)
 
 
 @pytest.mark.parametrize("where", ["line", "checkpoint"])
-def test_a_stop_that_lands_after_the_loop_s_check_still_checkpoints_that_call(where, tmp_path, monkeypatch):
+def test_a_stop_that_lands_after_the_loop_s_check_still_checkpoints_that_call(where, tmp_path, monkeypatch, uncut_rnd):
     """SLURM's USR2 can land while a call's line or checkpoint is being written, after the loop
     asked whether to stop. The run still stops after that call with its checkpoint (no periodic
     one is due: checkpoint_every 100), and the resumed run is the uncut run."""
     cfg = minigrid_cfg("rnd", run_dir=str(tmp_path))
-    uncut = run.train(replace(cfg, name="uncut"), "test", progress=False)
+    uncut = uncut_rnd
     cut_cfg = replace(cfg, name="cut")
     with pytest.raises(run.RunInterrupted):
         run.train(cut_cfg, "test", progress=False, stop=request_during(monkeypatch, where, 2))

@@ -28,14 +28,21 @@ def trainer_state_after(cfg, calls: int):
         tr.close()
 
 
+def atari_far_lstm():
+    """The `test` preset's FAR with the LSTM policy (a recurrent state for the resume to reset) and 2
+    packed seeds: both Atari tests below run it, so that they compile one program."""
+    cfg = replace(preset("test"), method="far", num_seeds=2)
+    return replace(cfg, ppo=replace(cfg.ppo, policy="lstm"))
+
+
 @pytest.mark.parametrize("suite", ["atari", "minigrid"])
 def test_the_stop_checkpoint_holds_the_state_after_the_last_completed_call(suite, tmp_path, monkeypatch):
     """Stopped by a signal during call 2: the checkpoint the stop writes is number 2 and holds, leaf
     for leaf, the state a trainer has after 2 calls of the same config (Atari: envpool's pool, whose
     state a checkpoint does not hold; MiniGrid: the env handle too)."""
     if suite == "atari":
-        cfg = replace(preset("test"), method="far", num_seeds=2, total_frames=4 * 4 * 8 * 4, checkpoint_every=100,
-                      run_dir=str(tmp_path), name="cut")
+        cfg = replace(atari_far_lstm(), total_frames=4 * 4 * 8 * 4, checkpoint_every=100, run_dir=str(tmp_path),
+                      name="cut")
     else:
         cfg = minigrid_cfg("far", calls=4, checkpoint_every=100, run_dir=str(tmp_path), name="cut")
     request = stop_after(monkeypatch, 2)
@@ -52,8 +59,7 @@ def test_the_stop_checkpoint_holds_the_state_after_the_last_completed_call(suite
 def test_an_atari_resume_restores_everything_but_the_envs_and_the_policy_carry(tmp_path, monkeypatch):
     """envpool's envs cannot be saved: the resumed state is the checkpoint's, leaf for leaf, except the
     env carry (fresh resets) and the policy's recurrent state (zeros); events.log says so."""
-    cfg = replace(preset("test"), method="far", total_frames=3 * 4 * 8 * 4, checkpoint_every=1, run_dir=str(tmp_path), name="r")
-    cfg = replace(cfg, ppo=replace(cfg.ppo, policy="lstm"))
+    cfg = replace(atari_far_lstm(), total_frames=3 * 4 * 8 * 4, checkpoint_every=1, run_dir=str(tmp_path), name="r")
     run.train(cfg, "test", progress=False, stop_after_calls=2)
     _, saved, _ = final_state(tmp_path / "r", cfg)
     first = {}

@@ -18,13 +18,21 @@ def shift_cfg(method: str, tmp_path):
                                       probe_size=40, probe_every=2))
 
 
+@pytest.fixture(scope="module")
+def uncut_shift_run(tmp_path_factory):
+    """The uncut phase-shift run both cuts below are held to (one run: the two cuts' configs differ
+    only in the run directory)."""
+    cfg = shift_cfg("far", tmp_path_factory.mktemp("uncut"))
+    return run.train(replace(cfg, name="uncut"), "test", progress=False)
+
+
 @pytest.mark.parametrize("k", [3, 2])
-def test_a_phase_shift_run_cut_in_b_or_at_a_switch_resumes_as_the_uncut_run(k, tmp_path, monkeypatch):
+def test_a_phase_shift_run_cut_in_b_or_at_a_switch_resumes_as_the_uncut_run(k, tmp_path, monkeypatch, uncut_shift_run):
     """A:2 calls, B:2, A:2, cut after call 3 (inside B: the resumed run builds A's trainer only at
     the return, and its pool must draw the levels the uncut run's drew) or after call 2 (the switch:
     the uncut run restarted the envs on B's pool there). The probe sets and every line match."""
     cfg = shift_cfg("far", tmp_path)
-    uncut = run.train(replace(cfg, name="uncut"), "test", progress=False)
+    uncut = uncut_shift_run
     cut = cut_and_resume(cfg, "cut", monkeypatch, k=k)
     assert lines(cut) == lines(uncut)
     assert [r["phase"] for r in lines(uncut)][:: cfg.num_seeds] == ["A1", "A1", "B1", "B1", "A2", "A2"]

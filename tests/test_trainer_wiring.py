@@ -33,13 +33,31 @@ def _cfg(method, suite="atari", **kw):
     return replace(preset(SUITES[suite]), method=method, **kw)
 
 
+def _jitted(tr, name, make):
+    """`jax.jit(make())`, made once per trainer and name (kept on the trainer, so that it goes with
+    it): a fresh `jax.jit` of a bound method traces and lowers its program again at every call (and
+    reads it back from the compilation cache), so the split iterations below reuse one per trainer."""
+    fns = vars(tr).setdefault("_test_jitted", {})
+    if name not in fns:
+        fns[name] = jax.jit(make())
+    return fns[name]
+
+
+def _rollout(tr):
+    return _jitted(tr, "rollout", lambda: tr.rollout)
+
+
+def _learn(tr):
+    return _jitted(tr, "learn", lambda: tr.over_seeds(tr._learn))
+
+
 def _split_iteration(tr, state):
     """One iteration through the trainer's own pieces, split at the rollout: returns (agent after
     the rollout, its trajectory, the rollout's start carry, the agent after `_learn`, the metrics)."""
-    agent, env, handle, traj, start_carry = jax.jit(tr.rollout)(state)
+    agent, env, handle, traj, start_carry = _rollout(tr)(state)
     last_obs, last_first = tr.per_seed(env.obs), tr.per_seed(env.first)
     it = jnp.broadcast_to(state.iteration, (tr.S,))
-    learned, metrics = jax.jit(tr.over_seeds(tr._learn))(agent, traj, start_carry, last_obs, last_first, it)
+    learned, metrics = _learn(tr)(agent, traj, start_carry, last_obs, last_first, it)
     return agent, traj, last_obs, learned, metrics
 
 
@@ -71,7 +89,7 @@ def _split_to_gae(tr, state):
     """One iteration split at the rollout and again after GAE: (agent after the rollout, trajectory,
     last observation, what `score` handed on, the curiosity state after scoring, the batch GAE made,
     the agent after `_learn`, the next state); seed 0 for all but the state."""
-    agent, env, handle, traj, start_carry = jax.jit(tr.rollout)(state)
+    agent, env, handle, traj, start_carry = _rollout(tr)(state)
     last_obs, last_first = tr.per_seed(env.obs), tr.per_seed(env.first)
     it = jnp.broadcast_to(state.iteration, (tr.S,))
 
@@ -83,8 +101,8 @@ def _split_to_gae(tr, state):
                 return c["scored"], c["cstate"], c["batch"]
 
     args = (agent, traj, start_carry, last_obs, last_first, it)
-    scored, cstate, batch = jax.jit(tr.over_seeds(until_gae))(*args)
-    learned, _ = jax.jit(tr.over_seeds(tr._learn))(*args)
+    scored, cstate, batch = _jitted(tr, "until_gae", lambda: tr.over_seeds(until_gae))(*args)
+    learned, _ = _learn(tr)(*args)
     nxt = state.replace(agent=learned, env=env, handle=handle, iteration=state.iteration + 1)
     return (_seed0(agent), _seed0(traj), np.asarray(last_obs[0]), _seed0(scored), _seed0(cstate), _seed0(batch),
             _seed0(learned), nxt)
@@ -619,7 +637,7 @@ def test_gae_receives_the_error_over_the_scoring_modules_reward_std(normalizatio
 def test_rnd_predictor_loss_on_a_fixed_batch_falls(rnd_trainer):
     tr = rnd_trainer
     state = tr.init()
-    agent, env, handle, traj, _ = jax.jit(tr.rollout)(state)
+    agent, env, handle, traj, _ = _rollout(tr)(state)
     x, phi = _rnd_inputs(tr, _seed0(state.agent), _seed0(traj).obs)  # a fixed batch, fixed statistics
     t, n = x.shape[:2]
     x, phi = x.reshape((t * n,) + x.shape[2:]), phi.reshape(t * n, -1)
