@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 
-from farc_jax import cli, run, schedule, shift, shift_bench
+from farc_jax import cli, schedule, shift, shift_bench
 from farc_jax.envs import minatar
 from farc_jax.config import ConfigError, replace
 from farc_jax.presets import preset
@@ -68,12 +68,19 @@ def test_an_unknown_game_for_b_ends_in_one_sentence(capsys):
     assert code == 2 and "unknown MinAtar game 'Pong-MinAtar'" in err and len(err.splitlines()) == 1, err
 
 
-@pytest.mark.slow
-def test_the_command_switches_games_and_summarizes_each_seed(tmp_path):
-    out = tmp_path / "shift"
+@pytest.fixture(scope="module")
+def shift_out(tmp_path_factory):
+    """`farc shift --suite minatar` at the test size, rnd and far on two packed seeds: its output folder."""
+    out = tmp_path_factory.mktemp("minatar_shift") / "shift"
     code = cli.main(["shift", "--suite", "minatar", "--phases", "A:64", "B:64", "A:64", "--methods", "rnd", "far",
                      "--rhos", "--seeds", "2", "--probe-size", "24", "--window", "64", "--out", str(out), "--set", *TINY])
     assert code == 0
+    return out
+
+
+@pytest.mark.slow
+def test_the_command_switches_games_and_summarizes_each_seed(shift_out):
+    out = shift_out
     for label in ("rnd", "far"):
         d = out / "runs" / label
         events = (d / "events.log").read_text()
@@ -95,12 +102,12 @@ def test_the_command_switches_games_and_summarizes_each_seed(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_run_cut_inside_b_resumes_as_the_uncut_run(tmp_path, monkeypatch):
+def test_a_run_cut_inside_b_resumes_as_the_uncut_run(shift_out, tmp_path, monkeypatch):
     """Cut after call 3 (inside B: the checkpoint holds SpaceInvaders' env state, a pytree unlike
-    Breakout's): the resumed run's lines, probe sets and final state are the uncut run's."""
-    args = _args(tmp_path, methods=("far",))
-    cfg = replace(shift_bench.run_config(args, "far", None), run_dir=str(tmp_path / "runs"))
-    uncut = run.train(replace(cfg, name="uncut"), "minatar", progress=False)
+    Breakout's) and resumed: its lines, probe sets and final state are those of the command's far
+    run, which ran the same config uncut (only its folder differs)."""
+    cfg = replace(shift_bench.run_config(_args(tmp_path, methods=("far",)), "far", None), run_dir=str(tmp_path / "runs"))
+    uncut = shift_out / "runs" / "far"
     cut = cut_and_resume(cfg, "cut", monkeypatch, k=3)
     assert lines(cut) == lines(uncut)
     for label in ("A1", "B1"):
