@@ -277,12 +277,18 @@ class NatureCNNPolicy(_FeedForward, nn.Module):
 
     @nn.compact
     def __call__(self, carry, obs, first):
-        x = _frames_or_patches(obs)
-        for c, k, s in ((32, 8, 4), (64, 4, 2), (64, 3, 1)):
-            x = nn.relu(_conv(c, k, s)(x))
-        x = x.reshape(x.shape[:-3] + (-1,))
+        x = _nature_convs(obs)
         x = nn.relu(_dense(self.hidden)(x))
         return (carry,) + _Heads(self.num_actions)(x)
+
+
+def _nature_convs(obs):
+    """The Nature DQN conv stack (32/8s4, 64/4s2, 64/3s1, ReLU) on frames or their first-layer
+    patches, flattened; called inside a compact module, whose Conv_0..2 it makes."""
+    x = _frames_or_patches(obs)
+    for c, k, s in ((32, 8, 4), (64, 4, 2), (64, 3, 1)):
+        x = nn.relu(_conv(c, k, s)(x))
+    return x.reshape(x.shape[:-3] + (-1,))
 
 
 class CleanRLRNDPolicy(_FeedForward, nn.Module):
@@ -303,10 +309,7 @@ class CleanRLRNDPolicy(_FeedForward, nn.Module):
 
     @nn.compact
     def __call__(self, carry, obs, first):
-        x = _frames_or_patches(obs)
-        for c, k, s in ((32, 8, 4), (64, 4, 2), (64, 3, 1)):
-            x = nn.relu(_conv(c, k, s)(x))
-        x = x.reshape(x.shape[:-3] + (-1,))
+        x = _nature_convs(obs)
         x = nn.relu(_dense(CLEANRL_RND_TORSO)(x))
         hidden = nn.relu(_dense(self.hidden)(x))
         a = nn.relu(_dense(self.hidden, 0.01)(hidden))
