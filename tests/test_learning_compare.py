@@ -74,3 +74,48 @@ def test_compare_reads_farc_s_gzipped_metrics_and_windows_both_sides(tmp_path, c
         rows = list(csv.DictReader(f))
     assert {r["side"] for r in rows} == {"farc", "CleanRL"} and len(rows) == 10 * 5
     assert (out / "t_dynamics.csv").exists() and (out / "t.png").stat().st_size > 10_000
+
+
+RND_STATS = ("intrinsic_error=50.0 intrinsic_reward=0.2 reward_rms_var=9.0 predictor_loss=0.19 value_loss_ext=0.001 "
+             "value_loss_int=0.02 policy_loss=-0.001 entropy=2.8 approx_kl=0.0005 clipfrac=0.01 extrinsic_reward=0.0 "
+             "lr=0.0001")
+"""What the adapted `ppo_rnd_envpool.py` prints after `iteration_stats global_step=...`."""
+
+
+def test_each_cleanrl_script_gets_its_own_adaptations_and_another_is_refused():
+    assert cleanrl_learning.adaptations_for(Path("x/ppo_rnd_envpool.py")) is cleanrl_learning.RND_ADAPTATIONS
+    assert cleanrl_learning.adaptations_for(Path("ppo_atari_envpool.py")) is cleanrl_learning.PPO_ADAPTATIONS
+    # the RND script's stats line names every dynamic compare.py's rnd kind reads from CleanRL's side
+    printed = "".join(new for _, new, _ in cleanrl_learning.RND_ADAPTATIONS)
+    assert all(f" {col}=" in printed for _, col in compare.KINDS["rnd"].values())
+    try:
+        cleanrl_learning.adaptations_for(Path("ppo_continuous_action.py"))
+    except SystemExit as e:
+        assert "ppo_continuous_action.py is not one of the scripts this runs" in str(e)
+    else:
+        raise AssertionError("an unknown script was adapted")
+
+
+def test_compare_s_rnd_kind_tables_every_rnd_dynamic_with_the_seeds_range(tmp_path, capsys):
+    script = tmp_path / "stand_in.py"
+    stats = 'policy_loss=-0.01 value_loss=0.5 entropy=1.3 approx_kl=0.002 "\n          f"clipfrac=0.1 lr=0.00025'
+    assert stats in STAND_IN
+    script.write_text(STAND_IN.replace(stats, RND_STATS))
+    cleanrl = tmp_path / "cleanrl"
+    cleanrl.mkdir()
+    cleanrl_learning.run_seed(sys.executable, script, 1, 20_480, cleanrl, [])
+    rnd = {k: 1.0 for k, _ in compare.KINDS["rnd"].values()}
+    lines = [{"seed": s, "step": 1024 * k, "episodic_return": 0.0, "episodes": 1, **rnd,
+              "intrinsic_reward": 0.1 * (s + 1)} for k in range(1, 21) for s in (0, 1)]
+    metrics = tmp_path / "metrics.jsonl"
+    metrics.write_text("".join(json.dumps(x) + "\n" for x in lines))
+    out = tmp_path / "out"
+    assert compare.main(["--kind", "rnd", "--farc", str(metrics), "--cleanrl", str(cleanrl), "--name", "r",
+                         "--out", str(out), "--steps", "20480", "--every", "10240", "--window", "10240",
+                         "--bin", "1024"]) == 0
+    table = (out / "r.md").read_text()
+    assert "| intrinsic_reward | farc | 0.15 [0.1, 0.2] | 0.15 [0.1, 0.2] |" in table, table
+    assert "| predictor_loss | CleanRL | 0.19 [0.19, 0.19] |" in table, table
+    with open(out / "r_dynamics.csv") as f:
+        header = next(csv.reader(f))
+    assert header == ["side", "seed", "step", *compare.KINDS["rnd"]]

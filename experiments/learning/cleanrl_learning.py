@@ -1,23 +1,31 @@
-"""CleanRL's PyTorch PPO on an Atari game, seed by seed, for the learning comparison with farc
-(docs/learning.md).
+"""CleanRL's PyTorch PPO (or PPO + RND) on an Atari game, seed by seed, for the learning comparison
+with farc (docs/learning.md).
 
     git clone https://github.com/vwxyzjn/cleanrl /tmp/cleanrl
     python3 -m venv /tmp/torch-venv
     /tmp/torch-venv/bin/pip install torch==2.13.0 envpool==1.2.5 gymnasium==1.4.0 tyro tensorboard
     python experiments/learning/cleanrl_learning.py --cleanrl /tmp/cleanrl/cleanrl/ppo_atari_envpool.py \\
         --torch-python /tmp/torch-venv/bin/python --seeds 1 2 3 --steps 500000 --out results/learning/cleanrl_ppo
+    python experiments/learning/cleanrl_learning.py --cleanrl /tmp/cleanrl/cleanrl/ppo_rnd_envpool.py \\
+        --torch-python /tmp/torch-venv/bin/python --seeds 1 2 3 --steps 300000 --out results/learning/cleanrl_rnd \\
+        --extra --num-envs 8
 
 CleanRL's script is read from the given path and adapted in memory to this repository's envpool and
-gymnasium (`ADAPTATIONS`: exact replacements, each with its reason; one that does not apply stops
-the run naming it); the adapted copy is written under `--out`, never into the repository. Each seed
+gymnasium (`SCRIPTS`: per script, exact replacements, each with its reason; one that does not apply
+stops the run naming it); the adapted copy is written under `--out`, never into the repository. Each seed
 runs with CleanRL's defaults (Breakout-v5, 8 envs x 128 steps, lr 2.5e-4 annealed over its 10M-step
 run), on the CPU, and stops after `--steps` agent steps: the learning rate then falls as it does over
-the first `--steps` of the 10M-step run (farc's `cleanrl-ppo` preset anneals the same way). Per seed:
+the first `--steps` of the 10M-step run (farc's `cleanrl-ppo` preset anneals the same way). The RND
+script's defaults are MontezumaRevenge-v5 with 128 envs, lr 1e-4 annealed over 2B steps (farc's
+`cleanrl-rnd`); `--extra --num-envs 8` runs it with 8. Per seed:
 
 * `returns_s<seed>.csv`: global_step, episodic_return (every finished game: all lives, unclipped,
   CleanRL's `info["r"]` at `lives == 0`);
 * `iterations_s<seed>.csv`: per iteration global_step, SPS and the losses of the iteration's last
-  minibatch (CleanRL logs those): policy_loss, value_loss, entropy, approx_kl, clipfrac;
+  minibatch (CleanRL logs those): policy_loss, value_loss, entropy, approx_kl, clipfrac (the mean
+  over the iteration's minibatches); the RND script's also the rollout's mean raw prediction error
+  (intrinsic_error) and normalized intrinsic reward, the reward filter's variance, the predictor's
+  loss and both value losses apart;
 * `log_s<seed>.txt`: its whole output.
 
 A seed whose `done_s<seed>.json` exists is skipped, so a cut session goes on where it stopped.
@@ -39,8 +47,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "perf"))
 import cleanrl_ab  # noqa: E402  (experiments/perf/: the adaptations every CleanRL envpool script needs)
 
 # The envpool and gymnasium adaptations every CleanRL envpool script needs
-# (experiments/perf/cleanrl_ab.py), then this script's own: (old text, new text, why), each once.
-ADAPTATIONS: list[tuple[str, str, str]] = cleanrl_ab.ENVPOOL_ADAPTATIONS + [
+# (experiments/perf/cleanrl_ab.py), then each script's own: (old text, new text, why), each once.
+PPO_ADAPTATIONS: list[tuple[str, str, str]] = cleanrl_ab.ENVPOOL_ADAPTATIONS + [
     ("    for iteration in range(1, args.num_iterations + 1):\n",
      "    for iteration in range(1, args.num_iterations + 1):\n"
      "        if global_step >= int(os.environ['FARC_STOP_STEPS']):\n"
@@ -53,14 +61,52 @@ ADAPTATIONS: list[tuple[str, str, str]] = cleanrl_ab.ENVPOOL_ADAPTATIONS + [
      'clipfrac={np.mean(clipfracs)} lr={optimizer.param_groups[0][\'lr\']}", flush=True)\n',
      "each iteration's losses printed as one line (CleanRL writes them to TensorBoard only)"),
 ]
+"""`ppo_atari_envpool.py`'s."""
+
+RND_ADAPTATIONS: list[tuple[str, str, str]] = cleanrl_ab.ADAPTATIONS + [
+    ("    for update in range(1, num_updates + 1):\n",
+     "    for update in range(1, num_updates + 1):\n"
+     "        if global_step >= int(os.environ['FARC_STOP_STEPS']):\n"
+     "            break\n",
+     "the run stops after FARC_STOP_STEPS agent steps, its learning rate annealed as the full run's"),
+    ("        curiosity_rewards /= np.sqrt(reward_rms.var)\n",
+     "        farc_raw_error = curiosity_rewards.mean().item()\n"
+     "        curiosity_rewards /= np.sqrt(reward_rms.var)\n"
+     "        farc_norm_reward = curiosity_rewards.mean().item()\n",
+     "the rollout's mean prediction error (the raw intrinsic reward) and its mean after the division "
+     "by the filter's std, kept for the iteration's line"),
+    ('        print("SPS:", int(global_step / (time.time() - start_time)))\n',
+     '        print("SPS:", int(global_step / (time.time() - start_time)))\n'
+     '        print(f"iteration_stats global_step={global_step} intrinsic_error={farc_raw_error} '
+     'intrinsic_reward={farc_norm_reward} reward_rms_var={float(reward_rms.var)} '
+     'predictor_loss={forward_loss.item()} value_loss_ext={ext_v_loss.item()} '
+     'value_loss_int={int_v_loss.item()} policy_loss={pg_loss.item()} entropy={entropy_loss.item()} '
+     'approx_kl={approx_kl.item()} clipfrac={np.mean(clipfracs)} '
+     'extrinsic_reward={rewards.mean().item()} lr={optimizer.param_groups[0][\'lr\']}", flush=True)\n',
+     "each iteration's dynamics printed as one line (CleanRL writes some to TensorBoard and leaves "
+     "the rest out): the raw and normalized intrinsic reward, the filter's variance, the last "
+     "minibatch's losses, the clip fraction over all minibatches, the clipped reward's mean"),
+]
+"""`ppo_rnd_envpool.py`'s: the RND A/B's two (cleanrl_ab.ADAPTATIONS), then these."""
+
+SCRIPTS = {"ppo_atari_envpool": PPO_ADAPTATIONS, "ppo_rnd_envpool": RND_ADAPTATIONS}
+"""The CleanRL scripts this runs, by file name, with their adaptations."""
 
 RETURN = re.compile(r"^global_step=(\d+), episodic_return=\[?([-0-9.e]+)\]?", re.M)
 STATS = re.compile(r"^iteration_stats (.*)$", re.M)
 SPS = re.compile(r"^SPS: (\d+)", re.M)
 
 
-def adapt(source: str) -> str:
-    return cleanrl_ab.adapt(source, ADAPTATIONS, "cleanrl_learning")
+def adaptations_for(script: Path) -> list[tuple[str, str, str]]:
+    """The adaptations of the CleanRL script at `script`, chosen by its file name."""
+    if script.stem not in SCRIPTS:
+        raise SystemExit(f"cleanrl_learning: {script.name} is not one of the scripts this runs "
+                         f"({', '.join(k + '.py' for k in SCRIPTS)}).")
+    return SCRIPTS[script.stem]
+
+
+def adapt(source: str, script: Path = Path("ppo_atari_envpool.py")) -> str:
+    return cleanrl_ab.adapt(source, adaptations_for(script), "cleanrl_learning")
 
 
 def parse(stdout: str) -> tuple[list[tuple[int, float]], list[dict]]:
@@ -131,8 +177,8 @@ def main() -> None:
         raise SystemExit(f"cleanrl_learning: {a.cleanrl} is not a file (clone CleanRL and give its script).")
     a.out.mkdir(parents=True, exist_ok=True)
     script = a.out / f"{a.cleanrl.stem}_adapted.py"
-    script.write_text(adapt(a.cleanrl.read_text()))
-    (a.out / "adaptations.md").write_text("".join(f"- {why}\n" for _, _, why in ADAPTATIONS))
+    script.write_text(adapt(a.cleanrl.read_text(), a.cleanrl))
+    (a.out / "adaptations.md").write_text("".join(f"- {why}\n" for _, _, why in adaptations_for(a.cleanrl)))
     for seed in a.seeds:
         if (a.out / f"done_s{seed}.json").exists():
             print(f"seed {seed}: done already", flush=True)

@@ -13,11 +13,13 @@ Per seed, the return at step s is the mean over the games that ended in the wind
 CI (rliable, `farc_jax.report.stats.aggregates`). Writes, under `--out`:
 
 * `<name>_returns.csv`: side, seed, step (the window's end), return, games: every `--bin` steps;
-* `<name>_dynamics.csv`: side, seed, step, and per iteration (farc: per line) entropy, approx_kl,
-  clip_frac, value_loss, policy_loss (CleanRL's are its iteration's last minibatch, farc's the mean
-  over every minibatch of the line's iterations);
-* `<name>.md`: the table of IQMs [95% CI] every `--every` steps and over the last window, and
-  the seeds each side has;
+* `<name>_dynamics.csv`: side, seed, step, and per iteration (farc: per line) the dynamics of
+  `--kind` (`KINDS`): ppo's entropy, approx_kl, clip_frac, value_loss, policy_loss; rnd's raw
+  prediction error, normalized intrinsic reward, predictor loss, both value losses, entropy,
+  approx_kl and clip_frac (CleanRL's losses are its iteration's last minibatch, farc's the mean over
+  every minibatch of the line's iterations);
+* `<name>.md`: the table of IQMs [95% CI] every `--every` steps, the seeds each side has, and each
+  dynamic's mean over seeds with the seeds' range at the same steps;
 * `<name>.png`: the return curves (each seed thin, the IQM thick) and the dynamics side by side.
 """
 
@@ -34,14 +36,22 @@ import numpy as np
 
 from farc_jax.report import stats
 
-DYNAMICS = ("entropy", "approx_kl", "clip_frac", "value_loss", "policy_loss")
-FARC_KEYS = {"entropy": "entropy", "approx_kl": "approx_kl", "clip_frac": "clip_frac", "value_loss": "value_loss_ext",
-             "policy_loss": "policy_loss"}
-CLEANRL_KEYS = {"entropy": "entropy", "approx_kl": "approx_kl", "clip_frac": "clipfrac", "value_loss": "value_loss",
-                "policy_loss": "policy_loss"}
+KINDS = {
+    # kind: {dynamic: (farc's metrics key, CleanRL's iterations_s*.csv column)}
+    "ppo": {"entropy": ("entropy", "entropy"), "approx_kl": ("approx_kl", "approx_kl"),
+            "clip_frac": ("clip_frac", "clipfrac"), "value_loss": ("value_loss_ext", "value_loss"),
+            "policy_loss": ("policy_loss", "policy_loss")},
+    "rnd": {"intrinsic_error": ("intrinsic_error", "intrinsic_error"),
+            "intrinsic_reward": ("intrinsic_reward", "intrinsic_reward"),
+            "predictor_loss": ("predictor_loss", "predictor_loss"),
+            "value_loss_ext": ("value_loss_ext", "value_loss_ext"), "value_loss_int": ("value_loss_int", "value_loss_int"),
+            "entropy": ("entropy", "entropy"), "approx_kl": ("approx_kl", "approx_kl"),
+            "clip_frac": ("clip_frac", "clipfrac")},
+}
+"""The dynamics compared, per kind of run (`--kind`): ppo_atari_envpool.py's or ppo_rnd_envpool.py's."""
 
 
-def farc_games(run: Path) -> tuple[dict[int, list[tuple[int, float, int]]], dict[int, list[dict]]]:
+def farc_games(run: Path, kind: str = "ppo") -> tuple[dict[int, list[tuple[int, float, int]]], dict[int, list[dict]]]:
     """Per seed: (step, mean return, games) of each line with games, and each line's dynamics. `run` is
     a run directory or its metrics file (docs/learning keeps it gzipped: `*_metrics.jsonl.gz`)."""
     games, dyn = {}, {}
@@ -55,11 +65,11 @@ def farc_games(run: Path) -> tuple[dict[int, list[tuple[int, float, int]]], dict
         n = int(x.get("episodes") or 0)
         if n and x.get("episodic_return") is not None:
             games.setdefault(s, []).append((int(x["step"]), float(x["episodic_return"]), n))
-        dyn.setdefault(s, []).append({"step": int(x["step"]), **{k: x.get(v) for k, v in FARC_KEYS.items()}})
+        dyn.setdefault(s, []).append({"step": int(x["step"]), **{k: x.get(v) for k, (v, _) in KINDS[kind].items()}})
     return games, dyn
 
 
-def cleanrl_games(out: Path) -> tuple[dict[int, list[tuple[int, float, int]]], dict[int, list[dict]]]:
+def cleanrl_games(out: Path, kind: str = "ppo") -> tuple[dict[int, list[tuple[int, float, int]]], dict[int, list[dict]]]:
     """Per finished seed (its done_s<seed>.json): (step, return, 1) of every game, each iteration's dynamics."""
     games, dyn = {}, {}
     for done in sorted(out.glob("done_s*.json")):
@@ -67,7 +77,7 @@ def cleanrl_games(out: Path) -> tuple[dict[int, list[tuple[int, float, int]]], d
         with open(out / f"returns_s{s}.csv") as f:
             games[s] = [(int(r["global_step"]), float(r["episodic_return"]), 1) for r in csv.DictReader(f)]
         with open(out / f"iterations_s{s}.csv") as f:
-            dyn[s] = [{"step": int(r["global_step"]), **{k: float(r[v]) for k, v in CLEANRL_KEYS.items()}}
+            dyn[s] = [{"step": int(r["global_step"]), **{k: float(r[v]) for k, (_, v) in KINDS[kind].items()}}
                       for r in csv.DictReader(f)]
     return games, dyn
 
@@ -100,6 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--farc", type=Path, required=True, help="farc's run directory (seeds packed), or its metrics.jsonl[.gz]")
     ap.add_argument("--cleanrl", type=Path, required=True, help="cleanrl_learning.py's --out")
     ap.add_argument("--name", default="breakout_ppo")
+    ap.add_argument("--kind", choices=sorted(KINDS), default="ppo",
+                    help="the dynamics compared: PPO's (ppo_atari_envpool.py) or RND's too (ppo_rnd_envpool.py)")
     ap.add_argument("--out", type=Path, default=Path("docs/learning"))
     ap.add_argument("--steps", type=int, default=500_000, help="agent steps per seed compared")
     ap.add_argument("--every", type=int, default=100_000, help="table rows every this many steps")
@@ -108,7 +120,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reference", type=Path, help="an earlier <name>_returns.csv whose sides are added to the table "
                     "as 'reference <side>' rows (`make learning`: the docs' runs)")
     a = ap.parse_args(argv)
-    sides = {"farc": farc_games(a.farc), "CleanRL": cleanrl_games(a.cleanrl)}
+    sides = {"farc": farc_games(a.farc, a.kind), "CleanRL": cleanrl_games(a.cleanrl, a.kind)}
+    dynamics = tuple(KINDS[a.kind])
     last = {side: {s: max(r["step"] for r in rows) for s, rows in dyn.items()} for side, (_, dyn) in sides.items()}
     a.out.mkdir(parents=True, exist_ok=True)
 
@@ -122,12 +135,12 @@ def main(argv: list[str] | None = None) -> int:
                     w.writerow([side, s, end, "" if math.isnan(r) else round(r, 3), n])
     with open(a.out / f"{a.name}_dynamics.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["side", "seed", "step", *DYNAMICS])
+        w.writerow(["side", "seed", "step", *dynamics])
         for side, (_, dyn) in sides.items():
             for s, rows in sorted(dyn.items()):
                 for r in rows:
                     if r["step"] <= a.steps:
-                        w.writerow([side, s, r["step"], *(r[k] for k in DYNAMICS)])
+                        w.writerow([side, s, r["step"], *(r[k] for k in dynamics)])
 
     ends = list(range(a.every, a.steps + 1, a.every))
     lines = [f"# {a.name}: farc against CleanRL at equal agent steps", "",
@@ -147,20 +160,43 @@ def main(argv: list[str] | None = None) -> int:
         for side, seeds in ref.items():
             cells = [fmt(iqm([by_step.get(e, math.nan) for by_step in seeds.values()])) for e in ends]
             lines.append(f"| reference {side} | {', '.join(map(str, sorted(seeds)))} | " + " | ".join(cells) + " |")
+    lines += ["", f"Dynamics: per seed, the mean of its values logged in the {a.window:,} steps up to the row's step; "
+              "the mean over seeds, [lowest seed, highest seed].", "",
+              "| dynamic | side | " + " | ".join(f"{e // 1000}k" for e in ends) + " |",
+              "|---|---|" + "---|" * len(ends)]
+    for key in dynamics:
+        for side, (_, dyn) in sides.items():
+            cells = [dynamics_cell([window_mean(rows, key, e, a.window) for rows in dyn.values()]) for e in ends]
+            lines.append(f"| {key} | {side} | " + " | ".join(cells) + " |")
     (a.out / f"{a.name}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
-    plot(a, sides, last)
+    plot(a, sides, last, dynamics)
     return 0
 
 
-def plot(a, sides, last) -> None:
+def window_mean(rows: list[dict], key: str, end: int, window: int) -> float:
+    """The mean of a seed's `key` over its lines in (end - window, end]; NaN where it has none."""
+    vals = [r[key] for r in rows if end - window < r["step"] <= end and r[key] is not None]
+    return sum(vals) / len(vals) if vals else math.nan
+
+
+def dynamics_cell(per_seed: list[float]) -> str:
+    """'mean [lowest, highest]' over the seeds with a value, 3 significant digits."""
+    vals = [v for v in per_seed if not math.isnan(v)]
+    if not vals:
+        return "-"
+    return f"{np.mean(vals):.3g} [{min(vals):.3g}, {max(vals):.3g}]"
+
+
+def plot(a, sides, last, dynamics) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     colours = {"farc": "tab:blue", "CleanRL": "tab:orange"}
-    fig, axes = plt.subplots(2, 3, figsize=(15, 8))
+    nrows = math.ceil((1 + len(dynamics)) / 3)
+    fig, axes = plt.subplots(nrows, 3, figsize=(15, 4 * nrows))
     ax = axes[0, 0]
     ends = np.arange(a.bin, a.steps + 1, a.bin)
     for side, (games, _) in sides.items():
@@ -174,7 +210,7 @@ def plot(a, sides, last) -> None:
             ax.plot(ends, mid, color=colours[side], lw=2, label=f"{side} ({len(per_seed)} seeds, IQM)")
     ax.set(title=f"return (games ending in the last {a.window // 1000}k steps)", xlabel="agent steps per seed")
     ax.legend()
-    for ax, key in zip(axes.flat[1:], DYNAMICS):
+    for ax, key in zip(axes.flat[1:], dynamics):
         for side, (_, dyn) in sides.items():
             for s, rows in sorted(dyn.items()):
                 xs = [r["step"] for r in rows if r["step"] <= a.steps and r[key] is not None]
