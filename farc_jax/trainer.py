@@ -275,7 +275,7 @@ class Trainer:
             warmed = jax.jit(self.over_seeds(self._after_warmup), donate_argnums=(0,))
             agent = warmed(agent, self.per_seed(env.obs))
             handle, env = self._reset_after(handle)
-        return TrainState(agent=agent, env=env, handle=handle, iteration=jnp.zeros((), jnp.int32))
+        return on_device(TrainState(agent=agent, env=env, handle=handle, iteration=jnp.zeros((), jnp.int32)))
 
     def _init_agent(self, key, obs0):
         k_pol, k_tgt, k_cur, k_rng = jax.random.split(key, 4)
@@ -489,7 +489,7 @@ class Trainer:
         """Fresh envs (envpool's state cannot be saved): reset the pool and the policy's carry."""
         handle, env = self._reset_after(state.handle)
         agent = state.agent.replace(carry=jax.tree.map(jnp.zeros_like, state.agent.carry))
-        return state.replace(env=env, handle=handle, agent=agent)
+        return on_device(state.replace(env=env, handle=handle, agent=agent))
 
     def _reset_after(self, handle: Any) -> tuple[Any, EnvCarry]:
         """Reset the pool once the program that returned `handle` has run (`wait_for_envs`)."""
@@ -515,7 +515,7 @@ class Trainer:
             state = state.replace(env=saved["env"], handle=saved["handle"])
         else:
             state = self.restart_envs(state)
-        return jax.device_put(state, jax.devices()[0])
+        return on_device(state)
 
     def non_finite(self, metrics: Metrics) -> list[str]:
         """Names of the method's losses that are NaN or infinite for some seed."""
@@ -526,6 +526,16 @@ class Trainer:
             self.pool.close()
         except Exception:  # noqa: BLE001 - closing is best effort
             pass
+
+
+def on_device(state: TrainState) -> TrainState:
+    """`state` committed to the default device. `init`, `restart_envs` and `restore` all return
+    their state so, whether its arrays came from a jitted init, a pool's reset or a checkpoint: the
+    train call then sees one argument sharding in a fresh run, after a phase switch's restart and
+    after a resume, and so is one program (a committed and an uncommitted state lower to two, and a
+    state mixing both to a third); a resumed run's program is the fresh run's, so a compilation
+    cache serves it. On the device the arrays are already on, nothing is copied."""
+    return jax.device_put(state, jax.devices()[0])
 
 
 def wait_for_envs(handle: Any) -> None:
@@ -544,4 +554,4 @@ def make_train(cfg: TrainConfig) -> Trainer:
 
 
 __all__ = ["Agent", "Metrics", "TrainState", "Trainer", "Transition", "checkpoint_tree", "episode_metrics",
-           "make_train", "wait_for_envs"]
+           "make_train", "on_device", "wait_for_envs"]

@@ -24,6 +24,16 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 # per test below, and through the environment for the CLI subprocesses a test starts.
 OPTIMIZE_ALL = os.environ.get("FARC_TEST_OPTIMIZE", "") not in ("", "0")
 
+# XLA:CPU's fusion emitters (its MLIR code generator for fusions, on by default) take most of the
+# backend's compile time of the trainer's programs; the older LLVM IR emitters compile the test
+# preset's rnd train call 2.2-2.9x faster, its far call 1.4-1.6x, and the wiring tests' compiles
+# 1.6x (docs/tests.md). The switch changes how XLA writes a fusion's machine code, not the program,
+# and every test compiles the same way, so no comparison between two runs in the suite crosses it.
+# Like the optimizations above, FARC_TEST_OPTIMIZE=1 keeps XLA's default. XLA reads XLA_FLAGS once,
+# when its CPU client starts, so the choice is made here for the whole session and its subprocesses.
+if not OPTIMIZE_ALL and "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+
 # Importing the package first applies its XLA CPU settings before any test touches JAX.
 importlib.import_module("farc_jax")
 

@@ -215,6 +215,27 @@ def test_checkpoint_round_trip_restores_the_train_state(ppo_run, tmp_path):
     assert int(restored.iteration) == 2 and bool(restored.env.first.all())
 
 
+def test_a_fresh_a_restarted_and_a_restored_state_run_one_train_program(tmp_path):
+    """`init`, `restart_envs` (a phase switch) and `restore` (a resume) all hand the train call a
+    state committed to the device (`trainer.on_device`), so it is one program throughout: the jitted
+    call's cache holds one entry after a fresh call, a call after an env restart and a call after a
+    checkpoint's restore. (A committed state and an uncommitted one lower to two programs, so a
+    resumed run could not reuse the fresh run's program from a compilation cache.)"""
+    from farc_jax.checkpoint import Checkpointer
+
+    tr, state, _ = run_calls(_cfg("ppo"), 1)
+    state, _ = tr.step(tr.restart_envs(state))
+    ck = Checkpointer(tmp_path / "ck")
+    ck.save(2, trainer.checkpoint_tree(state), {"iteration": int(state.iteration)})
+    ck.wait()
+    _, saved, _ = ck.restore(trainer.checkpoint_tree(state))
+    ck.close()
+    state, _ = tr.step(tr.restore(state, saved))
+    assert tr._step._cache_size() == 1
+    assert {x.sharding for x in jax.tree.leaves(state)} == {jax.sharding.SingleDeviceSharding(jax.devices()[0])}
+    tr.close()
+
+
 @struct.dataclass
 class _OldTrainState:
     """The train state as checkpoints were written before the env handle joined it."""
