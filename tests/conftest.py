@@ -24,28 +24,43 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 # per test below, and through the environment for the CLI subprocesses a test starts.
 OPTIMIZE_ALL = os.environ.get("FARC_TEST_OPTIMIZE", "") not in ("", "0")
 
-# XLA:CPU's fusion emitters (its MLIR code generator for fusions, on by default) take most of the
-# backend's compile time of the trainer's programs; the older LLVM IR emitters compile the test
-# preset's rnd train call 2.2-2.9x faster, its far call 1.4-1.6x, and the wiring tests' compiles
-# 1.6x (docs/tests.md). The switch changes how XLA writes a fusion's machine code, not the program,
-# and every test compiles the same way, so no comparison between two runs in the suite crosses it.
-# Like the optimizations above, FARC_TEST_OPTIMIZE=1 keeps XLA's default. XLA reads XLA_FLAGS once,
-# when its CPU client starts, so the choice is made here for the whole session and its subprocesses.
-if not OPTIMIZE_ALL and "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
-
 # Importing the package first applies its XLA CPU settings before any test touches JAX.
 importlib.import_module("farc_jax")
 
 import jax  # noqa: E402 - after the package's settings
 import pytest  # noqa: E402
+from jax._src import compiler as _compiler  # noqa: E402
+
+# A quick compile also writes fusions with XLA:CPU's older LLVM IR emitters instead of its fusion
+# emitters (its MLIR code generator, XLA's default), which take most of the backend's compile time of
+# the trainer's programs: without them the test preset's rnd train call compiles 2.2-2.9x faster,
+# its far call 1.4-1.6x, the wiring tests' compiles 1.6x (docs/tests.md). The programs they write
+# run slower (the grid toy's 400k steps took 3x as long), so tests marked `optimized` keep the
+# default. The switch changes how XLA writes a fusion's machine code, not the program. In this
+# process it is a per-compile option override (what `jax.jit(compiler_options=...)` passes); the
+# subprocesses a test starts read it from XLA_FLAGS, which XLA parses once, when its CPU client
+# starts: this process's client starts here, before any test sets the variable.
+QUICK_FLAG = "--xla_cpu_use_fusion_emitters=false"
+jax.devices()
+_real_compile_options = _compiler.get_compile_options
+
+
+def _compile_options(*args, env_options_overrides=None, **kwargs):
+    if _compiler._DISABLE_MOST_OPTIMIZATIONS.value:
+        env_options_overrides = {**(env_options_overrides or {}), "xla_cpu_use_fusion_emitters": False}
+    return _real_compile_options(*args, env_options_overrides=env_options_overrides, **kwargs)
+
+
+_compiler.get_compile_options = _compile_options
 
 
 def compile_quick(quick: bool) -> None:
-    """Compile without most of XLA's optimizations (`quick`) or with them, here and in the
-    subprocesses started from now on."""
+    """Compile without most of XLA's optimizations and without the fusion emitters (`quick`) or as
+    users' runs do, here and in the subprocesses started from now on."""
     jax.config.update("jax_disable_most_optimizations", quick)
     os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1" if quick else "0"
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith("--xla_cpu_use_fusion_emitters")]
+    os.environ["XLA_FLAGS"] = " ".join(flags + [QUICK_FLAG] if quick else flags)
 
 
 compile_quick(not OPTIMIZE_ALL)  # what is compiled before the first test (collection)

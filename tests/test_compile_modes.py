@@ -8,7 +8,7 @@ import sys
 import jax
 import pytest
 
-from conftest import OPTIMIZE_ALL
+from conftest import OPTIMIZE_ALL, QUICK_FLAG
 
 CHILD = "import jax; print(jax.config.values['jax_disable_most_optimizations'])"
 
@@ -30,13 +30,28 @@ def test_a_marked_test_and_its_subprocesses_compile_as_users_runs_do():
     assert _child() == "False"
 
 
-def test_the_fusion_emitter_switch_reaches_the_session_and_its_subprocesses():
-    """conftest's XLA flag (the older LLVM IR emitters, which compile faster) is in this process's
-    XLA_FLAGS, and a child started from a test sees it, except under FARC_TEST_OPTIMIZE=1."""
-    child = subprocess.run([sys.executable, "-c", "import os; print(os.environ.get('XLA_FLAGS', ''))"],
-                           capture_output=True, text=True, check=True).stdout
-    for flags in (os.environ.get("XLA_FLAGS", ""), child):
-        assert ("--xla_cpu_use_fusion_emitters=false" in flags) is (not OPTIMIZE_ALL), flags
+def _child_flags() -> str:
+    return subprocess.run([sys.executable, "-c", "import os; print(os.environ.get('XLA_FLAGS', ''))"],
+                          capture_output=True, text=True, check=True).stdout
+
+
+def test_a_quick_compile_leaves_out_the_fusion_emitters_here_and_in_its_subprocesses():
+    """conftest's per-compile override in this process, XLA_FLAGS for a child (XLA's default under
+    FARC_TEST_OPTIMIZE=1)."""
+    from jax._src import compiler
+
+    quick = not OPTIMIZE_ALL
+    overrides = dict(compiler.get_compile_options(1, 1).env_option_overrides)
+    assert ("xla_cpu_use_fusion_emitters" in overrides) is quick, overrides
+    assert (QUICK_FLAG in _child_flags()) is quick
+
+
+@pytest.mark.optimized
+def test_a_marked_test_compiles_with_the_fusion_emitters_here_and_in_its_subprocesses():
+    from jax._src import compiler
+
+    assert "xla_cpu_use_fusion_emitters" not in dict(compiler.get_compile_options(1, 1).env_option_overrides)
+    assert QUICK_FLAG not in _child_flags()
 
 
 def test_the_setting_reaches_the_compiler():
