@@ -35,19 +35,29 @@ from jax._src import compiler as _compiler  # noqa: E402
 # emitters (its MLIR code generator, XLA's default), which take most of the backend's compile time of
 # the trainer's programs: without them the test preset's rnd train call compiles 2.2-2.9x faster,
 # its far call 1.4-1.6x, the wiring tests' compiles 1.6x (docs/tests.md). The programs they write
-# run slower (the grid toy's 400k steps took 3x as long), so tests marked `optimized` keep the
-# default. The switch changes how XLA writes a fusion's machine code, not the program. In this
-# process it is a per-compile option override (what `jax.jit(compiler_options=...)` passes); the
-# subprocesses a test starts read it from XLA_FLAGS, which XLA parses once, when its CPU client
-# starts: this process's client starts here, before any test sets the variable.
+# run slower (the grid toy's 400k steps took 3x as long), so tests marked `optimized` keep XLA's
+# default. The switch changes how XLA writes a fusion's machine code, not the program. It is in
+# XLA_FLAGS, which XLA parses once, when its CPU client starts (here, before any test runs, and in
+# each subprocess a quick test starts), so that this process and its children compile a quick
+# program under the same options and share it through the compilation cache; an optimized test
+# turns the emitters back on per compile (the option override `jax.jit(compiler_options=...)`
+# passes) and starts its subprocesses without the flag.
 QUICK_FLAG = "--xla_cpu_use_fusion_emitters=false"
-jax.devices()
+
+
+def _xla_flags(quick: bool) -> str:
+    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith("--xla_cpu_use_fusion_emitters")]
+    return " ".join(flags + [QUICK_FLAG] if quick else flags)
+
+
+os.environ["XLA_FLAGS"] = _xla_flags(not OPTIMIZE_ALL)
+jax.jit(lambda x: x + 1).lower(1).compile()  # the CPU client starts and parses XLA_FLAGS now
 _real_compile_options = _compiler.get_compile_options
 
 
 def _compile_options(*args, env_options_overrides=None, **kwargs):
-    if _compiler._DISABLE_MOST_OPTIMIZATIONS.value:
-        env_options_overrides = {**(env_options_overrides or {}), "xla_cpu_use_fusion_emitters": False}
+    if not OPTIMIZE_ALL and not _compiler._DISABLE_MOST_OPTIMIZATIONS.value:
+        env_options_overrides = {**(env_options_overrides or {}), "xla_cpu_use_fusion_emitters": True}
     return _real_compile_options(*args, env_options_overrides=env_options_overrides, **kwargs)
 
 
@@ -59,8 +69,7 @@ def compile_quick(quick: bool) -> None:
     users' runs do, here and in the subprocesses started from now on."""
     jax.config.update("jax_disable_most_optimizations", quick)
     os.environ["JAX_DISABLE_MOST_OPTIMIZATIONS"] = "1" if quick else "0"
-    flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if not f.startswith("--xla_cpu_use_fusion_emitters")]
-    os.environ["XLA_FLAGS"] = " ".join(flags + [QUICK_FLAG] if quick else flags)
+    os.environ["XLA_FLAGS"] = _xla_flags(quick)
 
 
 compile_quick(not OPTIMIZE_ALL)  # what is compiled before the first test (collection)

@@ -36,21 +36,21 @@ def _child_flags() -> str:
 
 
 def test_a_quick_compile_leaves_out_the_fusion_emitters_here_and_in_its_subprocesses():
-    """conftest's per-compile override in this process, XLA_FLAGS for a child (XLA's default under
-    FARC_TEST_OPTIMIZE=1)."""
+    """XLA_FLAGS here (read when the session's CPU client started) and in a child, with no option
+    override on a compile (XLA's default everywhere under FARC_TEST_OPTIMIZE=1)."""
     from jax._src import compiler
 
     quick = not OPTIMIZE_ALL
-    overrides = dict(compiler.get_compile_options(1, 1).env_option_overrides)
-    assert ("xla_cpu_use_fusion_emitters" in overrides) is quick, overrides
-    assert (QUICK_FLAG in _child_flags()) is quick
+    assert "xla_cpu_use_fusion_emitters" not in dict(compiler.get_compile_options(1, 1).env_option_overrides)
+    assert (QUICK_FLAG in os.environ["XLA_FLAGS"]) is quick and (QUICK_FLAG in _child_flags()) is quick
 
 
 @pytest.mark.optimized
 def test_a_marked_test_compiles_with_the_fusion_emitters_here_and_in_its_subprocesses():
     from jax._src import compiler
 
-    assert "xla_cpu_use_fusion_emitters" not in dict(compiler.get_compile_options(1, 1).env_option_overrides)
+    overrides = dict(compiler.get_compile_options(1, 1).env_option_overrides)
+    assert overrides.get("xla_cpu_use_fusion_emitters") is (True if not OPTIMIZE_ALL else None), overrides
     assert QUICK_FLAG not in _child_flags()
 
 
