@@ -512,10 +512,8 @@ class Trainer:
         policy carry; otherwise they restart from fresh resets (`restart_envs`)."""
         state = state.replace(agent=saved["agent"], iteration=saved["iteration"])
         if "handle" in saved and not fresh_envs:
-            state = state.replace(env=saved["env"], handle=saved["handle"])
-        else:
-            state = self.restart_envs(state)
-        return on_device(state)
+            return on_device(state.replace(env=saved["env"], handle=saved["handle"]))
+        return self.restart_envs(state)  # committed there
 
     def non_finite(self, metrics: Metrics) -> list[str]:
         """Names of the method's losses that are NaN or infinite for some seed."""

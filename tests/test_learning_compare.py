@@ -6,8 +6,11 @@ table's windowed returns against a hand computation, and every output written.""
 import csv
 import gzip
 import json
+import re
 import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "experiments" / "learning"))
@@ -88,12 +91,8 @@ def test_each_cleanrl_script_gets_its_own_adaptations_and_another_is_refused():
     # the RND script's stats line names every dynamic compare.py's rnd kind reads from CleanRL's side
     printed = "".join(new for _, new, _ in cleanrl_learning.RND_ADAPTATIONS)
     assert all(f" {col}=" in printed for _, col in compare.KINDS["rnd"].values())
-    try:
+    with pytest.raises(SystemExit, match=re.escape("ppo_continuous_action.py is not one of the scripts this runs")):
         cleanrl_learning.adaptations_for(Path("ppo_continuous_action.py"))
-    except SystemExit as e:
-        assert "ppo_continuous_action.py is not one of the scripts this runs" in str(e)
-    else:
-        raise AssertionError("an unknown script was adapted")
 
 
 def test_compare_s_rnd_kind_tables_every_rnd_dynamic_with_the_seeds_range(tmp_path, capsys):

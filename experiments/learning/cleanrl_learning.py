@@ -46,46 +46,49 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "perf"))
 import cleanrl_ab  # noqa: E402  (experiments/perf/: the adaptations every CleanRL envpool script needs)
 
+SPS_LINE = '        print("SPS:", int(global_step / (time.time() - start_time)))\n'
+"""The line both scripts print at the end of an iteration; each prints its stats line after it."""
+
+
+def _stop_after_steps(loop: str) -> tuple[str, str, str]:
+    """The adaptation that ends the script's iteration loop (its header line `loop`) once
+    FARC_STOP_STEPS agent steps are done."""
+    return (loop, loop + "        if global_step >= int(os.environ['FARC_STOP_STEPS']):\n            break\n",
+            "the run stops after FARC_STOP_STEPS agent steps, its learning rate annealed as the full run's")
+
+
+def _stats_line(fields: str, why: str) -> tuple[str, str, str]:
+    """The adaptation that prints `iteration_stats global_step=... <fields>` after the SPS line
+    (`fields`: the f-string's `name={expression}` pairs)."""
+    return (SPS_LINE, SPS_LINE + f'        print(f"iteration_stats global_step={{global_step}} {fields}", flush=True)\n', why)
+
+
 # The envpool and gymnasium adaptations every CleanRL envpool script needs
 # (experiments/perf/cleanrl_ab.py), then each script's own: (old text, new text, why), each once.
 PPO_ADAPTATIONS: list[tuple[str, str, str]] = cleanrl_ab.ENVPOOL_ADAPTATIONS + [
-    ("    for iteration in range(1, args.num_iterations + 1):\n",
-     "    for iteration in range(1, args.num_iterations + 1):\n"
-     "        if global_step >= int(os.environ['FARC_STOP_STEPS']):\n"
-     "            break\n",
-     "the run stops after FARC_STOP_STEPS agent steps, its learning rate annealed as the full run's"),
-    ('        print("SPS:", int(global_step / (time.time() - start_time)))\n',
-     '        print("SPS:", int(global_step / (time.time() - start_time)))\n'
-     '        print(f"iteration_stats global_step={global_step} policy_loss={pg_loss.item()} '
-     'value_loss={v_loss.item()} entropy={entropy_loss.item()} approx_kl={approx_kl.item()} '
-     'clipfrac={np.mean(clipfracs)} lr={optimizer.param_groups[0][\'lr\']}", flush=True)\n',
-     "each iteration's losses printed as one line (CleanRL writes them to TensorBoard only)"),
+    _stop_after_steps("    for iteration in range(1, args.num_iterations + 1):\n"),
+    _stats_line("policy_loss={pg_loss.item()} value_loss={v_loss.item()} entropy={entropy_loss.item()} "
+                "approx_kl={approx_kl.item()} clipfrac={np.mean(clipfracs)} lr={optimizer.param_groups[0]['lr']}",
+                "each iteration's losses printed as one line (CleanRL writes them to TensorBoard only)"),
 ]
 """`ppo_atari_envpool.py`'s."""
 
 RND_ADAPTATIONS: list[tuple[str, str, str]] = cleanrl_ab.ADAPTATIONS + [
-    ("    for update in range(1, num_updates + 1):\n",
-     "    for update in range(1, num_updates + 1):\n"
-     "        if global_step >= int(os.environ['FARC_STOP_STEPS']):\n"
-     "            break\n",
-     "the run stops after FARC_STOP_STEPS agent steps, its learning rate annealed as the full run's"),
+    _stop_after_steps("    for update in range(1, num_updates + 1):\n"),
     ("        curiosity_rewards /= np.sqrt(reward_rms.var)\n",
      "        farc_raw_error = curiosity_rewards.mean().item()\n"
      "        curiosity_rewards /= np.sqrt(reward_rms.var)\n"
      "        farc_norm_reward = curiosity_rewards.mean().item()\n",
      "the rollout's mean prediction error (the raw intrinsic reward) and its mean after the division "
      "by the filter's std, kept for the iteration's line"),
-    ('        print("SPS:", int(global_step / (time.time() - start_time)))\n',
-     '        print("SPS:", int(global_step / (time.time() - start_time)))\n'
-     '        print(f"iteration_stats global_step={global_step} intrinsic_error={farc_raw_error} '
-     'intrinsic_reward={farc_norm_reward} reward_rms_var={float(reward_rms.var)} '
-     'predictor_loss={forward_loss.item()} value_loss_ext={ext_v_loss.item()} '
-     'value_loss_int={int_v_loss.item()} policy_loss={pg_loss.item()} entropy={entropy_loss.item()} '
-     'approx_kl={approx_kl.item()} clipfrac={np.mean(clipfracs)} '
-     'extrinsic_reward={rewards.mean().item()} lr={optimizer.param_groups[0][\'lr\']}", flush=True)\n',
-     "each iteration's dynamics printed as one line (CleanRL writes some to TensorBoard and leaves "
-     "the rest out): the raw and normalized intrinsic reward, the filter's variance, the last "
-     "minibatch's losses, the clip fraction over all minibatches, the clipped reward's mean"),
+    _stats_line("intrinsic_error={farc_raw_error} intrinsic_reward={farc_norm_reward} "
+                "reward_rms_var={float(reward_rms.var)} predictor_loss={forward_loss.item()} "
+                "value_loss_ext={ext_v_loss.item()} value_loss_int={int_v_loss.item()} policy_loss={pg_loss.item()} "
+                "entropy={entropy_loss.item()} approx_kl={approx_kl.item()} clipfrac={np.mean(clipfracs)} "
+                "extrinsic_reward={rewards.mean().item()} lr={optimizer.param_groups[0]['lr']}",
+                "each iteration's dynamics printed as one line (CleanRL writes some to TensorBoard and leaves "
+                "the rest out): the raw and normalized intrinsic reward, the filter's variance, the last "
+                "minibatch's losses, the clip fraction over all minibatches, the clipped reward's mean"),
 ]
 """`ppo_rnd_envpool.py`'s: the RND A/B's two (cleanrl_ab.ADAPTATIONS), then these."""
 
@@ -105,7 +108,7 @@ def adaptations_for(script: Path) -> list[tuple[str, str, str]]:
     return SCRIPTS[script.stem]
 
 
-def adapt(source: str, script: Path = Path("ppo_atari_envpool.py")) -> str:
+def adapt(source: str, script: Path) -> str:
     return cleanrl_ab.adapt(source, adaptations_for(script), "cleanrl_learning")
 
 
