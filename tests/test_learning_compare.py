@@ -110,6 +110,18 @@ def test_a_native_run_adapts_only_the_stop_and_the_stats_line():
         cleanrl_learning.adaptations_for(Path("ppo_rnd_envpool.py"), native=True)
 
 
+def test_the_per_env_filter_run_only_drops_the_rnd_script_s_transposition():
+    """`--per-env-filter`: the RND script's adaptations plus one, which iterates the [steps, envs]
+    rewards over steps (a filter state per env) instead of over `.T` (a state per step index)."""
+    script = Path("ppo_rnd_envpool.py")
+    both = cleanrl_learning.adaptations_for(script, per_env_filter=True)
+    assert both == cleanrl_learning.RND_ADAPTATIONS + cleanrl_learning.PER_ENV_FILTER
+    ((old, new, _),) = cleanrl_learning.PER_ENV_FILTER
+    assert old.endswith("numpy().T]") and new == old[: -len(".T]")] + "]"
+    with pytest.raises(SystemExit, match="--per-env-filter changes ppo_rnd_envpool.py"):
+        cleanrl_learning.adaptations_for(Path("ppo_atari_envpool.py"), per_env_filter=True)
+
+
 def test_compare_s_rnd_kind_tables_every_rnd_dynamic_with_the_seeds_range(tmp_path, capsys):
     script = tmp_path / "stand_in.py"
     stats = 'policy_loss=-0.01 value_loss=0.5 entropy=1.3 approx_kl=0.002 "\n          f"clipfrac=0.1 lr=0.00025'

@@ -267,3 +267,30 @@ def test_a_cut_minatar_run_resumed_is_the_uncut_run_bit_for_bit(tmp_path, monkey
     seeds, cut after call 2 by a stop signal and resumed (tests/resume_runs.py's check)."""
     a = assert_cut_run_is_the_uncut_run(minatar_cfg("far", 5, run_dir=str(tmp_path)), monkeypatch)
     assert "handle" in a
+
+
+def test_far_that_never_fragments_scores_its_first_rollout_as_rnd_does():
+    """FAR whose module never fragments is RND but for the rows that train the predictor (FAR takes
+    the same count per env, `far.training_rows`; RND draws them across the minibatch,
+    `curiosity.minibatch_rows`). So with the same seed the first rollout is the same, its raw
+    prediction errors and normalized rewards agree up to float rounding, and so does the policy
+    after the first update; only the predictors differ. A fault that gives FAR's single module
+    another init, reward scale, key stream or policy input breaks this."""
+    runs = {}
+    for method in ("rnd", "far"):
+        cfg = minatar_cfg(method, 1)
+        cfg = replace(cfg, far=replace(cfg.far, rho=1e9))  # no surprisal passes the threshold
+        tr, state, (m,) = run_calls(cfg, 1)
+        runs[method] = (m, jax.tree.map(np.asarray, state.agent))
+        tr.close()
+    (m_rnd, a_rnd), (m_far, a_far) = runs["rnd"], runs["far"]
+    assert np.all(m_far["fragmentations"] == 0) and np.all(m_far["n_modules"] == 1)
+    for k in ("episodes", "score_sum", "length", "extrinsic_reward"):
+        np.testing.assert_array_equal(m_far[k], m_rnd[k], err_msg=k)
+    for k in ("intrinsic_error", "intrinsic_reward"):
+        np.testing.assert_allclose(m_far[k], m_rnd[k], rtol=1e-5, err_msg=k)
+    for x, y in zip(jax.tree.leaves(a_far.policy), jax.tree.leaves(a_rnd.policy)):
+        np.testing.assert_allclose(x, y, rtol=1e-3, atol=1e-6)
+    before = a_far.curiosity.ltm.params
+    first = jax.tree.map(lambda p: p[:, 0], before)  # each seed's slot 0, the one module
+    assert any(not np.allclose(x, y) for x, y in zip(jax.tree.leaves(first), jax.tree.leaves(a_rnd.curiosity.params)))

@@ -9,6 +9,10 @@ with farc (docs/learning.md).
     python experiments/learning/cleanrl_learning.py --cleanrl /tmp/cleanrl/cleanrl/ppo_rnd_envpool.py \\
         --torch-python /tmp/torch-venv/bin/python --seeds 1 2 3 --steps 300000 --out results/learning/cleanrl_rnd \\
         --extra --num-envs 8
+    # ppo_rnd_envpool.py with its reward filter run per env over time, as farc's (`--per-env-filter`):
+    python experiments/learning/cleanrl_learning.py --cleanrl /tmp/cleanrl/cleanrl/ppo_rnd_envpool.py \\
+        --torch-python /tmp/torch-venv/bin/python --per-env-filter --seeds 1 --steps 300000 \\
+        --out results/learning/cleanrl_rnd_per_env_filter --extra --num-envs 8
     # ppo_atari_envpool.py on the envpool 0.x and gym 0.23 it was written for (`--native`):
     python3 -m venv /tmp/old-venv
     /tmp/old-venv/bin/pip install torch==2.13.0 envpool==0.8.4 gym==0.23.1 numpy==1.24.4 tyro tensorboard
@@ -100,6 +104,16 @@ RND_ADAPTATIONS: list[tuple[str, str, str]] = cleanrl_ab.ADAPTATIONS + [
 ]
 """`ppo_rnd_envpool.py`'s: the RND A/B's two (cleanrl_ab.ADAPTATIONS), then these."""
 
+PER_ENV_FILTER: list[tuple[str, str, str]] = [
+    ("[discounted_reward.update(reward_per_step) for reward_per_step in curiosity_rewards.cpu().data.numpy().T]",
+     "[discounted_reward.update(reward_per_step) for reward_per_step in curiosity_rewards.cpu().data.numpy()]",
+     "--per-env-filter: the intrinsic return's forward filter runs over time in each env (a state per env), as "
+     "RND's paper and farc do; the script iterates `curiosity_rewards.T` ([envs, steps] of a [steps, envs] "
+     "array), so its own filter runs across the envs with a state per step index"),
+]
+"""With `--per-env-filter` (the RND script only): its reward filter made farc's, to see what that
+one difference does to the dynamics (docs/learning.md)."""
+
 SCRIPTS = {"ppo_atari_envpool": PPO_ADAPTATIONS, "ppo_rnd_envpool": RND_ADAPTATIONS}
 """The CleanRL scripts this runs, by file name, with their adaptations."""
 
@@ -113,18 +127,24 @@ STATS = re.compile(r"^iteration_stats (.*)$", re.M)
 SPS = re.compile(r"^SPS: (\d+)", re.M)
 
 
-def adaptations_for(script: Path, native: bool = False) -> list[tuple[str, str, str]]:
+def adaptations_for(script: Path, native: bool = False, per_env_filter: bool = False) -> list[tuple[str, str, str]]:
     """The adaptations of the CleanRL script at `script`, chosen by its file name (`native`: on
-    the envpool and gym it was written for, `NATIVE`)."""
+    the envpool and gym it was written for, `NATIVE`; `per_env_filter`: the RND script with
+    `PER_ENV_FILTER` added)."""
     scripts = NATIVE if native else SCRIPTS
     if script.stem not in scripts:
         raise SystemExit(f"cleanrl_learning: {script.name} is not one of the scripts this runs"
                          f"{' with --native' if native else ''} ({', '.join(k + '.py' for k in scripts)}).")
+    if per_env_filter:
+        if script.stem != "ppo_rnd_envpool":
+            raise SystemExit(f"cleanrl_learning: --per-env-filter changes ppo_rnd_envpool.py's reward filter; "
+                             f"{script.name} has none.")
+        return scripts[script.stem] + PER_ENV_FILTER
     return scripts[script.stem]
 
 
-def adapt(source: str, script: Path, native: bool = False) -> str:
-    return cleanrl_ab.adapt(source, adaptations_for(script, native), "cleanrl_learning")
+def adapt(source: str, script: Path, native: bool = False, per_env_filter: bool = False) -> str:
+    return cleanrl_ab.adapt(source, adaptations_for(script, native, per_env_filter), "cleanrl_learning")
 
 
 def parse(stdout: str) -> tuple[list[tuple[int, float]], list[dict]]:
@@ -192,14 +212,18 @@ def main() -> None:
     ap.add_argument("--native", action="store_true",
                     help="the script on its own envpool 0.x and gym 0.23 (--torch-python has those): only the "
                          "stop and the stats line adapted")
+    ap.add_argument("--per-env-filter", action="store_true",
+                    help="ppo_rnd_envpool.py with its intrinsic reward filter run over time per env (farc's and "
+                         "RND's paper's) instead of across the envs")
     ap.add_argument("--extra", nargs=argparse.REMAINDER, default=[], help="more arguments for CleanRL's script")
     a = ap.parse_args()
     if not a.cleanrl.is_file():
         raise SystemExit(f"cleanrl_learning: {a.cleanrl} is not a file (clone CleanRL and give its script).")
     a.out.mkdir(parents=True, exist_ok=True)
     script = a.out / f"{a.cleanrl.stem}_adapted.py"
-    script.write_text(adapt(a.cleanrl.read_text(), a.cleanrl, a.native))
-    (a.out / "adaptations.md").write_text("".join(f"- {why}\n" for _, _, why in adaptations_for(a.cleanrl, a.native)))
+    script.write_text(adapt(a.cleanrl.read_text(), a.cleanrl, a.native, a.per_env_filter))
+    (a.out / "adaptations.md").write_text(
+        "".join(f"- {why}\n" for _, _, why in adaptations_for(a.cleanrl, a.native, a.per_env_filter)))
     for seed in a.seeds:
         if (a.out / f"done_s{seed}.json").exists():
             print(f"seed {seed}: done already", flush=True)
