@@ -208,6 +208,11 @@ class PPOConfig:
 class RNDConfig:
     sample_share: float = 0.25
     """Share of samples that train the predictor in each minibatch: a fixed count max(1, round(share * n))."""
+    row_draw: Literal["minibatch", "per_env"] = "minibatch"
+    """Method rnd: how a minibatch's `sample_share` of samples is drawn. `minibatch` (the default):
+    uniformly over its T x envs samples, so an env gives a varying number; `per_env`: the same count
+    from each env, drawn as FAR draws its modules' rows (`far.training_rows`), so that RND differs
+    from a FAR that never fragments only by float rounding (docs/minatar.md)."""
     obs_clip: float = 5.0
     """Clip of the per-pixel normalized RND input."""
     init_norm_rollouts: int = 50
@@ -383,6 +388,11 @@ class TrainConfig:
                 f"LTM capacity {self.far.capacity} is smaller than num_envs={self.env.num_envs}.",
             )
         _check(0.0 < self.rnd.sample_share <= 1.0, f"sample_share must be in (0, 1], got {self.rnd.sample_share}.")
+        _check(self.rnd.row_draw in ("minibatch", "per_env"),
+               f"rnd.row_draw must be minibatch or per_env, got {self.rnd.row_draw!r}.")
+        _check(self.rnd.row_draw == "minibatch" or (self.method == "rnd" and not self.rnd.joint_optimizer),
+               f"rnd.row_draw per_env is for method rnd with its own optimizer (FAR always draws per env), "
+               f"got method {self.method}{' with rnd.joint_optimizer' if self.rnd.joint_optimizer else ''}.")
         _check(not self.rnd.joint_optimizer or self.method == "rnd",
                f"rnd.joint_optimizer is for method rnd (one predictor beside the policy), got method {self.method}.")
         _check(self.env.noop_max >= 1,

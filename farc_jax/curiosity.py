@@ -186,6 +186,14 @@ def minibatch_rows(key, t: int, n: int, ids: jax.Array, share: float) -> jax.Arr
     return (sel // nb) * n + ids[sel % nb]
 
 
+def per_env_rows(key, t: int, n: int, ids: jax.Array, share: float) -> jax.Array:
+    """`minibatch_rows` with the same count from each env of `ids` (`rnd.row_draw per_env`): the rows
+    FAR's `far.train_modules` draws with the same minibatch key (`far.training_rows` with its first
+    split), mapped back to rollout rows."""
+    steps = far.training_rows(jax.random.split(key)[0], t, ids.shape[0], share)  # [k, len(ids)]
+    return (steps * n + ids[None, :]).reshape(-1)
+
+
 def rnd_subset_loss(apply, params, x_flat, phi_flat, rows) -> jax.Array:
     """RND's predictor loss on the gathered rows only: the predictor never sees the other samples."""
     return rnd.predictor_loss(phi_flat[rows], apply(params, x_flat[rows]))
@@ -270,7 +278,7 @@ class RNDCuriosity(_TargetCuriosity):
     def learn(self, state, x, phi, scored, key):
         """Epochs x minibatches of whole envs (as PPO); in each minibatch the predictor runs forward
         and backward only on `rnd.sample_count(T * N/m, sample_share)` of its samples, a static-size
-        gather (`minibatch_rows`), with the loss averaged over them. `phi` is the target's features
+        gather (`minibatch_rows`; `per_env_rows` under `rnd.row_draw per_env`), with the loss averaged over them. `phi` is the target's features
         computed once per rollout by `features`; nothing here runs the target."""
         cfg = self.cfg
         t, n = x.shape[:2]
@@ -279,11 +287,12 @@ class RNDCuriosity(_TargetCuriosity):
         keys = jax.random.split(k_rows, idx.shape[0])
         x_flat = x.reshape((t * n,) + x.shape[2:])
         phi_flat = phi.reshape(t * n, -1)
+        draw_rows = per_env_rows if cfg.rnd.row_draw == "per_env" else minibatch_rows
 
         def step(carry, inp):
             p, o = carry
             ids, k = inp
-            rows = minibatch_rows(k, t, n, ids, cfg.rnd.sample_share)
+            rows = draw_rows(k, t, n, ids, cfg.rnd.sample_share)
             loss, g = jax.value_and_grad(rnd_subset_loss, argnums=1)(self.spec.apply, p, x_flat, phi_flat, rows)
             upd, o = self.spec.optimizer.update(g, o, p)
             return (optax.apply_updates(p, upd), o), loss

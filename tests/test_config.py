@@ -42,6 +42,9 @@ def test_unknown_preset():
         (lambda c: replace(c, env=replace(c.env, num_envs=6)), "not divisible by num_minibatches"),
         (lambda c: replace(c, far=replace(c.far, capacity=2)), "smaller than num_envs"),
         (lambda c: replace(c, env=replace(c.env, room_colours=True)), "room_colours is for MiniGrid"),
+        (lambda c: replace(c, rnd=replace(c.rnd, row_draw="per_step")), "row_draw must be minibatch or per_env"),
+        (lambda c: replace(c, method="far", rnd=replace(c.rnd, row_draw="per_env")),
+         "row_draw per_env is for method rnd with its own optimizer"),
     ],
 )
 def test_bad_train_config(change, message):

@@ -269,28 +269,37 @@ def test_a_cut_minatar_run_resumed_is_the_uncut_run_bit_for_bit(tmp_path, monkey
     assert "handle" in a
 
 
-def test_far_that_never_fragments_scores_its_first_rollout_as_rnd_does():
-    """FAR whose module never fragments is RND but for the rows that train the predictor (FAR takes
-    the same count per env, `far.training_rows`; RND draws them across the minibatch,
-    `curiosity.minibatch_rows`). So with the same seed the first rollout is the same, its raw
+def _first_call(method, **rnd_set):
+    cfg = minatar_cfg(method, 1)
+    cfg = replace(cfg, far=replace(cfg.far, rho=1e9), rnd=replace(cfg.rnd, **rnd_set))  # FAR: no surprisal passes
+    tr, state, (m,) = run_calls(cfg, 1)
+    tr.close()
+    return m, jax.tree.map(np.asarray, state.agent)
+
+
+def _close(a, b, rtol, atol):
+    return all(np.allclose(x, y, rtol=rtol, atol=atol) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def test_far_that_never_fragments_is_rnd_but_for_the_predictor_s_row_draw():
+    """FAR whose module never fragments is RND but for the rows that train the predictor: FAR takes
+    the same count per env (`far.training_rows`), RND by default draws them across the minibatch
+    (`curiosity.minibatch_rows`). So with the same seeds the first rollout is the same, its raw
     prediction errors and normalized rewards agree up to float rounding, and so does the policy
-    after the first update; only the predictors differ. A fault that gives FAR's single module
-    another init, reward scale, key stream or policy input breaks this."""
-    runs = {}
-    for method in ("rnd", "far"):
-        cfg = minatar_cfg(method, 1)
-        cfg = replace(cfg, far=replace(cfg.far, rho=1e9))  # no surprisal passes the threshold
-        tr, state, (m,) = run_calls(cfg, 1)
-        runs[method] = (m, jax.tree.map(np.asarray, state.agent))
-        tr.close()
-    (m_rnd, a_rnd), (m_far, a_far) = runs["rnd"], runs["far"]
+    after the first update; the predictors differ, unless RND draws as FAR does (`rnd.row_draw
+    per_env`), and then they agree too. A fault that gives FAR's single module another init, reward
+    scale, key stream, loss, optimizer or policy input breaks this."""
+    m_far, a_far = _first_call("far")
     assert np.all(m_far["fragmentations"] == 0) and np.all(m_far["n_modules"] == 1)
-    for k in ("episodes", "score_sum", "length", "extrinsic_reward"):
-        np.testing.assert_array_equal(m_far[k], m_rnd[k], err_msg=k)
-    for k in ("intrinsic_error", "intrinsic_reward"):
-        np.testing.assert_allclose(m_far[k], m_rnd[k], rtol=1e-5, err_msg=k)
-    for x, y in zip(jax.tree.leaves(a_far.policy), jax.tree.leaves(a_rnd.policy)):
-        np.testing.assert_allclose(x, y, rtol=1e-3, atol=1e-6)
-    before = a_far.curiosity.ltm.params
-    first = jax.tree.map(lambda p: p[:, 0], before)  # each seed's slot 0, the one module
-    assert any(not np.allclose(x, y) for x, y in zip(jax.tree.leaves(first), jax.tree.leaves(a_rnd.curiosity.params)))
+    far_module = jax.tree.map(lambda p: p[:, 0], a_far.curiosity.ltm.params)  # each seed's slot 0
+    for row_draw in ("minibatch", "per_env"):
+        m_rnd, a_rnd = _first_call("rnd", row_draw=row_draw)
+        for k in ("episodes", "score_sum", "length", "extrinsic_reward"):
+            np.testing.assert_array_equal(m_far[k], m_rnd[k], err_msg=k)
+        for k in ("intrinsic_error", "intrinsic_reward"):
+            np.testing.assert_allclose(m_far[k], m_rnd[k], rtol=1e-5, err_msg=k)
+        assert _close(a_far.policy, a_rnd.policy, 1e-3, 1e-6), row_draw
+        same_predictor = _close(far_module, a_rnd.curiosity.params, 1e-4, 1e-6)
+        assert same_predictor == (row_draw == "per_env"), row_draw
+        np.testing.assert_allclose(m_far["predictor_loss"], m_rnd["predictor_loss"],
+                                   rtol=1e-5 if row_draw == "per_env" else 0.5)
