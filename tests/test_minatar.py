@@ -303,3 +303,16 @@ def test_far_that_never_fragments_is_rnd_but_for_the_predictor_s_row_draw():
         assert same_predictor == (row_draw == "per_env"), row_draw
         np.testing.assert_allclose(m_far["predictor_loss"], m_rnd["predictor_loss"],
                                    rtol=1e-5 if row_draw == "per_env" else 0.5)
+
+
+def test_random_play_scores_the_games_it_ends():
+    """experiments/minatar_random.py (random play's score in docs/minatar.md): games end and score."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parent.parent / "experiments" / "minatar_random.py"
+    spec = importlib.util.spec_from_file_location("minatar_random", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    r = mod.random_play("Breakout-MinAtar", 4, 100, 0)
+    assert r["games"] >= 4 and 0 <= r["mean_score"] < 5 and r["mean_length"] > 1
