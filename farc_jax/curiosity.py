@@ -278,8 +278,9 @@ class RNDCuriosity(_TargetCuriosity):
     def learn(self, state, x, phi, scored, key):
         """Epochs x minibatches of whole envs (as PPO); in each minibatch the predictor runs forward
         and backward only on `rnd.sample_count(T * N/m, sample_share)` of its samples, a static-size
-        gather (`minibatch_rows`; `per_env_rows` under `rnd.row_draw per_env`), with the loss averaged over them. `phi` is the target's features
-        computed once per rollout by `features`; nothing here runs the target."""
+        gather (`minibatch_rows`; `per_env_rows` under `rnd.row_draw per_env`), with the loss
+        averaged over them. `phi` is the target's features computed once per rollout by `features`;
+        nothing here runs the target."""
         cfg = self.cfg
         t, n = x.shape[:2]
         k_perm, k_rows = jax.random.split(key)
