@@ -13,10 +13,9 @@ import csv
 import sys
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
-from farc_jax.config import EnvConfig
+from farc_jax.config import ConfigError, EnvConfig
 from farc_jax.envs import minatar
 
 
@@ -48,9 +47,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="", help="CSV to write (none: print only)")
     a = ap.parse_args(argv)
+    try:
+        for game in a.games:  # every name checked before the first game plays
+            minatar.check_game(game)
+    except ConfigError as e:
+        raise SystemExit(f"minatar_random: {e}")
     rows = []
     for game in a.games:
-        minatar.check_game(game)
         r = random_play(game, a.envs, a.steps, a.seed)
         rows.append(r)
         print(f"{game}: {r['games']} games, mean score {r['mean_score']:.3f} +- {r['stderr']:.3f}, "

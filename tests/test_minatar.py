@@ -10,6 +10,7 @@ from farc_jax import curiosity, envs, nets, run, trainer
 from farc_jax.config import ConfigError, EnvConfig, replace
 from farc_jax.presets import preset
 from farc_jax.envs import minatar
+import experiment_scripts
 from resume_runs import assert_cut_run_is_the_uncut_run
 from trainer_runs import run_calls
 
@@ -307,12 +308,5 @@ def test_far_that_never_fragments_is_rnd_but_for_the_predictor_s_row_draw():
 
 def test_random_play_scores_the_games_it_ends():
     """experiments/minatar_random.py (random play's score in docs/minatar.md): games end and score."""
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parent.parent / "experiments" / "minatar_random.py"
-    spec = importlib.util.spec_from_file_location("minatar_random", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    r = mod.random_play("Breakout-MinAtar", 4, 100, 0)
+    r = experiment_scripts.load("minatar_random").random_play("Breakout-MinAtar", 4, 100, 0)
     assert r["games"] >= 4 and 0 <= r["mean_score"] < 5 and r["mean_length"] > 1

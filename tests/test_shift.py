@@ -439,13 +439,10 @@ def test_the_options_table_recomputes_each_configurations_summary_from_its_curve
     """experiments/shift_options.py on the command's own curves: the same per-seed numbers as
     summary.csv, P(forgetting < RND's) from them, and the targets column."""
     import csv
-    import importlib.util
-    from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "experiments" / "shift_options.py"
-    spec = importlib.util.spec_from_file_location("shift_options", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    import experiment_scripts
+
+    mod = experiment_scripts.load("shift_options")
     curves = shift_out / "curves.csv"
     rows = mod.main([f"rnd={curves}:rnd", f"far={curves}:far", "--window", "64", "--reps", "50",
                      "--config", str(shift_out / "runs" / "far" / "config.json"), "--out", str(tmp_path / "options")])
